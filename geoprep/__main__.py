@@ -1,0 +1,3 @@
+from geoprep.cli import main
+
+main()

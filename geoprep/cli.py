@@ -1,0 +1,123 @@
+"""The ``geoprep`` command line: parse options, call a stage, map errors to exit codes.
+
+Exit codes: 0 ok, 1 failed (bad input or a failed stage), 2 bad usage.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Callable, TypeVar
+
+import typer
+
+from geoprep.errors import GeoprepError
+
+app = typer.Typer(
+    name="geoprep",
+    help="Data preparation for geo-supervised depth prediction on KITTI: gravity in the "
+         "camera frame from OXTS, synthetic KITTI drives with known truth, and (in later "
+         "stages) depth ground truth, semantic masks and training shards.",
+    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+F = TypeVar("F", bound=Callable[..., None])
+
+WorkdirOpt = Annotated[Path | None, typer.Option(
+    "--workdir", "-w", envvar="GEOPREP_WORKDIR", show_default="./geoprep-work",
+    help="Folder holding every stage's outputs (gravity.parquet, depth/, masks/, shards/) "
+         "and geoprep.json, which records the raw root for later stages.")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+
+
+class OnErrorChoice(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+class MethodChoice(str, Enum):
+    attitude = "attitude"
+    accel = "accel"
+    accel_minimal = "accel-minimal"
+
+
+@app.callback()
+def _group() -> None:
+    """Staged CLIs over a shared --workdir; run `geoprep COMMAND --help` for each."""
+
+
+def handles_errors(command: F) -> F:
+    """Print a GeoprepError as one line on stderr and exit with status 1."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except GeoprepError as error:
+            typer.echo(f"error: {error}", err=True)
+            raise typer.Exit(1) from None
+    return wrapper  # type: ignore[return-value]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"1242x375"`` -> (1242, 375); raises typer.BadParameter otherwise."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WIDTHxHEIGHT such as 1242x375, got {text!r}") from None
+    return width, height
+
+
+@app.command()
+@handles_errors
+def gravity(
+    raw: Annotated[Path | None, typer.Argument(
+        help="KITTI raw root: a folder of date folders (2011_09_26/), one date folder, or "
+             "one drive folder. Default: the root recorded in the workdir.",
+        show_default=False)] = None,
+    method: Annotated[MethodChoice, typer.Option(
+        help="Which estimate is stored as gravity_cam. attitude: OXTS roll/pitch. accel: the "
+             "zero-yaw rotation between body (ax,ay,az) and level (af,al,au) acceleration "
+             "(exact when they are consistent). accel-minimal: the minimal rotation between "
+             "them (the paper's published code). All are always computed and stored.")
+    ] = MethodChoice.attitude,
+    preview: Annotated[int, typer.Option(
+        min=0, help="Draw the horizon implied by gravity (l = K^-T gamma) on N evenly spread "
+                    "image_02 frames of each drive, into `<workdir>/previews/gravity/`.")] = 0,
+    lidar_stride: Annotated[int, typer.Option(
+        min=0, help="Fit the road plane in every K-th Velodyne scan and store its angle to "
+                    "gravity as lidar_plane_deg; 0 turns the check off.")] = 1,
+    on_error: Annotated[OnErrorChoice, typer.Option(
+        help="fail: stop at the first bad packet, timestamp, scan or drive, writing nothing. "
+             "skip: leave it out and record it in gravity.report.json and the summary.")
+    ] = OnErrorChoice.fail,
+    workers: Annotated[int, typer.Option(min=1, help="Threads for the LiDAR check.")] = 2,
+    workdir: WorkdirOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Gravity in the rectified camera frame for every OXTS packet.
+
+    Writes `<workdir>/gravity.parquet` (one row per packet; schema `schemas/gravity.json`)
+    and `<workdir>/gravity.report.json` (per drive: frames per sensor, attitude-vs-accel
+    agreement, LiDAR road-plane check, skipped inputs), and records RAW in the workdir.
+    """
+    from geoprep.stages.gravity import GravityOptions, format_summary, run_gravity
+    from geoprep.workdir import resolve_raw_root, workdir_path
+
+    wd = workdir_path(workdir)
+    options = GravityOptions(method=method.value, lidar_stride=lidar_stride, preview=preview,
+                             on_error=on_error.value, workers=workers)
+    summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=not quiet)
+    typer.echo(format_summary(summary))
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app(prog_name="geoprep")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Pure geometry on numpy arrays: rotations, gravity, plane fits, horizon lines."""

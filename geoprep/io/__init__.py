@@ -1,0 +1,1 @@
+"""File I/O helpers shared by every stage."""

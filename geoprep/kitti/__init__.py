@@ -1,0 +1,1 @@
+"""Readers for the KITTI raw dataset layout (calibration, OXTS, timestamps, Velodyne)."""

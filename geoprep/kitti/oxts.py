@@ -1,0 +1,192 @@
+"""KITTI OXTS packets (``oxts/data/<frame>.txt``), parsed for a whole drive at once.
+
+Each packet is one line of 30 whitespace-separated numbers in the order of
+``schemas/kitti_oxts.json`` (KITTI's ``dataformat.txt``). All files are read, joined
+and converted by one vectorised call; per-file checks run only to locate an error.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from geoprep.errors import GeoprepError
+from geoprep.kitti.timestamps import MISSING, read_timestamps
+from geoprep.schemas import load_schema
+
+OnError = Literal["fail", "skip"]
+OXTS_FIELDS: tuple[str, ...] = tuple(f["name"] for f in load_schema("kitti_oxts")["fields"])
+N_FIELDS = len(OXTS_FIELDS)
+_INDEX = {name: i for i, name in enumerate(OXTS_FIELDS)}
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """One input left out under ``--on-error skip``: where, and why."""
+
+    path: str
+    line: int | None
+    reason: str
+
+    @classmethod
+    def from_error(cls, error: GeoprepError) -> Skipped:
+        return cls(path=str(error.path), line=error.line, reason=error.reason)
+
+
+@dataclass(frozen=True)
+class OxtsTable:
+    """The OXTS packets of one drive.
+
+    Attributes:
+        drive_dir: the drive folder.
+        frames: (F,) int32 frame indices (file stems), ascending.
+        values: (F, 30) float64 packet fields in ``OXTS_FIELDS`` order.
+        timestamps_ns: (F,) int64 timestamps from ``oxts/timestamps.txt``.
+        skipped: packets left out under the ``skip`` policy.
+    """
+
+    drive_dir: Path
+    frames: np.ndarray
+    values: np.ndarray
+    timestamps_ns: np.ndarray
+    skipped: tuple[Skipped, ...] = field(default=())
+
+    def __len__(self) -> int:
+        return int(self.frames.size)
+
+    def column(self, name: str) -> np.ndarray:
+        """(F,) values of the field ``name`` (e.g. ``"roll"``)."""
+        return self.values[:, _INDEX[name]]
+
+    def columns(self, *names: str) -> np.ndarray:
+        """(F, len(names)) values of several fields, e.g. ``columns("ax", "ay", "az")``."""
+        return self.values[:, [_INDEX[n] for n in names]]
+
+
+def list_frame_files(folder: Path, suffix: str) -> tuple[np.ndarray, list[Path]]:
+    """Frame files ``<digits><suffix>`` in ``folder``, sorted by frame.
+
+    Returns:
+        (F,) int32 frame numbers and the matching paths; other names are ignored.
+    """
+    try:
+        entries = [e.name for e in os.scandir(folder) if e.is_file()]
+    except FileNotFoundError:
+        return np.zeros(0, dtype=np.int32), []
+    stems = sorted(n[: -len(suffix)] for n in entries if n.endswith(suffix)
+                   and n[: -len(suffix)].isdigit())
+    return np.array([int(s) for s in stems], dtype=np.int32), [folder / (s + suffix) for s in stems]
+
+
+def read_bytes_all(paths: list[Path]) -> list[bytes]:
+    """The contents of every file (the I/O floor of OXTS parsing)."""
+    out = []
+    for p in paths:
+        with open(p, "rb") as f:
+            out.append(f.read())
+    return out
+
+
+def _check_packet(content: bytes, path: Path) -> np.ndarray:
+    """Parse one packet strictly; raise naming the file and line on any defect."""
+    tokens = content.decode("ascii", errors="replace").split()
+    if len(tokens) != N_FIELDS:
+        raise GeoprepError(f"expected {N_FIELDS} fields, found {len(tokens)}", path, 1)
+    values = np.empty(N_FIELDS)
+    for i, tok in enumerate(tokens):
+        try:
+            values[i] = float(tok)
+        except ValueError:
+            raise GeoprepError(f"field {i + 1} ({OXTS_FIELDS[i]}) is not a number: {tok[:30]!r}",
+                               path, 1) from None
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        raise GeoprepError(f"field {bad[0] + 1} ({OXTS_FIELDS[bad[0]]}) is not finite", path, 1)
+    return values
+
+
+def parse_packets(contents: list[bytes], paths: list[Path]) -> np.ndarray:
+    """(F, 30) float64 from the raw bytes of F packet files.
+
+    Fast path: one ``np.fromstring`` over all files. If the counts or values are off,
+    each file is checked strictly to name the first bad one.
+
+    Raises:
+        GeoprepError: a packet has the wrong field count, non-numeric text or NaN/inf.
+    """
+    if not contents:
+        return np.zeros((0, N_FIELDS))
+    joined = b"\n".join(contents)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        try:
+            flat = np.fromstring(joined, sep=" ")
+        except (ValueError, DeprecationWarning):
+            flat = None
+    if (flat is not None and flat.size == N_FIELDS * len(contents)
+            and np.isfinite(flat).all()
+            and all(len(c.split()) == N_FIELDS for c in contents)):
+        return flat.reshape(len(contents), N_FIELDS)
+    return np.stack([_check_packet(c, p) for c, p in zip(contents, paths)])
+
+
+def read_oxts(drive_dir: str | Path, on_error: OnError = "fail") -> OxtsTable:
+    """Read every OXTS packet of a drive with its timestamp.
+
+    Args:
+        drive_dir: a KITTI drive folder (holding ``oxts/``).
+        on_error: ``fail`` raises on the first bad packet or timestamp; ``skip`` leaves
+            it out and records it in :attr:`OxtsTable.skipped`.
+
+    Raises:
+        GeoprepError: no OXTS data, or (``fail``) a bad packet or timestamp.
+    """
+    drive_dir = Path(drive_dir)
+    frames, paths = list_frame_files(drive_dir / "oxts" / "data", ".txt")
+    if not paths:
+        raise GeoprepError("drive has no OXTS packets (oxts/data/*.txt missing or empty)",
+                           drive_dir / "oxts" / "data")
+    stamps = read_timestamps(drive_dir / "oxts" / "timestamps.txt")
+    contents = read_bytes_all(paths)
+    try:
+        values = parse_packets(contents, paths)
+        keep = np.ones(len(paths), dtype=bool)
+        skipped: list[Skipped] = []
+    except GeoprepError:
+        if on_error == "fail":
+            raise
+        values, keep, skipped = _parse_skipping(contents, paths)
+
+    in_range = frames < len(stamps)
+    ts = np.full(frames.size, MISSING, dtype=np.int64)
+    ts[in_range] = stamps.ns[frames[in_range]]
+    for i in np.flatnonzero(keep & (ts == MISSING)):
+        reason = ("blank timestamp" if in_range[i]
+                  else f"no timestamp line (file has {len(stamps)} lines)")
+        error = GeoprepError(f"{reason} for frame {frames[i]}", stamps.path,
+                             int(frames[i]) + 1 if in_range[i] else None)
+        if on_error == "fail":
+            raise error
+        keep[i] = False
+        skipped.append(Skipped.from_error(error))
+    return OxtsTable(drive_dir=drive_dir, frames=frames[keep], values=values[keep],
+                     timestamps_ns=ts[keep], skipped=tuple(skipped))
+
+
+def _parse_skipping(contents: list[bytes], paths: list[Path]
+                    ) -> tuple[np.ndarray, np.ndarray, list[Skipped]]:
+    values = np.full((len(paths), N_FIELDS), np.nan)
+    keep = np.zeros(len(paths), dtype=bool)
+    skipped = []
+    for i, (content, path) in enumerate(zip(contents, paths)):
+        try:
+            values[i] = _check_packet(content, path)
+            keep[i] = True
+        except GeoprepError as error:
+            skipped.append(Skipped.from_error(error))
+    return values, keep, skipped

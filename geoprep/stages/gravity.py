@@ -1,0 +1,319 @@
+"""Stage ``geoprep gravity``: per-packet gravity in the rectified camera frame.
+
+For every drive under the raw root: parse the OXTS packets, compute gravity by both
+methods (attitude; accelerations), check it against the LiDAR road plane where a scan
+exists, write ``<workdir>/gravity.parquet`` (schema ``schemas/gravity.schema.json``)
+and ``<workdir>/gravity.report.json``, and optionally horizon previews.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from geoprep import __version__
+from geoprep.errors import GeoprepError
+from geoprep.geometry.gravity import (
+    gravity_imu_from_accel,
+    gravity_imu_from_accel_minimal,
+    gravity_imu_from_attitude,
+    gravity_to_camera,
+)
+from geoprep.geometry.horizon import horizon_line, line_in_image
+from geoprep.geometry.road import road_plane_cam
+from geoprep.geometry.rotations import angle_between_deg
+from geoprep.io.atomic import atomic_path, atomic_write_text
+from geoprep.io.preview import draw_caption, draw_segment, read_color_image, write_png
+from geoprep.kitti.calib import Calibration, load_calibration
+from geoprep.kitti.discovery import DriveRef, find_drives
+from geoprep.kitti.oxts import OnError, OxtsTable, Skipped, read_oxts
+from geoprep.kitti.velodyne import load_velodyne
+from geoprep.schemas import validate_table
+from geoprep.workdir import record_raw_root
+
+Method = Literal["attitude", "accel", "accel-minimal"]
+METHODS: tuple[str, ...] = ("attitude", "accel", "accel-minimal")
+GRAVITY_FILE = "gravity.parquet"
+REPORT_FILE = "gravity.report.json"
+PREVIEW_DIR = "previews/gravity"
+
+
+@dataclass(frozen=True)
+class GravityOptions:
+    """Options of the gravity stage (see ``geoprep gravity --help``)."""
+
+    method: Method = "attitude"
+    lidar_stride: int = 1
+    preview: int = 0
+    on_error: OnError = "fail"
+    workers: int = 2
+
+
+@dataclass(frozen=True)
+class DriveGravity:
+    """Gravity of one drive's packets, all (F,) or (F, 3) arrays in frame order."""
+
+    frames: np.ndarray
+    timestamps_ns: np.ndarray
+    attitude: np.ndarray
+    accel: np.ndarray
+    accel_minimal: np.ndarray
+    roll: np.ndarray
+    pitch: np.ndarray
+    yaw: np.ndarray
+    navstat: np.ndarray
+    posmode: np.ndarray
+
+    def chosen(self, method: Method) -> np.ndarray:
+        """(F, 3) gravity of ``method``."""
+        return {"attitude": self.attitude, "accel": self.accel,
+                "accel-minimal": self.accel_minimal}[method]
+
+
+def compute_gravity(oxts: OxtsTable, calib: Calibration) -> DriveGravity:
+    """Gravity by every method for every packet (pure: no I/O).
+
+    gamma_cam = R_cam_imu R_imu_world (0, 0, -1); R_cam_imu = R_rect_00 R_cam0_velo R_velo_imu.
+    """
+    acc_body, acc_level = oxts.columns("ax", "ay", "az"), oxts.columns("af", "al", "au")
+    to_cam = lambda g: gravity_to_camera(calib.R_cam_imu, g)  # noqa: E731
+    return DriveGravity(
+        frames=oxts.frames, timestamps_ns=oxts.timestamps_ns,
+        attitude=to_cam(gravity_imu_from_attitude(oxts.column("roll"), oxts.column("pitch"))),
+        accel=to_cam(gravity_imu_from_accel(acc_body, acc_level)),
+        accel_minimal=to_cam(gravity_imu_from_accel_minimal(acc_body, acc_level)),
+        roll=oxts.column("roll"), pitch=oxts.column("pitch"), yaw=oxts.column("yaw"),
+        navstat=oxts.column("navstat").astype(np.int8),
+        posmode=oxts.column("posmode").astype(np.int8))
+
+
+@dataclass(frozen=True)
+class DriveResult:
+    """Everything the stage produced for one drive."""
+
+    drive: DriveRef
+    gravity: DriveGravity
+    lidar_plane_deg: np.ndarray
+    inventory: dict[str, int]
+    skipped: tuple[Skipped, ...]
+
+
+@dataclass(frozen=True)
+class GravitySummary:
+    """The stage's outcome: the files written and per-drive figures."""
+
+    output: Path
+    report: Path
+    rows: int
+    seconds: float
+    method: Method
+    drives: list[dict]
+    skipped: list[dict]
+
+
+def _lidar_angles(drive: DriveRef, calib: Calibration, gravity: np.ndarray, frames: np.ndarray,
+                  options: GravityOptions, progress: bool) -> tuple[np.ndarray, list[Skipped]]:
+    """(F,) road-plane vs gravity angle (deg, NaN where not checked) for ``frames``."""
+    angles = np.full(frames.size, np.nan)
+    if options.lidar_stride <= 0:
+        return angles, []
+    with_scan = np.flatnonzero(np.isin(frames, drive.frames("velodyne_points")))
+    with_scan = with_scan[::options.lidar_stride]
+    T_cam_velo = calib.camera(2).T_cam_velo
+
+    def check(i: int) -> float | GeoprepError:
+        try:
+            points = load_velodyne(drive.sensor_file("velodyne_points", int(frames[i])))
+        except GeoprepError as error:
+            return error
+        plane = road_plane_cam(points, T_cam_velo)
+        if plane is None:
+            return float("nan")
+        return float(angle_between_deg(plane.normal[None], gravity[i][None])[0])
+
+    skipped = []
+    with ThreadPoolExecutor(max(1, options.workers)) as pool:
+        results = pool.map(check, with_scan)
+        for i, result in zip(with_scan, tqdm(results, total=with_scan.size, disable=not progress,
+                                             desc=f"lidar check {drive.name}", unit="scan")):
+            if isinstance(result, GeoprepError):
+                if options.on_error == "fail":
+                    raise result
+                skipped.append(Skipped.from_error(result))
+            else:
+                angles[i] = result
+    return angles, skipped
+
+
+def _previews(drive: DriveRef, calib: Calibration, gravity: DriveGravity, method: Method,
+              lidar: np.ndarray, count: int, out_dir: Path, progress: bool) -> tuple[str, ...]:
+    """Draw the gravity horizon on ``count`` evenly spread image_02 frames."""
+    have = np.flatnonzero(np.isin(gravity.frames, drive.frames("image_02")))
+    if count <= 0 or have.size == 0:
+        return ()
+    picks = have[np.unique(np.linspace(0, have.size - 1, min(count, have.size)).round().astype(int))]
+    camera = calib.camera(2)
+    written = []
+    for i in tqdm(picks, disable=not progress, desc=f"preview {drive.name}", unit="frame"):
+        frame = int(gravity.frames[i])
+        image = read_color_image(drive.sensor_file("image_02", frame))
+        g = gravity.chosen(method)[i]
+        ends = line_in_image(horizon_line(camera.K, g), image.shape[1], image.shape[0])
+        if ends is not None:
+            draw_segment(image, ends, (0, 255, 0))
+        caption = [f"{drive.name} frame {frame}",
+                   f"gravity_cam ({method}) = ({g[0]:+.4f}, {g[1]:+.4f}, {g[2]:+.4f})",
+                   "green: horizon l = K^-T gamma"]
+        if np.isfinite(lidar[i]):
+            caption.append(f"LiDAR road normal vs gravity: {lidar[i]:.3f} deg")
+        draw_caption(image, caption)
+        path = out_dir / drive.name / f"{frame:010d}.png"
+        write_png(path, image)
+        written.append(str(path))
+    return tuple(written)
+
+
+def process_drive(drive: DriveRef, calib: Calibration, options: GravityOptions,
+                  progress: bool) -> DriveResult:
+    """Read, compute and check one drive (raises GeoprepError on bad input under ``fail``)."""
+    oxts = read_oxts(drive.path, on_error=options.on_error)
+    gravity = compute_gravity(oxts, calib)
+    lidar, lidar_skips = _lidar_angles(drive, calib, gravity.chosen(options.method),
+                                       gravity.frames, options, progress)
+    return DriveResult(drive=drive, gravity=gravity, lidar_plane_deg=lidar,
+                       inventory=drive.inventory(), skipped=oxts.skipped + tuple(lidar_skips))
+
+
+def _fixed3(vectors: np.ndarray) -> pa.FixedSizeListArray:
+    return pa.FixedSizeListArray.from_arrays(pa.array(vectors.ravel(), pa.float64()), 3)
+
+
+def build_table(results: list[DriveResult], method: Method) -> pa.Table:
+    """One row per packet of every drive, validated against ``schemas/gravity.schema.json``."""
+    parts = []
+    for r in results:
+        g, n = r.gravity, r.gravity.frames.size
+        parts.append(pa.table({
+            "date": pa.array([r.drive.date] * n, pa.string()),
+            "drive": pa.array([r.drive.name] * n, pa.string()),
+            "frame": pa.array(g.frames, pa.int32()),
+            "timestamp_ns": pa.array(g.timestamps_ns, pa.int64()),
+            "gravity_cam": _fixed3(g.chosen(method)),
+            "gravity_cam_attitude": _fixed3(g.attitude),
+            "gravity_cam_accel": _fixed3(g.accel),
+            "method": pa.array([method] * n, pa.string()),
+            "roll": g.roll, "pitch": g.pitch, "yaw": g.yaw,
+            "accel_agreement_deg": angle_between_deg(g.attitude, g.accel),
+            "accel_minimal_agreement_deg": angle_between_deg(g.attitude, g.accel_minimal),
+            "lidar_plane_deg": pa.array(r.lidar_plane_deg, pa.float64(),
+                                        mask=~np.isfinite(r.lidar_plane_deg)),
+            "navstat": pa.array(g.navstat, pa.int8()),
+            "posmode": pa.array(g.posmode, pa.int8()),
+        }))
+    return validate_table(pa.concat_tables(parts), "gravity")
+
+
+def _stats(values: np.ndarray) -> dict[str, float | int | None]:
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return {"count": 0, "median": None, "max": None}
+    return {"count": int(finite.size), "median": float(np.median(finite)),
+            "max": float(finite.max())}
+
+
+def drive_report(result: DriveResult, previews: tuple[str, ...]) -> dict:
+    """Per-drive figures for the report and the summary."""
+    g = result.gravity
+    return {
+        "date": result.drive.date, "drive": result.drive.name, "packets": int(g.frames.size),
+        "sensor_frames": result.inventory,
+        "accel_agreement_deg": _stats(angle_between_deg(g.attitude, g.accel)),
+        "accel_minimal_agreement_deg": _stats(angle_between_deg(g.attitude, g.accel_minimal)),
+        "lidar_plane_deg": _stats(result.lidar_plane_deg),
+        "skipped": len(result.skipped), "previews": list(previews),
+    }
+
+
+def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = GravityOptions(),
+                progress: bool = True) -> GravitySummary:
+    """Run the stage over every drive under ``raw_root``; write outputs atomically.
+
+    Nothing is written unless every drive succeeds (or is skipped under ``skip``).
+
+    Raises:
+        GeoprepError: bad input (names the file), or nothing left to write.
+    """
+    if options.method not in METHODS:
+        raise GeoprepError(f"unknown method {options.method!r}; choose one of {', '.join(METHODS)}")
+    started = time.perf_counter()
+    drives = find_drives(raw_root)
+    calibs: dict[Path, Calibration] = {}
+    results: list[DriveResult] = []
+    skipped: list[Skipped] = []
+    for drive in tqdm(drives, disable=not progress or len(drives) < 2, desc="drives", unit="drive"):
+        try:
+            if drive.date_dir not in calibs:
+                calibs[drive.date_dir] = load_calibration(drive.date_dir)
+            results.append(process_drive(drive, calibs[drive.date_dir], options, progress))
+        except GeoprepError as error:
+            if options.on_error == "fail":
+                raise
+            skipped.append(Skipped(path=str(error.path), line=error.line,
+                                   reason=f"drive {drive.name} skipped: {error.reason}"))
+    if not results:
+        raise GeoprepError("no drive could be processed; nothing written", raw_root)
+    table = build_table(results, options.method)
+    all_skipped = skipped + [s for r in results for s in r.skipped]
+    output, report = workdir / GRAVITY_FILE, workdir / REPORT_FILE
+    with atomic_path(output) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    previews = {r.drive.name: _previews(r.drive, calibs[r.drive.date_dir], r.gravity,
+                                        options.method, r.lidar_plane_deg, options.preview,
+                                        workdir / PREVIEW_DIR, progress) for r in results}
+    drives_report = [drive_report(r, previews[r.drive.name]) for r in results]
+    skipped_report = [asdict(s) for s in all_skipped]
+    atomic_write_text(report, json.dumps({
+        "geoprep_version": __version__, "raw_root": str(raw_root), "method": options.method,
+        "rows": table.num_rows, "drives": drives_report, "skipped": skipped_report,
+    }, indent=2) + "\n")
+    record_raw_root(workdir, raw_root)
+    return GravitySummary(output=output, report=report, rows=table.num_rows,
+                          seconds=time.perf_counter() - started, method=options.method,
+                          drives=drives_report, skipped=skipped_report)
+
+
+def _fmt(stats: dict, unit: str = "deg") -> str:
+    if not stats["count"]:
+        return "n/a"
+    return f"median {stats['median']:.3f} / max {stats['max']:.3f} {unit} (n={stats['count']})"
+
+
+def format_summary(summary: GravitySummary) -> str:
+    """A one-screen human summary of a gravity run."""
+    lines = [f"gravity: {summary.rows} packets from {len(summary.drives)} drive(s) in "
+             f"{summary.seconds:.2f} s, method {summary.method}",
+             f"  wrote {summary.output}", f"  report {summary.report}"]
+    for d in summary.drives:
+        sensors = ", ".join(f"{k} {v}" for k, v in d["sensor_frames"].items())
+        lines += [f"  {d['drive']}: {d['packets']} packets; frames per sensor: {sensors}",
+                  f"    attitude vs accel:         {_fmt(d['accel_agreement_deg'])}",
+                  f"    attitude vs accel-minimal: {_fmt(d['accel_minimal_agreement_deg'])}",
+                  f"    LiDAR road normal vs gravity: {_fmt(d['lidar_plane_deg'])}"]
+        if d["previews"]:
+            lines.append(f"    previews: {len(d['previews'])} in {Path(d['previews'][0]).parent}")
+    if summary.skipped:
+        lines.append(f"  skipped {len(summary.skipped)} item(s):")
+        lines += [f"    {s['path']}{':' + str(s['line']) if s['line'] else ''}: {s['reason']}"
+                  for s in summary.skipped[:10]]
+        if len(summary.skipped) > 10:
+            lines.append(f"    ... and {len(summary.skipped) - 10} more (see the report)")
+    return "\n".join(lines)
