@@ -7,7 +7,8 @@ import numpy as np
 
 
 def horizon_line(K: np.ndarray, gravity_cam: np.ndarray) -> np.ndarray:
-    """Homogeneous image line ``(a, b, c)`` with ``a u + b v + c = 0``, unit ``(a, b)``.
+    """Homogeneous image line ``(a, b, c)`` with ``a u + b v + c = 0``, unit ``(a, b)``
+    (the line at infinity, ``(0, 0, 1)``, when gravity is along the optical axis).
 
     Shape: (3, 3) intrinsics, (3,) gravity in that camera's frame -> (3,).
     """
@@ -15,7 +16,8 @@ def horizon_line(K: np.ndarray, gravity_cam: np.ndarray) -> np.ndarray:
     if K.shape != (3, 3):
         raise ValueError(f"K must be (3, 3), got {K.shape}")
     line = np.linalg.solve(K.T, np.asarray(gravity_cam, dtype=np.float64))
-    return line / np.hypot(line[0], line[1])
+    scale = np.hypot(line[0], line[1])
+    return line / (scale if scale > 1e-12 else np.linalg.norm(line))
 
 
 def line_in_image(line: np.ndarray, width: int, height: int

@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+
+from geoprep.errors import GeoprepError
+from geoprep.kitti.discovery import find_drives
+from geoprep.kitti.oxts import OXTS_FIELDS, read_oxts
+from geoprep.kitti.timestamps import read_timestamps
+from tests.conftest import DRIVE
+
+
+def test_real_drive_parsed_exactly(real_drive):
+    table = read_oxts(real_drive)
+    assert len(OXTS_FIELDS) == 30 and len(table) == 154
+    assert table.frames.tolist() == list(range(154))
+    reference = np.stack([np.loadtxt(real_drive / "oxts" / "data" / f"{i:010d}.txt")
+                          for i in (0, 77, 153)])
+    np.testing.assert_array_equal(table.values[[0, 77, 153]], reference)
+    assert table.column("roll")[0] == 0.022447
+    np.testing.assert_array_equal(table.columns("navstat", "posmode")[0], [4, 4])
+    np.testing.assert_array_equal(table.timestamps_ns,
+                                  read_timestamps(real_drive / "oxts" / "timestamps.txt").ns)
+
+
+def test_inventory_reports_frames_per_sensor(kitti_sample):
+    (drive,) = find_drives(kitti_sample)
+    assert drive.name == DRIVE and drive.number == "0005"
+    assert drive.inventory() == {"oxts": 154, "image_02": 6, "image_03": 6, "velodyne_points": 6}
+    assert find_drives(kitti_sample / "2011_09_26") == [drive]
+    assert find_drives(drive.path) == [drive]
+
+
+def _packet(sample_copy, frame):
+    return sample_copy / "2011_09_26" / DRIVE / "oxts" / "data" / f"{frame:010d}.txt"
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda t: " ".join(t.split()[:29]), r"0000000007.txt:1: expected 30 fields, found 29"),
+    (lambda t: t.replace(t.split()[4], "abc", 1), r"0000000007.txt:1: field 5 \(pitch\) is not a "
+                                                  "number: 'abc'"),
+    (lambda t: t.replace(t.split()[11], "nan", 1), r"0000000007.txt:1: field 12 \(ax\) is not "
+                                                   "finite"),
+])
+def test_bad_packet_named_and_skippable(sample_copy, mutate, message):
+    path = _packet(sample_copy, 7)
+    path.write_text(mutate(path.read_text()))
+    drive = sample_copy / "2011_09_26" / DRIVE
+    with pytest.raises(GeoprepError, match=message):
+        read_oxts(drive)
+    table = read_oxts(drive, on_error="skip")
+    assert len(table) == 153 and 7 not in table.frames
+    assert [s.path.endswith("0000000007.txt") for s in table.skipped] == [True]
+
+
+def test_blank_timestamp_line(sample_copy):
+    drive = sample_copy / "2011_09_26" / DRIVE
+    stamps = drive / "oxts" / "timestamps.txt"
+    lines = stamps.read_text().split("\n")
+    lines[3] = ""
+    stamps.write_text("\n".join(lines))
+    with pytest.raises(GeoprepError, match=r"timestamps.txt:4: blank timestamp for frame 3"):
+        read_oxts(drive)
+    table = read_oxts(drive, on_error="skip")
+    assert 3 not in table.frames and len(table) == 153
+    assert table.skipped[0].line == 4
+
+
+def test_drive_without_oxts(sample_copy):
+    import shutil
+
+    drive = sample_copy / "2011_09_26" / DRIVE
+    shutil.rmtree(drive / "oxts")
+    with pytest.raises(GeoprepError, match="drive has no OXTS packets"):
+        read_oxts(drive)
+
+
+@pytest.mark.parametrize("layout", ["empty", "unrelated"])
+def test_empty_or_unrecognised_root(tmp_path, layout):
+    if layout == "unrelated":
+        (tmp_path / "photos" / "x").mkdir(parents=True)
+    with pytest.raises(GeoprepError, match="no KITTI raw drive found"):
+        find_drives(tmp_path)
