@@ -79,3 +79,14 @@ def test_empty_or_unrecognised_root(tmp_path, layout):
         (tmp_path / "photos" / "x").mkdir(parents=True)
     with pytest.raises(GeoprepError, match="no KITTI raw drive found"):
         find_drives(tmp_path)
+
+
+def test_miscounted_packets_that_sum_to_the_right_total_are_caught(sample_copy):
+    """29 fields in one file and 31 in the next add up to 60: the per-packet check must
+    still name the first bad file."""
+    a, b = _packet(sample_copy, 20), _packet(sample_copy, 21)
+    tokens_a, tokens_b = a.read_text().split(), b.read_text().split()
+    a.write_text(" ".join(tokens_a[:29]))
+    b.write_text(" ".join(tokens_b + ["4"]))
+    with pytest.raises(GeoprepError, match=r"0000000020.txt:1: expected 30 fields, found 29"):
+        read_oxts(sample_copy / "2011_09_26" / DRIVE)

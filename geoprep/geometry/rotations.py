@@ -47,7 +47,14 @@ def R_world_imu_from_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -
 
 def normalize(v: np.ndarray) -> np.ndarray:
     """Unit vectors along ``v``. Shape: (N, 3) -> (N, 3)."""
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product (cheaper than ``np.cross`` for (N, 3)). Shape: (N, 3) x2 -> (N, 3)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
 
 
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -56,27 +63,32 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Shape: (N, 3), (N, 3) -> (N,).
     """
     a, b = _check_vectors(a, "a"), _check_vectors(b, "b")
-    cross = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.degrees(np.arctan2(cross, np.einsum("ij,ij->i", a, b)))
+    c = cross(a, b)
+    return np.degrees(np.arctan2(np.sqrt(np.einsum("ij,ij->i", c, c)), np.einsum("ij,ij->i", a, b)))
 
 
 def minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking the directions of ``a`` onto those of ``b``.
 
-    Rodrigues' formula about ``a x b``; antiparallel pairs rotate by pi about an axis
+    Rodrigues' formula about ``k = a_hat x b_hat``: ``R = c I + [k]x + k k^T / (1 + c)``
+    with ``c = a_hat . b_hat``; (near-)antiparallel pairs rotate by pi about an axis
     orthogonal to ``a``. Shape: (N, 3), (N, 3) -> (N, 3, 3) with ``R @ a_hat = b_hat``.
     """
     a = normalize(_check_vectors(a, "a"))
     b = normalize(_check_vectors(b, "b"))
-    axis = np.cross(a, b)
-    sin = np.linalg.norm(axis, axis=1)
-    cos = np.einsum("ij,ij->i", a, b)
-    flip = sin < 1e-12
-    helper = np.where(np.abs(a[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    axis = np.where(flip[:, None], np.cross(a, helper), axis)
-    axis = normalize(axis)
-    angle = np.where(flip, np.where(cos > 0, 0.0, np.pi), np.arctan2(sin, cos))
-    return axis_angle_to_matrix(axis, angle)
+    k = cross(a, b)
+    c = np.einsum("ij,ij->i", a, b)
+    x, y, z = k[:, 0], k[:, 1], k[:, 2]
+    zero = np.zeros_like(x)
+    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
+    flip = c < -1 + 1e-12
+    scale = 1.0 / np.where(flip, 1.0, 1.0 + c)
+    R = c[:, None, None] * np.eye(3) + skew + scale[:, None, None] * k[:, :, None] * k[:, None, :]
+    if flip.any():
+        helper = np.where(np.abs(a[flip, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        R[flip] = axis_angle_to_matrix(normalize(cross(a[flip], helper)),
+                                       np.full(int(flip.sum()), np.pi))
+    return R
 
 
 def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:

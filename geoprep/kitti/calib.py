@@ -8,6 +8,7 @@ the rectified camera 0 for every N, and its centre is offset by ``K^-1 P_rect[:,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,13 +21,13 @@ VELO_TO_CAM = "calib_velo_to_cam.txt"
 IMU_TO_VELO = "calib_imu_to_velo.txt"
 
 
-def parse_calib_text(text: str, path: Path) -> dict[str, tuple[int, np.ndarray]]:
-    """Parse ``key: v1 v2 ...`` lines into ``{key: (line_number, float64 values)}``.
+def parse_calib_text(text: str, path: Path) -> dict[str, tuple[int, list[float]]]:
+    """Parse ``key: v1 v2 ...`` lines into ``{key: (line_number, values)}``.
 
     Blank lines, trailing spaces and text-valued keys (``calib_time``) are tolerated;
     text values are kept out of the result (they are never needed numerically).
     """
-    out: dict[str, tuple[int, np.ndarray]] = {}
+    out: dict[str, tuple[int, list[float]]] = {}
     for number, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if not line:
@@ -36,19 +37,17 @@ def parse_calib_text(text: str, path: Path) -> dict[str, tuple[int, np.ndarray]]
             raise GeoprepError(f"expected 'key: values', got {line[:60]!r}", path, number)
         key = key.strip()
         try:
-            values = np.array([float(v) for v in value.split()], dtype=np.float64)
+            values = [float(v) for v in value.split()]
         except ValueError:
             if key == "calib_time" or not any(c.isdigit() for c in value):
                 continue
             raise GeoprepError(f"non-numeric value for {key!r}: {value.strip()[:60]!r}",
                                path, number) from None
-        if not np.all(np.isfinite(values)):
-            raise GeoprepError(f"non-finite value for {key!r}", path, number)
         out[key] = (number, values)
     return out
 
 
-def _read_calib_file(path: Path) -> dict[str, tuple[int, np.ndarray]]:
+def _read_calib_file(path: Path) -> dict[str, tuple[int, list[float]]]:
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
     except FileNotFoundError:
@@ -58,21 +57,43 @@ def _read_calib_file(path: Path) -> dict[str, tuple[int, np.ndarray]]:
     return parse_calib_text(text, path)
 
 
-def _take(values: dict[str, tuple[int, np.ndarray]], key: str, shape: tuple[int, ...],
+def _take(values: dict[str, tuple[int, list[float]]], key: str, shape: tuple[int, ...],
           path: Path) -> np.ndarray:
     if key not in values:
         raise GeoprepError(f"missing key {key!r}", path)
     line, data = values[key]
-    if data.size != int(np.prod(shape)):
-        raise GeoprepError(f"key {key!r} has {data.size} values, expected {int(np.prod(shape))}",
-                           path, line)
-    return data.reshape(shape)
+    size = math.prod(shape)
+    if len(data) != size:
+        raise GeoprepError(f"key {key!r} has {len(data)} values, expected {size}", path, line)
+    if not all(map(math.isfinite, data)):
+        raise GeoprepError(f"non-finite value for {key!r}", path, line)
+    return np.array(data, dtype=np.float64).reshape(shape)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64)
+    a = np.asarray(a, dtype=np.float64)
+    if a.base is not None:
+        a = a.copy()
     a.setflags(write=False)
     return a
+
+
+def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve ``A x = b`` for one (3, 3) system by Cramer's rule.
+
+    ``np.linalg.solve`` costs ~100 us per call here (its ``errstate`` context), which
+    dominated calibration loading. Raises ``ZeroDivisionError`` for singular ``A``.
+    """
+    c0, c1, c2 = (np.ascontiguousarray(A[:, i]) for i in range(3))
+    det = float(c0 @ _cross3(c1, c2))
+    if abs(det) < 1e-12:
+        raise ZeroDivisionError("singular 3x3 system")
+    return np.array([b @ _cross3(c1, c2), c0 @ _cross3(b, c2), c0 @ _cross3(c1, b)]) / det
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -162,10 +183,11 @@ def load_calibration(date_dir: str | Path) -> Calibration:
             raise GeoprepError(f"S_rect_0{n} must be two positive integers", c2c_path,
                                c2c[f"S_rect_0{n}"][0])
         K = P[:, :3]
-        if abs(np.linalg.det(K)) < 1e-9:
+        try:
+            T_cam_cam0 = rigid(np.eye(3), solve3(K, P[:, 3]))
+        except ZeroDivisionError:
             raise GeoprepError(f"P_rect_0{n} has a singular intrinsic block", c2c_path,
-                               c2c[f"P_rect_0{n}"][0])
-        T_cam_cam0 = rigid(np.eye(3), np.linalg.solve(K, P[:, 3]))
+                               c2c[f"P_rect_0{n}"][0]) from None
         T_cam_velo = T_cam_cam0 @ T_rect0_velo
         cameras.append(CameraCalib(
             index=n, P_rect=_frozen(P), K=_frozen(K), S_rect=(int(width), int(height)),

@@ -68,31 +68,41 @@ class OxtsTable:
         return self.values[:, [_INDEX[n] for n in names]]
 
 
-def list_frame_files(folder: Path, suffix: str) -> tuple[np.ndarray, list[Path]]:
+def list_frame_files(folder: Path, suffix: str) -> tuple[np.ndarray, list[str]]:
     """Frame files ``<digits><suffix>`` in ``folder``, sorted by frame.
 
     Returns:
-        (F,) int32 frame numbers and the matching paths; other names are ignored.
+        (F,) int32 frame numbers and the matching paths (as ``str``, cheap to build for
+        thousands of frames); other names are ignored.
     """
     try:
-        entries = [e.name for e in os.scandir(folder) if e.is_file()]
-    except FileNotFoundError:
+        names = os.listdir(folder)
+    except (FileNotFoundError, NotADirectoryError):
         return np.zeros(0, dtype=np.int32), []
-    stems = sorted(n[: -len(suffix)] for n in entries if n.endswith(suffix)
-                   and n[: -len(suffix)].isdigit())
-    return np.array([int(s) for s in stems], dtype=np.int32), [folder / (s + suffix) for s in stems]
+    cut = -len(suffix)
+    stems = sorted(n[:cut] for n in names if n.endswith(suffix) and n[:cut].isdigit())
+    base = os.fspath(folder)
+    return (np.array([int(s) for s in stems], dtype=np.int32),
+            [f"{base}/{s}{suffix}" for s in stems])
 
 
-def read_bytes_all(paths: list[Path]) -> list[bytes]:
-    """The contents of every file (the I/O floor of OXTS parsing)."""
+def read_bytes_all(paths: list[str]) -> list[bytes]:
+    """The contents of every (small) file, by raw ``os.read`` calls (no buffered file
+    objects: ~3x cheaper per file for the thousands of 300-byte OXTS packets)."""
     out = []
     for p in paths:
-        with open(p, "rb") as f:
-            out.append(f.read())
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            chunks = [os.read(fd, 1 << 16)]
+            while len(chunks[-1]) == 1 << 16:
+                chunks.append(os.read(fd, 1 << 16))
+        finally:
+            os.close(fd)
+        out.append(b"".join(chunks) if len(chunks) > 1 else chunks[0])
     return out
 
 
-def _check_packet(content: bytes, path: Path) -> np.ndarray:
+def _check_packet(content: bytes, path: str) -> np.ndarray:
     """Parse one packet strictly; raise naming the file and line on any defect."""
     tokens = content.decode("ascii", errors="replace").split()
     if len(tokens) != N_FIELDS:
@@ -110,28 +120,34 @@ def _check_packet(content: bytes, path: Path) -> np.ndarray:
     return values
 
 
-def parse_packets(contents: list[bytes], paths: list[Path]) -> np.ndarray:
+_SENTINEL = -7.0e300
+"""A value no OXTS field can hold, parsed between packets to check their field counts."""
+
+
+def parse_packets(contents: list[bytes], paths: list[str]) -> np.ndarray:
     """(F, 30) float64 from the raw bytes of F packet files.
 
-    Fast path: one ``np.fromstring`` over all files. If the counts or values are off,
-    each file is checked strictly to name the first bad one.
+    Fast path: one ``np.fromstring`` over all files joined by a sentinel number; each
+    packet has exactly 30 fields iff the sentinels land every 31 values. If a count or
+    a value is off, each file is parsed strictly to name the first bad one.
 
     Raises:
         GeoprepError: a packet has the wrong field count, non-numeric text or NaN/inf.
     """
-    if not contents:
+    count = len(contents)
+    if not count:
         return np.zeros((0, N_FIELDS))
-    joined = b"\n".join(contents)
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)
         try:
-            flat = np.fromstring(joined, sep=" ")
+            flat = np.fromstring(f" {_SENTINEL!r} ".encode().join(contents), sep=" ")
         except (ValueError, DeprecationWarning):
-            flat = None
-    if (flat is not None and flat.size == N_FIELDS * len(contents)
-            and np.isfinite(flat).all()
-            and all(len(c.split()) == N_FIELDS for c in contents)):
-        return flat.reshape(len(contents), N_FIELDS)
+            flat = np.zeros(0)
+    if flat.size == (N_FIELDS + 1) * count - 1:
+        rows = np.append(flat, _SENTINEL).reshape(count, N_FIELDS + 1)
+        values = rows[:, :N_FIELDS]
+        if (rows[:, N_FIELDS] == _SENTINEL).all() and np.isfinite(values).all():
+            return np.ascontiguousarray(values)
     return np.stack([_check_packet(c, p) for c, p in zip(contents, paths)])
 
 
@@ -178,7 +194,7 @@ def read_oxts(drive_dir: str | Path, on_error: OnError = "fail") -> OxtsTable:
                      timestamps_ns=ts[keep], skipped=tuple(skipped))
 
 
-def _parse_skipping(contents: list[bytes], paths: list[Path]
+def _parse_skipping(contents: list[bytes], paths: list[str]
                     ) -> tuple[np.ndarray, np.ndarray, list[Skipped]]:
     values = np.full((len(paths), N_FIELDS), np.nan)
     keep = np.zeros(len(paths), dtype=bool)

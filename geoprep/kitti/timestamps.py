@@ -53,9 +53,18 @@ class Timestamps:
 def parse_timestamp_lines(lines: list[str], path: Path) -> np.ndarray:
     """Parse timestamp lines to (F,) int64 ns; blank lines become ``MISSING``.
 
+    Fast path: every line is a full 9-digit KITTI timestamp, parsed by numpy in one call;
+    otherwise each line is checked against the format.
+
     Raises:
         GeoprepError: a non-blank line is not a KITTI timestamp (names file and line).
     """
+    if all(len(line) == 29 and line[10] == " " and line[19] == "." for line in lines):
+        try:
+            return np.array([line[:10] + "T" + line[11:] for line in lines],
+                            dtype="datetime64[ns]").astype(np.int64)
+        except ValueError:
+            pass
     iso = []
     blank = np.zeros(len(lines), dtype=bool)
     for number, line in enumerate(lines):
