@@ -114,6 +114,61 @@ def gravity(
     typer.echo(format_summary(summary))
 
 
+@app.command()
+@handles_errors
+def synth(
+    out: Annotated[Path, typer.Argument(
+        help="Output raw root; the drive is written to `OUT/<date>/<date>_drive_<NNNN>_sync` "
+             "and its truth to `OUT/truth/<drive>/`.", show_default=False)],
+    frames: Annotated[int, typer.Option(min=1, help="Number of frames (10 Hz).")] = 20,
+    size: Annotated[str, typer.Option(
+        help="Rectified image size WIDTHxHEIGHT (K scales with it).")] = "1242x375",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of scene, motion and calibration; "
+                                                  "same seed, same bytes.")] = 0,
+    date: Annotated[str, typer.Option(help="Date folder name, YYYY_MM_DD.")] = "2011_01_01",
+    drive: Annotated[int, typer.Option(min=0, max=9999, help="Drive number.")] = 1,
+    quiet: QuietOpt = False,
+) -> None:
+    """A synthetic drive in exact KITTI raw layout, from an analytic scene with known truth.
+
+    Writes the three calibration files, OXTS packets and timestamps, rectified stereo PNGs
+    (`image_02`, `image_03`) and 64-beam Velodyne scans; beside them the truth: dense depth
+    and Cityscapes train-id labels per frame and camera, per-point LiDAR labels, gravity in
+    the camera frame and poses. The road is level, the car accelerates, brakes, rolls and
+    pitches; `pykitti.raw` loads the result.
+    """
+    from geoprep.stages.synth import format_summary, run_synth
+
+    summary = run_synth(out, frames=frames, size=parse_size(size), seed=seed, date=date,
+                        drive=drive, progress=not quiet)
+    typer.echo(format_summary(summary))
+
+
+@app.command()
+@handles_errors
+def demo(
+    frames: Annotated[int, typer.Option(min=1, help="Frames of the synthetic drive.")] = 10,
+    size: Annotated[str, typer.Option(help="Image size WIDTHxHEIGHT.")] = "1242x375",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the synthetic drive.")] = 0,
+    workdir: WorkdirOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """The main job on the embedded default: no KITTI download needed.
+
+    Synthesises a drive into `<workdir>/synthetic`, runs `geoprep gravity` on it (with two
+    horizon previews) and checks the stored gravity against the synthetic truth; exits 1
+    if any estimate is off by more than 1e-6 deg.
+    """
+    from geoprep.stages.demo import format_summary, run_demo
+    from geoprep.workdir import workdir_path
+
+    summary = run_demo(workdir_path(workdir), frames=frames, size=parse_size(size), seed=seed,
+                       progress=not quiet)
+    typer.echo(format_summary(summary))
+    if max(summary.max_error_deg.values()) > 1e-6:
+        raise GeoprepError("gravity does not match the synthetic truth", summary.gravity.output)
+
+
 def main() -> None:
     """Console-script entry point."""
     app(prog_name="geoprep")
