@@ -3,7 +3,8 @@
 Prints microseconds per OXTS packet for:
   floor     the plain way to read the bytes: ``Path.read_bytes()`` of every
             ``sorted(oxts/data.glob("*.txt"))`` and of the timestamps file, nothing else
-  raw read  the same with geoprep's raw ``os.read`` reader (the I/O geoprep itself does)
+  raw read  listing and reading the same with geoprep's raw ``os.read`` reader (the I/O
+            geoprep itself does)
   geoprep   calibration + OXTS parse + timestamps + gravity by all three methods
   pykitti   pykitti.raw(...) construction, which parses calibration, timestamps and OXTS
 and the ratios pykitti/geoprep and geoprep/floor. Usage:
@@ -22,15 +23,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def best_of(fn, repeat: int) -> float:
-    """Median wall time of ``fn()`` over ``repeat`` runs, after one warm-up."""
+def timings(fn, repeat: int) -> tuple[float, float]:
+    """(best, median) wall time of ``fn()`` over ``repeat`` runs, after one warm-up.
+
+    The best run is the least disturbed by the other processes of a 2-core machine
+    (timeit's convention); the median is printed beside it.
+    """
     fn()
     times = []
     for _ in range(repeat):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return min(times), statistics.median(times)
 
 
 def main() -> None:
@@ -43,7 +48,8 @@ def main() -> None:
 
     from geoprep.kitti.calib import load_calibration
     from geoprep.kitti.discovery import find_drives
-    from geoprep.kitti.oxts import list_frame_files, read_bytes_all, read_oxts
+    from geoprep.kitti.files import list_frame_files, read_files
+    from geoprep.kitti.oxts import read_oxts
     from geoprep.stages.gravity import compute_gravity
 
     raw = args.raw
@@ -53,7 +59,8 @@ def main() -> None:
         raw = Path(tempfile.mkdtemp()) / "raw"
         run_synth(raw, frames=100, size=(320, 96), progress=False)
     drive = find_drives(raw)[0]
-    n = len(list_frame_files(drive.path / "oxts" / "data", ".txt")[1])
+    folder = drive.path / "oxts" / "data"
+    n = len(list_frame_files(folder, ".txt")[1])
     stamps = drive.path / "oxts" / "timestamps.txt"
 
     def floor() -> None:
@@ -61,7 +68,7 @@ def main() -> None:
             path.read_bytes()
 
     def raw_read() -> None:
-        read_bytes_all(list_frame_files(drive.path / "oxts" / "data", ".txt")[1] + [str(stamps)])
+        read_files(folder, list_frame_files(folder, ".txt")[1] + ["../timestamps.txt"])
 
     def geoprep() -> None:
         compute_gravity(read_oxts(drive.path), load_calibration(drive.date_dir))
@@ -69,17 +76,18 @@ def main() -> None:
     def pykitti_load() -> None:
         pykitti.raw(str(drive.path.parents[1]), drive.date, drive.number)
 
-    t_floor, t_raw, t_ours, t_pykitti = (best_of(f, args.repeat)
-                                         for f in (floor, raw_read, geoprep, pykitti_load))
-    us = lambda t: 1e6 * t / n  # noqa: E731
-    print(f"drive {drive.name}: {n} OXTS packets, median of {args.repeat} runs")
-    print(f"  floor (plain read): {us(t_floor):7.2f} us/packet  {n / t_floor:10.0f} packets/s")
-    print(f"  raw os.read:        {us(t_raw):7.2f} us/packet  {n / t_raw:10.0f} packets/s")
-    print(f"  geoprep gravity:    {us(t_ours):7.2f} us/packet  {n / t_ours:10.0f} packets/s")
-    print(f"  pykitti.raw load:   {us(t_pykitti):7.2f} us/packet  {n / t_pykitti:10.0f} packets/s")
-    print(f"  speed-up vs pykitti: {t_pykitti / t_ours:5.2f}x   (goal >= 4x)")
-    print(f"  geoprep / floor:     {t_ours / t_floor:5.2f}x   (goal <= 1.5x)")
-    print(f"  geoprep / raw read:  {t_ours / t_raw:5.2f}x")
+    results = {name: timings(fn, args.repeat) for name, fn in
+               (("floor (plain read)", floor), ("raw os.read", raw_read),
+                ("geoprep gravity", geoprep), ("pykitti.raw load", pykitti_load))}
+    print(f"drive {drive.name}: {n} OXTS packets, {args.repeat} runs each (best / median)")
+    for name, (best, median) in results.items():
+        print(f"  {name:19s} {1e6 * best / n:6.2f} / {1e6 * median / n:6.2f} us/packet"
+              f"  {n / best:9.0f} packets/s")
+    best = {name: t for name, (t, _) in results.items()}
+    ours = best["geoprep gravity"]
+    print(f"  speed-up vs pykitti:  {best['pykitti.raw load'] / ours:5.2f}x   (goal >= 4x)")
+    print(f"  geoprep / floor:      {ours / best['floor (plain read)']:5.2f}x   (goal <= 1.5x)")
+    print(f"  geoprep / raw read:   {ours / best['raw os.read']:5.2f}x")
 
 
 if __name__ == "__main__":

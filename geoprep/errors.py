@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+OnError = Literal["fail", "skip"]
+"""The ``--on-error`` policy: stop at the first bad input, or skip it and record it."""
 
 
 class GeoprepError(Exception):
@@ -25,3 +30,16 @@ class GeoprepError(Exception):
         if self.path is not None:
             where = f"{self.path}:{self.line}: " if self.line is not None else f"{self.path}: "
         return where + self.reason
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """One input left out under ``--on-error skip``: where, and why."""
+
+    path: str
+    line: int | None
+    reason: str
+
+    @classmethod
+    def from_error(cls, error: GeoprepError) -> Skipped:
+        return cls(path=str(error.path), line=error.line, reason=error.reason)

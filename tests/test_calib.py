@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from geoprep.errors import GeoprepError
-from geoprep.kitti.calib import load_calibration, parse_calib_text
+from geoprep.kitti.calib import load_calibration, parse_calib_text, solve3
 from tests.conftest import DATE
 
 
@@ -80,3 +80,12 @@ def test_missing_key_and_bad_values_are_named(kitti_sample, tmp_path):
 def test_parse_calib_text_rejects_lines_without_colon(tmp_path):
     with pytest.raises(GeoprepError, match=r"x.txt:2: expected 'key: values'"):
         parse_calib_text("R: 1 2 3\nnonsense 1 2\n", tmp_path / "x.txt")
+
+
+def test_solve3_matches_numpy_and_rejects_singular():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        A, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+        np.testing.assert_allclose(solve3(A, b), np.linalg.solve(A, b), rtol=1e-9, atol=1e-12)
+    with pytest.raises(ZeroDivisionError):
+        solve3(np.ones((3, 3)), np.ones(3))

@@ -13,7 +13,7 @@ from geoprep.geometry.plane import fit_plane_ransac
 from geoprep.geometry.rotations import (
     R_world_imu_from_rpy,
     angle_between_deg,
-    minimal_rotation,
+    rotate_minimal,
 )
 
 RNG = np.random.default_rng(7)
@@ -38,15 +38,20 @@ def test_gravity_from_attitude_signs_and_closed_form():
     assert left_up[1] < 0  # and to the right (-y) when the left side rises
 
 
-def test_minimal_rotation_maps_and_is_minimal():
+def test_minimal_rotation_maps_a_onto_b_about_their_normal():
     a, b = RNG.normal(size=(30, 3)), RNG.normal(size=(30, 3))
     a[0], b[0] = [1, 2, 3], [-2, -4, -6]  # antiparallel
     a[1], b[1] = [0, 0, 5], [0, 0, 1]  # parallel
-    R = minimal_rotation(a, b)
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, a / np.linalg.norm(a, axis=1)[:, None]),
-                               b / np.linalg.norm(b, axis=1)[:, None], atol=1e-12)
-    angles = np.degrees(Rotation.from_matrix(R).magnitude())
-    np.testing.assert_allclose(angles, angle_between_deg(a, b), atol=1e-9)
+    unit = lambda v: v / np.linalg.norm(v, axis=1)[:, None]  # noqa: E731
+    np.testing.assert_allclose(rotate_minimal(a, b, unit(a)), unit(b), atol=1e-12)
+    axis = np.cross(a[2:], b[2:])  # the axis is fixed, so the angle is the minimal one
+    np.testing.assert_allclose(rotate_minimal(a[2:], b[2:], axis), axis, atol=1e-12)
+    v = RNG.normal(size=(30, 3))
+    np.testing.assert_allclose(np.linalg.norm(rotate_minimal(a, b, v), axis=1),
+                               np.linalg.norm(v, axis=1), rtol=1e-12)
+    np.testing.assert_allclose(rotate_minimal(a[1:2], b[1:2], v[1:2]), v[1:2], atol=1e-15)
+    half = rotate_minimal(a[:1], b[:1], v[:1])[0]  # R v = 2 n (n . v) - v with n normal to a
+    assert np.dot(half + v[0], a[0]) == pytest.approx(0.0, abs=1e-12)
 
 
 def _specific_force(roll, pitch, a_level):

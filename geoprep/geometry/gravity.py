@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoprep.geometry.rotations import minimal_rotation, normalize
+from geoprep.geometry.rotations import normalize, rotate_minimal
 
 DOWN_WORLD = np.array([0.0, 0.0, -1.0])
 """Unit gravitational acceleration in the world (ENU) and level frames."""
@@ -70,7 +70,7 @@ def gravity_imu_from_accel_minimal(accel_body: np.ndarray, accel_level: np.ndarr
     error grows with horizontal acceleration times tilt.
     Shape: (N, 3), (N, 3) -> (N, 3) unit vectors.
     """
-    return minimal_rotation(accel_level, accel_body) @ DOWN_WORLD
+    return rotate_minimal(accel_level, accel_body, DOWN_WORLD)
 
 
 def gravity_to_camera(R_cam_imu: np.ndarray, gravity_imu: np.ndarray) -> np.ndarray:

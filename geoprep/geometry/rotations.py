@@ -67,34 +67,24 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(np.sqrt(np.einsum("ij,ij->i", c, c)), np.einsum("ij,ij->i", a, b)))
 
 
-def minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking the directions of ``a`` onto those of ``b``.
+def rotate_minimal(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate ``v`` by the smallest rotation taking the direction of ``a`` onto that of ``b``.
 
-    Rodrigues' formula about ``k = a_hat x b_hat``: ``R = c I + [k]x + k k^T / (1 + c)``
-    with ``c = a_hat . b_hat``; (near-)antiparallel pairs rotate by pi about an axis
-    orthogonal to ``a``. Shape: (N, 3), (N, 3) -> (N, 3, 3) with ``R @ a_hat = b_hat``.
+    Rodrigues' formula about ``k = a_hat x b_hat`` applied to vectors:
+    ``R v = c v + k x v + k (k . v) / (1 + c)`` with ``c = a_hat . b_hat``; (near-)
+    antiparallel pairs rotate by pi about an axis orthogonal to ``a``.
+    Shape: (N, 3), (N, 3), (N, 3) or (3,) -> (N, 3).
     """
     a = normalize(_check_vectors(a, "a"))
     b = normalize(_check_vectors(b, "b"))
-    k = cross(a, b)
+    v = np.broadcast_to(np.asarray(v, dtype=np.float64), a.shape)
     c = np.einsum("ij,ij->i", a, b)
-    x, y, z = k[:, 0], k[:, 1], k[:, 2]
-    zero = np.zeros_like(x)
-    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
     flip = c < -1 + 1e-12
-    scale = 1.0 / np.where(flip, 1.0, 1.0 + c)
-    R = c[:, None, None] * np.eye(3) + skew + scale[:, None, None] * k[:, :, None] * k[:, None, :]
-    if flip.any():
-        helper = np.where(np.abs(a[flip, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        R[flip] = axis_angle_to_matrix(normalize(cross(a[flip], helper)),
-                                       np.full(int(flip.sum()), np.pi))
-    return R
-
-
-def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotation by ``angle`` (rad) about unit ``axis``. Shape: (N, 3), (N,) -> (N, 3, 3)."""
-    x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
-    zero = np.zeros_like(x)
-    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
+    if flip.any():  # rotate by pi about a unit axis n orthogonal to a: 2 n (n . v) - v
+        helper = np.where(np.abs(a[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        n = normalize(cross(a, helper))
+        half_turn = 2 * n * np.einsum("ij,ij->i", n, v)[:, None] - v
+    k = cross(a, b)
+    rotated = (c[:, None] * v + cross(k, v)
+               + k * (np.einsum("ij,ij->i", k, v) / np.where(flip, 1.0, 1.0 + c))[:, None])
+    return np.where(flip[:, None], half_turn, rotated) if flip.any() else rotated

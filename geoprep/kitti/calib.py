@@ -79,21 +79,21 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 
 def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve ``A x = b`` for one (3, 3) system by Cramer's rule.
+    """Solve ``A x = b`` for one (3, 3) system by Cramer's rule, in Python floats.
 
     ``np.linalg.solve`` costs ~100 us per call here (its ``errstate`` context), which
     dominated calibration loading. Raises ``ZeroDivisionError`` for singular ``A``.
     """
-    c0, c1, c2 = (np.ascontiguousarray(A[:, i]) for i in range(3))
-    det = float(c0 @ _cross3(c1, c2))
+    (a, b_, c), (d, e, f), (g, h, i) = A.tolist()
+    x, y, z = np.ravel(b).tolist()
+    co = (e * i - f * h, f * g - d * i, d * h - e * g)  # cofactors of the first row
+    det = a * co[0] + b_ * co[1] + c * co[2]
     if abs(det) < 1e-12:
         raise ZeroDivisionError("singular 3x3 system")
-    return np.array([b @ _cross3(c1, c2), c0 @ _cross3(b, c2), c0 @ _cross3(c1, b)]) / det
-
-
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
+    x0 = x * co[0] + b_ * (f * z - y * i) + c * (y * h - e * z)
+    x1 = a * (y * i - f * z) + x * co[1] + c * (d * z - y * g)
+    x2 = a * (e * z - y * h) + b_ * (y * g - d * z) + x * co[2]
+    return np.array([x0, x1, x2]) / det
 
 
 def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from geoprep.errors import GeoprepError
-from geoprep.kitti.oxts import list_frame_files
+from geoprep.kitti.files import list_frame_files
 
 DATE_RE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_(sync|extract)$")

@@ -7,35 +7,20 @@ and converted by one vectorised call; per-file checks run only to locate an erro
 
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
-from geoprep.errors import GeoprepError
+from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.kitti.files import list_frame_files, read_files
 from geoprep.kitti.timestamps import MISSING, read_timestamps
 from geoprep.schemas import load_schema
 
-OnError = Literal["fail", "skip"]
 OXTS_FIELDS: tuple[str, ...] = tuple(f["name"] for f in load_schema("kitti_oxts")["fields"])
 N_FIELDS = len(OXTS_FIELDS)
 _INDEX = {name: i for i, name in enumerate(OXTS_FIELDS)}
-
-
-@dataclass(frozen=True)
-class Skipped:
-    """One input left out under ``--on-error skip``: where, and why."""
-
-    path: str
-    line: int | None
-    reason: str
-
-    @classmethod
-    def from_error(cls, error: GeoprepError) -> Skipped:
-        return cls(path=str(error.path), line=error.line, reason=error.reason)
 
 
 @dataclass(frozen=True)
@@ -66,40 +51,6 @@ class OxtsTable:
     def columns(self, *names: str) -> np.ndarray:
         """(F, len(names)) values of several fields, e.g. ``columns("ax", "ay", "az")``."""
         return self.values[:, [_INDEX[n] for n in names]]
-
-
-def list_frame_files(folder: Path, suffix: str) -> tuple[np.ndarray, list[str]]:
-    """Frame files ``<digits><suffix>`` in ``folder``, sorted by frame.
-
-    Returns:
-        (F,) int32 frame numbers and the matching paths (as ``str``, cheap to build for
-        thousands of frames); other names are ignored.
-    """
-    try:
-        names = os.listdir(folder)
-    except (FileNotFoundError, NotADirectoryError):
-        return np.zeros(0, dtype=np.int32), []
-    cut = -len(suffix)
-    stems = sorted(n[:cut] for n in names if n.endswith(suffix) and n[:cut].isdigit())
-    base = os.fspath(folder)
-    return (np.array([int(s) for s in stems], dtype=np.int32),
-            [f"{base}/{s}{suffix}" for s in stems])
-
-
-def read_bytes_all(paths: list[str]) -> list[bytes]:
-    """The contents of every (small) file, by raw ``os.read`` calls (no buffered file
-    objects: ~3x cheaper per file for the thousands of 300-byte OXTS packets)."""
-    out = []
-    for p in paths:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            chunks = [os.read(fd, 1 << 16)]
-            while len(chunks[-1]) == 1 << 16:
-                chunks.append(os.read(fd, 1 << 16))
-        finally:
-            os.close(fd)
-        out.append(b"".join(chunks) if len(chunks) > 1 else chunks[0])
-    return out
 
 
 def _check_packet(content: bytes, path: str) -> np.ndarray:
@@ -163,12 +114,13 @@ def read_oxts(drive_dir: str | Path, on_error: OnError = "fail") -> OxtsTable:
         GeoprepError: no OXTS data, or (``fail``) a bad packet or timestamp.
     """
     drive_dir = Path(drive_dir)
-    frames, paths = list_frame_files(drive_dir / "oxts" / "data", ".txt")
-    if not paths:
-        raise GeoprepError("drive has no OXTS packets (oxts/data/*.txt missing or empty)",
-                           drive_dir / "oxts" / "data")
+    folder = drive_dir / "oxts" / "data"
+    frames, names = list_frame_files(folder, ".txt")
+    if not names:
+        raise GeoprepError("drive has no OXTS packets (oxts/data/*.txt missing or empty)", folder)
     stamps = read_timestamps(drive_dir / "oxts" / "timestamps.txt")
-    contents = read_bytes_all(paths)
+    contents = read_files(folder, names)
+    paths = [f"{folder}/{name}" for name in names]
     try:
         values = parse_packets(contents, paths)
         keep = np.ones(len(paths), dtype=bool)

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from geoprep import __version__
-from geoprep.errors import GeoprepError
+from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.geometry.gravity import (
     gravity_imu_from_accel,
     gravity_imu_from_accel_minimal,
@@ -35,7 +35,7 @@ from geoprep.io.atomic import atomic_path, atomic_write_text
 from geoprep.io.preview import draw_caption, draw_segment, read_color_image, write_png
 from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
-from geoprep.kitti.oxts import OnError, OxtsTable, Skipped, read_oxts
+from geoprep.kitti.oxts import OxtsTable, read_oxts
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.schemas import validate_table
 from geoprep.workdir import record_raw_root
