@@ -1,0 +1,45 @@
+"""The command line: command list, the demo chain, usage errors."""
+
+import pyarrow.parquet as pq
+from typer.testing import CliRunner
+
+from geoprep.cli import app
+from geoprep.workdir import read_record
+
+
+def test_help_lists_working_commands():
+    result = CliRunner().invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("gravity", "synth", "demo"):
+        assert command in result.output
+
+
+def test_demo_runs_the_chain_and_checks_truth(tmp_path):
+    workdir = tmp_path / "work"
+    result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "3",
+                                      "--size", "320x96"])
+    assert result.exit_code == 0, result.output
+    assert "truth check" in result.output
+    assert pq.read_table(workdir / "gravity.parquet").num_rows == 3
+    assert read_record(workdir)["raw_root"] == str(workdir / "synthetic")
+    assert len(list((workdir / "previews" / "gravity").rglob("*.png"))) == 2
+
+
+def test_workdir_from_environment(tmp_path, monkeypatch):
+    raw = tmp_path / "raw"
+    assert CliRunner().invoke(app, ["synth", str(raw), "--frames", "2", "--size", "128x64",
+                                    "-q"]).exit_code == 0
+    monkeypatch.setenv("GEOPREP_WORKDIR", str(tmp_path / "envwork"))
+    result = CliRunner().invoke(app, ["gravity", str(raw), "-q"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "envwork" / "gravity.parquet").exists()
+
+
+def test_synth_argument_errors(tmp_path):
+    bad_size = CliRunner().invoke(app, ["synth", str(tmp_path), "--size", "wide"])
+    assert bad_size.exit_code == 2 and "WIDTHxHEIGHT" in bad_size.output
+    too_small = CliRunner().invoke(app, ["synth", str(tmp_path), "--size", "10x10"])
+    assert too_small.exit_code == 1 and "at least 64x32" in too_small.output
+    bad_date = CliRunner().invoke(app, ["synth", str(tmp_path), "--date", "2011_13_01"])
+    assert bad_date.exit_code == 1 and "YYYY_MM_DD" in bad_date.output
+    assert CliRunner().invoke(app, ["synth", str(tmp_path), "--frames", "0"]).exit_code == 2
