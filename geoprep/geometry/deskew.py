@@ -1,0 +1,121 @@
+"""Motion compensation ("deskew") of rolling Velodyne scans to the camera trigger time.
+
+KITTI raw scans are not motion-compensated. Convention (KITTI's timestamp files, and
+the sensor's spin):
+
+- the HDL-64 spins **clockwise seen from above**: the azimuth phi = atan2(y, x) of the
+  beam in the Velodyne frame (x forward, y left, z up) decreases with time. A spin
+  starts facing backwards (phi = +pi, ``timestamps_start.txt``), passes the left side,
+  faces forward (phi = 0) when it triggers the cameras (``timestamps.txt``), and ends
+  facing backwards (phi = -pi, ``timestamps_end.txt``);
+- a beam at azimuth phi is captured at ``t_trigger - (phi / 2 pi) * T_spin``
+  (``T_spin = t_end - t_start``, ~0.103 s);
+- each raw point is expressed in the Velodyne frame at its own capture time.
+
+Deskewing moves every point into the Velodyne frame at the trigger time (the images'
+capture time), assuming the Velodyne moves with the constant body twist (angular rate,
+velocity) of the frame's OXTS packet: ``p' = exp(dt xi) p`` with dt the point's capture
+offset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geoprep.geometry.rotations import R_world_imu_from_rpy
+
+
+def capture_offsets(points_velo: np.ndarray, spin_period: float) -> np.ndarray:
+    """Capture time of each point relative to the trigger (s), from its azimuth.
+
+    Shape: (N, >=2) Velodyne-frame points -> (N,) in [-T/2, T/2]; negative = before.
+    """
+    y = np.asarray(points_velo[:, 1], dtype=np.float32)
+    x = np.asarray(points_velo[:, 0], dtype=np.float32)
+    phi = np.arctan2(y, x).astype(np.float64)  # float32 is SIMD-fast here; 1e-7 rad
+    return phi * (-spin_period / (2 * np.pi))
+
+
+def velodyne_twist(roll: float, pitch: float, velocity_level: np.ndarray,
+                   omega_imu: np.ndarray, T_velo_imu: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Angular and linear velocity of the Velodyne in its own frame, from one packet.
+
+    Args:
+        roll, pitch: OXTS attitude (rad).
+        velocity_level: (3,) (vf, vl, vu), IMU velocity in the level frame (m/s).
+        omega_imu: (3,) (wx, wy, wz), body angular rate in the IMU frame (rad/s).
+        T_velo_imu: (4, 4) IMU -> Velodyne.
+
+    Returns:
+        omega (3,) rad/s and v (3,) m/s of the Velodyne origin, in the Velodyne frame:
+        v = R_velo_imu (v_imu + omega_imu x r), r the Velodyne origin in the IMU frame.
+    """
+    R_level_imu = R_world_imu_from_rpy(np.array([roll]), np.array([pitch]), np.zeros(1))[0]
+    v_imu = R_level_imu.T @ np.asarray(velocity_level, dtype=np.float64)
+    omega = np.asarray(omega_imu, dtype=np.float64)
+    R_velo_imu, t_velo_imu = T_velo_imu[:3, :3], T_velo_imu[:3, 3]
+    r = -np.linalg.solve(R_velo_imu, t_velo_imu)
+    return R_velo_imu @ omega, R_velo_imu @ (v_imu + np.cross(omega, r))
+
+
+def twist_powers(omega: np.ndarray, velocity: np.ndarray, order: int = 4) -> np.ndarray:
+    """The affine rows of xi^n, n = 1..order, for the twist xi = [[omega]x, v; 0, 0].
+
+    Shape: (3,), (3,) -> (order, 3, 4).
+    """
+    w = np.asarray(omega, dtype=np.float64)
+    xi = np.zeros((4, 4))
+    xi[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    xi[:3, 3] = velocity
+    out, power = [], np.eye(4)
+    for _ in range(order):
+        power = power @ xi
+        out.append(power[:3])
+    return np.stack(out)
+
+
+def deskew(points: np.ndarray, dt: np.ndarray, omega: np.ndarray, velocity: np.ndarray,
+           chunk: int = 8192) -> np.ndarray:
+    """Move points captured at ``t_ref + dt`` into the sensor frame at ``t_ref``.
+
+    Constant body twist xi = (omega, v): the sensor pose at ``t_ref + dt`` relative to
+    ``t_ref`` is ``exp(dt xi)``, so ``p' = exp(dt xi) p``, evaluated as the series
+    ``p + sum_n dt^n / n! xi^n p`` to 4th order by Horner's rule (error below
+    (|omega| dt)^5 / 120 |p|: 3e-7 m at 80 m and 1 rad/s over half a spin). Runs on
+    (4, chunk) blocks so that numpy's temporaries stay small and in cache.
+
+    Shape: (N, >=3) points, (N,) dt (s), (3,) omega (rad/s), (3,) v (m/s) -> (N, 3)
+    float64, same frame convention as the input.
+    """
+    points = np.asarray(points)
+    dt = np.asarray(dt, dtype=np.float64)
+    powers = twist_powers(omega, velocity)
+    out = np.empty((points.shape[0], 3))
+    for start in range(0, points.shape[0], chunk):
+        block = np.ones((4, min(chunk, points.shape[0] - start)))
+        block[:3] = points[start:start + chunk, :3].T
+        step = dt[start:start + chunk]
+        acc = powers[-1] @ block
+        for n in range(len(powers) - 1, 0, -1):
+            acc *= step / (n + 1)
+            acc += powers[n - 1] @ block
+        acc *= step
+        acc += block[:3]
+        out[start:start + chunk] = acc.T
+    return out
+
+
+MAX_RANGE = 130.0
+"""Metres: beyond the HDL-64's range (120 m), so a safe radius for every point."""
+
+
+def displacement_bound(spin_period: float, omega: np.ndarray, velocity: np.ndarray,
+                       max_range: float = MAX_RANGE) -> float:
+    """Upper bound (m) on how far :func:`deskew` moves any point within ``max_range``.
+
+    Over half a spin a point moves by at most ``T/2 (|v| + |omega| r)``; 5% + 5 cm are
+    added for the rounded (not exactly orthonormal) calibration rotations.
+    """
+    reach = np.linalg.norm(velocity) + np.linalg.norm(omega) * max_range
+    return float(1.05 * 0.5 * spin_period * reach + 0.05)

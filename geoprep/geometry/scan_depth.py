@@ -1,0 +1,74 @@
+"""One Velodyne scan -> sparse depth of a rectified camera, motion-compensated or not.
+
+The core that ``geoprep depth`` and ``geoprep build-shards`` share: pure functions of
+the scan, the camera calibration and (for compensation) the scan's motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geoprep.geometry.deskew import (
+    capture_offsets,
+    deskew,
+    displacement_bound,
+    velodyne_twist,
+)
+from geoprep.geometry.projection import DepthKind, frustum_mask, sparse_depth
+from geoprep.kitti.calib import CameraCalib
+
+NOMINAL_SPIN_PERIOD = 0.1
+"""Seconds per HDL-64 spin when the scan's start/end timestamps are unavailable (10 Hz)."""
+
+
+@dataclass(frozen=True)
+class ScanMotion:
+    """How the Velodyne moved during one spin (constant twist, its own frame).
+
+    Attributes:
+        omega: (3,) angular rate (rad/s). velocity: (3,) velocity of its origin (m/s).
+        spin_period: seconds per spin (``timestamps_end - timestamps_start``).
+    """
+
+    omega: np.ndarray
+    velocity: np.ndarray
+    spin_period: float
+
+    @classmethod
+    def from_oxts(cls, roll: float, pitch: float, velocity_level: np.ndarray,
+                  omega_imu: np.ndarray, T_velo_imu: np.ndarray,
+                  spin_period: float = NOMINAL_SPIN_PERIOD) -> ScanMotion:
+        """From one OXTS packet's roll, pitch, (vf, vl, vu), (wx, wy, wz)."""
+        omega, velocity = velodyne_twist(roll, pitch, velocity_level, omega_imu, T_velo_imu)
+        return cls(omega=omega, velocity=velocity, spin_period=float(spin_period))
+
+
+def compensate(points_velo: np.ndarray, motion: ScanMotion) -> np.ndarray:
+    """All points of a rolling scan in the Velodyne frame at the trigger time.
+
+    Shape: (N, >=3) raw points -> (N, 3) float64.
+    """
+    dt = capture_offsets(points_velo, motion.spin_period)
+    return deskew(points_velo, dt, motion.omega, motion.velocity)
+
+
+def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion | None = None,
+               min_depth: float = 0.1, kind: DepthKind = "camera_z") -> np.ndarray:
+    """Sparse depth map of ``camera`` at its native ``S_rect`` size from one raw scan.
+
+    With ``motion``, only the points that can reach the image (within the deskew
+    displacement bound of the view frustum) are compensated, then projected; without,
+    the raw points are projected. ``kind`` as in
+    :func:`geoprep.geometry.projection.sparse_depth`.
+
+    Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
+    """
+    if motion is not None:
+        margin = displacement_bound(motion.spin_period, motion.omega, motion.velocity)
+        near = frustum_mask(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
+                            min_depth, margin)
+        points_velo = compensate(np.asarray(points_velo)[near], motion)
+    return sparse_depth(points_velo, camera.T_cam_velo, camera.K, camera.S_rect, min_depth,
+                        kind)

@@ -1,0 +1,43 @@
+"""KITTI depth PNGs: uint16, value = round(depth * 256), 0 = no measurement."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geoprep.errors import GeoprepError
+
+SCALE = 256.0
+MAX_DEPTH = 65535 / SCALE
+"""Largest depth a KITTI depth PNG can hold (255.996 m)."""
+
+
+def depth_to_uint16(depth: np.ndarray) -> np.ndarray:
+    """(H, W) float metres -> (H, W) uint16 KITTI units (round half up; clipped)."""
+    scaled = np.floor(np.asarray(depth, dtype=np.float64) * SCALE + 0.5)
+    return np.clip(scaled, 0, 65535).astype(np.uint16)
+
+
+def encode_depth_png(depth: np.ndarray) -> bytes:
+    """PNG bytes of a (H, W) float depth map in KITTI's convention."""
+    ok, data = cv2.imencode(".png", depth_to_uint16(depth))
+    if not ok:
+        raise GeoprepError("PNG encoding of a depth map failed")
+    return data.tobytes()
+
+
+def read_depth_png(path: str | Path) -> np.ndarray:
+    """(H, W) float32 metres from a KITTI depth PNG (0 = no measurement).
+
+    Raises:
+        GeoprepError: missing, unreadable, or not a 16-bit single-channel PNG.
+    """
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise GeoprepError("depth PNG missing or unreadable", path)
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise GeoprepError(f"not a KITTI depth PNG (uint16, one channel): got {image.dtype} "
+                           f"with shape {image.shape}", path)
+    return image.astype(np.float32) / np.float32(SCALE)
