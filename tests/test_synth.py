@@ -19,16 +19,17 @@ from scipy.spatial.transform import Rotation
 from geoprep.errors import GeoprepError
 from geoprep.schemas import load_schema
 from geoprep.stages.synth import format_summary, run_synth
-from geoprep.synth import (OXTS_FIELDS, MotionProfile, SynthConfig, oxts_packets, plan_drive,
-                           pose_world_imu)
+from geoprep.synth import (OXTS_FIELDS, MotionProfile, SynthConfig, kinematics, oxts_packets,
+                           plan_drive, pose_world_imu, render_frame)
 from geoprep.synth.camera import pixel_rays, pixel_rects, rect_pixels
-from geoprep.synth.lidar import beam_directions, candidate_rays, scan
+from geoprep.synth.lidar import AZIMUTH_STEPS, beam_directions, candidate_rays, scan
 from geoprep.synth.raycast import nearest_hits
 
 DATE, DRIVE = "2011_01_01", "0001"
 NAME = f"{DATE}_drive_{DRIVE}_sync"
 FRAMES, SIZE = 4, (320, 96)
 G = 9.81
+GROUND = (0, 1, 9)  # road, sidewalk, terrain: the plane z = 0
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +65,33 @@ def _T_world_cam(out: Path, kitti: pykitti.raw, camera: int) -> np.ndarray:
     """(F, 4, 4) render pose of a camera from the truth pose and the parsed calibration."""
     T_world_imu = np.load(_truth(out) / "T_world_imu_render.npy")
     return T_world_imu @ np.linalg.inv(_T_cam_imu(kitti, camera))
+
+
+def _stamps(out: Path) -> dict[str, np.ndarray]:
+    return {k: np.array(v) for k, v in
+            json.loads((_truth(out) / "timestamps_ns.json").read_text()).items()}
+
+
+def _T_world_velo_at(out: Path, kitti: pykitti.raw, t_ns: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) Velodyne poses at int64 times ``t_ns``, from the motion in scene.json and
+    the parsed calibration (one pose evaluation per distinct time)."""
+    scene = json.loads((_truth(out) / "scene.json").read_text())
+    times, inverse = np.unique(t_ns, return_inverse=True)
+    t_s = (times - scene["time_origin_ns"]) / 1e9
+    poses = pose_world_imu(MotionProfile(**scene["motion"]), t_s)
+    return (poses @ np.linalg.inv(kitti.calib.T_velo_imu))[inverse]
+
+
+def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 3) points through (4, 4) or per-point (N, 4, 4) transforms."""
+    points = np.asarray(points, dtype=np.float64)
+    if T.ndim == 2:
+        return points @ T[:3, :3].T + T[:3, 3]
+    return np.einsum("nij,nj->ni", T[:, :3, :3], points) + T[:, :3, 3]
+
+
+def _frame_truth(out: Path, folder: str, frame: int) -> np.ndarray:
+    return np.load(_truth(out) / folder / f"{frame:010d}.npy")
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -151,19 +179,22 @@ def test_stereo_pair_agrees(out, kitti):
     assert road.sum() > 1000 and np.median(rel) < 1e-3 and np.percentile(rel, 99) < 1e-2
 
 
-def test_lidar_road_points_lie_on_ground_plane(out, kitti):
-    T_world_velo = (np.load(_truth(out) / "T_world_imu_render.npy")
-                    @ np.linalg.inv(kitti.calib.T_velo_imu))
+def test_rolling_points_at_their_capture_pose_lie_on_the_scene(out, kitti):
+    """Each raw point, moved by the Velodyne pose at its own capture time, is on the scene;
+    the single pose at t_trig does not place the whole rolling scan there."""
+    T_trig = _T_world_velo_at(out, kitti, _stamps(out)["velodyne_points"])
     for frame in range(FRAMES):
         velo = kitti.get_velo(frame)
-        labels = np.load(_truth(out) / "velodyne_labels" / f"{frame:010d}.npy")
+        labels = _frame_truth(out, "velodyne_labels", frame)
+        times = _frame_truth(out, "velodyne_time_ns", frame)
         assert labels.dtype == np.uint8 and labels.shape == (len(velo),)
-        T = T_world_velo[frame]
-        world = velo[:, :3].astype(float) @ T[:3, :3].T + T[:3, 3]
-        ground = np.isin(labels, (0, 1, 9))
+        assert times.dtype == np.int64 and times.shape == (len(velo),)
+        world = _apply(_T_world_velo_at(out, kitti, times), velo[:, :3])
+        ground = np.isin(labels, GROUND)
         assert ground.sum() > 20_000
-        np.testing.assert_allclose(world[ground, 2], 0.0, atol=1e-3)
-        assert np.all(world[~ground, 2] > -1e-3)
+        np.testing.assert_allclose(world[ground, 2], 0.0, atol=1e-4)
+        assert np.all(world[~ground, 2] > -1e-4)
+        assert np.abs(_apply(T_trig[frame], velo[ground, :3])[:, 2]).max() > 0.01
         rng = np.linalg.norm(velo[:, :3], axis=1)
         elevation = np.degrees(np.arcsin(velo[:, 2] / rng))
         assert rng.max() <= 120.0 + 1e-3 and not np.any(labels == 10)
@@ -172,6 +203,135 @@ def test_lidar_road_points_lie_on_ground_plane(out, kitti):
         assert np.ptp(velo[:, 3]) > 0.3  # class-dependent
 
 
+def test_capture_times_follow_the_spin_convention(out, kitti):
+    """t = t_trig - (phi / 2 pi) T_spin from each point's own azimuth; the spin runs from
+    timestamps_start (facing backwards, phi = +pi) to timestamps_end (phi = -pi)."""
+    stamps = _stamps(out)
+    for frame in range(FRAMES):
+        velo = kitti.get_velo(frame).astype(np.float64)
+        times = _frame_truth(out, "velodyne_time_ns", frame)
+        trig, start, end = (stamps[k][frame] for k in
+                            ("velodyne_points", "velodyne_points_start", "velodyne_points_end"))
+        phi = np.arctan2(velo[:, 1], velo[:, 0])
+        expected = trig - phi / (2 * math.pi) * (end - start)
+        assert np.abs(times - expected).max() < 1_000
+        last_step = (end - start) / AZIMUTH_STEPS
+        assert times.min() == start and end - last_step - 1 <= times.max() < end
+        assert np.all(phi[times == start] > math.pi - 1e-6)
+        forward = (np.abs(phi) < 1e-6) & (velo[:, 0] > 0)
+        assert forward.any() and np.all(times[forward] == trig)
+        left = times < trig  # before the trigger: the left half of the turn
+        assert np.all(velo[left, 1] >= 0) and np.all(velo[times > trig, 1] <= 0)
+
+
+def test_deskewed_points_lie_on_the_scene_at_the_trigger_pose(out, kitti):
+    T_trig = _T_world_velo_at(out, kitti, _stamps(out)["velodyne_points"])
+    for frame in range(FRAMES):
+        velo = kitti.get_velo(frame)
+        deskewed = _frame_truth(out, "velodyne_deskewed", frame)
+        labels = _frame_truth(out, "velodyne_labels", frame)
+        assert deskewed.dtype == np.float64 and deskewed.shape == (len(velo), 3)
+        world = _apply(T_trig[frame], deskewed)
+        ground = np.isin(labels, GROUND)
+        np.testing.assert_allclose(world[ground, 2], 0.0, atol=1e-6)
+        assert np.all(world[~ground, 2] > -1e-6)
+
+
+def _render_lidar(lidar: str, frame: int):
+    drive = plan_drive(SynthConfig(frames=frame + 1, size=(64, 32), lidar=lidar))
+    return drive, render_frame(drive, frame)
+
+
+def test_rolling_scan_differs_from_instant_by_the_motion_over_the_spin():
+    frame = 2
+    drive, rolling = _render_lidar("rolling", frame)
+    _, instant = _render_lidar("instant", frame)
+    trig = drive.times_ns["velodyne_points"][frame]
+    # instant: all at t_trig, already in the trigger frame
+    np.testing.assert_allclose(instant.deskewed, instant.scan.points[:, :3], atol=1e-5)
+    assert np.all(instant.time_ns == trig)
+    # facing forward both capture at t_trig: the same points
+    fr, fi = (s.rays % AZIMUTH_STEPS == 0 for s in (rolling.scan, instant.scan))
+    np.testing.assert_array_equal(rolling.scan.rays[fr], instant.scan.rays[fi])
+    np.testing.assert_allclose(rolling.scan.points[fr], instant.scan.points[fi], atol=1e-5)
+    # at the rear seam the sensor was (start) / will be (end) v T_spin / 2 away along
+    # the motion; near points, so that the turn of the car over the spin stays below 2 cm
+    t_s = (trig - drive.times_ns["oxts"][0]) / 1e9
+    velocity = kinematics(drive.profile, np.array([t_s])).velocity[0]
+    spin = (drive.times_ns["velodyne_points_end"] - drive.times_ns["velodyne_points_start"])[frame]
+    R_velo_world = drive.T_world_velo()[frame, :3, :3].T
+    half_motion = R_velo_world @ velocity * (spin / 2e9)
+    assert np.linalg.norm(half_motion) > 0.3
+    xyz = rolling.scan.points[:, :3].astype(np.float64)
+    phi = np.arctan2(xyz[:, 1], xyz[:, 0])
+    near = np.linalg.norm(xyz, axis=1) < 5.0
+    for side, sign in ((phi > math.pi - 0.05, -1.0), (phi < -math.pi + 0.05, 1.0)):
+        assert np.count_nonzero(side & near) > 50
+        shift = rolling.deskewed[side & near] - xyz[side & near]
+        np.testing.assert_allclose(shift, np.broadcast_to(sign * half_motion, shift.shape),
+                                   atol=0.02)
+
+
+def test_velodyne_timestamps_bracket_the_trigger(out):
+    stamps = _stamps(out)
+    trig, start, end = (stamps[k] for k in
+                        ("velodyne_points", "velodyne_points_start", "velodyne_points_end"))
+    assert np.all((start < trig) & (trig < end)) and np.array_equal(trig - start, end - trig)
+    np.testing.assert_allclose(end - start, 103_260_000, atol=500_000)
+    np.testing.assert_allclose(stamps["image_02"] - trig, 10_500_000, atol=300_000)
+    assert np.all(np.abs(stamps["image_03"] - stamps["image_02"]) < 1_000_000)
+
+
+def _bilinear_inverse_depth(depth: np.ndarray, ok: np.ndarray, u: np.ndarray, v: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear 1 / depth at (u, v) (exact on a plane, where 1 / depth is affine in the
+    pixel) and whether all four neighbours are ``ok``."""
+    height, width = depth.shape
+    inside = (u >= 0) & (v >= 0) & (u < width - 1) & (v < height - 1)
+    u, v = np.where(inside, u, 0.0), np.where(inside, v, 0.0)
+    u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    au, av = u - u0, v - v0
+    quad = [(v0, u0), (v0, u0 + 1), (v0 + 1, u0), (v0 + 1, u0 + 1)]
+    weights = [(1 - av) * (1 - au), (1 - av) * au, av * (1 - au), av * au]
+    valid = inside & np.all([ok[q] for q in quad], axis=0)
+    with np.errstate(divide="ignore"):
+        inverse = sum(w * np.where(ok[q], 1.0 / depth[q], 0.0) for w, q in zip(weights, quad))
+    return inverse, valid
+
+
+def test_images_are_rendered_at_the_trigger_time(out, kitti):
+    """The render pose is the pose at t_trig; deskewed ground points projected with the
+    written calibration meet the dense truth depth, raw rolling points off-centre do not."""
+    stamps = _stamps(out)
+    scene = json.loads((_truth(out) / "scene.json").read_text())
+    assert (scene["render_timestamps"], scene["lidar"]) == ("velodyne_points", "rolling")
+    T_render = np.load(_truth(out) / "T_world_imu_render.npy")
+    T_trig = _T_world_velo_at(out, kitti, stamps["velodyne_points"]) @ kitti.calib.T_velo_imu
+    np.testing.assert_allclose(T_render, T_trig, atol=1e-12)
+    c = kitti.calib
+    P_velo = c.P_rect_20 @ c.R_rect_00 @ c.T_cam0_velo_unrect  # image 2, w = camera-2 z
+    for frame in range(FRAMES):
+        depth = _frame_truth(out, "depth_02", frame).astype(np.float64)
+        ok = np.isin(np.asarray(Image.open(_truth(out) / "labels_02" / f"{frame:010d}.png")),
+                     GROUND) & (depth > 0)
+        ground = np.isin(_frame_truth(out, "velodyne_labels", frame), GROUND)
+        raw = kitti.get_velo(frame)[ground, :3].astype(np.float64)
+        errors = {}
+        for name, points in (("deskewed", _frame_truth(out, "velodyne_deskewed", frame)[ground]),
+                             ("raw", raw)):
+            uvw = _apply(P_velo, points)
+            u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+            inverse, valid = _bilinear_inverse_depth(depth, ok, u, v)
+            valid &= uvw[:, 2] > 1.0
+            errors[name] = (np.abs(uvw[valid, 2] * inverse[valid] - 1),
+                            np.abs(np.arctan2(raw[valid, 1], raw[valid, 0])))
+        rel, _ = errors["deskewed"]
+        assert len(rel) > 3000 and rel.max() < 1e-5  # float32 depth rounding
+        # Raw points slide along the road with the car's motion; what shows is the roll and
+        # pitch over their capture offset, which grows with |phi|.
+        rel, phi = errors["raw"]
+        assert np.mean(rel[phi > math.radians(20)] > 1e-3) > 0.5
+        assert np.mean(rel[phi < math.radians(5)] > 1e-3) < 0.05
 def test_labels_cover_street_classes(out):
     seen_cam, seen_lidar = set(), set()
     for frame in range(FRAMES):
@@ -201,7 +361,7 @@ def test_gravity_truth(out, kitti):
     expected = np.linalg.inv(_T_world_cam(out, kitti, 2))[:, :3, :3] @ [0.0, 0.0, -1.0]
     expected /= np.linalg.norm(expected, axis=1, keepdims=True)
     np.testing.assert_allclose(gravity, expected, atol=1e-12)
-    # from the OXTS attitude (a few ms earlier or later than the images)
+    # from the OXTS attitude (~14.5 ms after the trigger time the images are rendered at)
     R_cam_imu = _T_cam_imu(kitti, 2)[:3, :3]
     from_oxts = np.stack([R_cam_imu @ o.T_w_imu[:3, :3].T @ [0.0, 0.0, -1.0]
                           for o in kitti.oxts])
@@ -269,7 +429,9 @@ def test_default_drive_accelerates_and_brakes():
     packets = oxts_packets(MotionProfile(), t)
     assert packets[:, 14].max() > 2.0 and packets[:, 14].min() < -2.0
     assert np.abs(packets[:, 14]).max() <= 3.1
-    assert np.ptp(np.degrees(packets[:, 3])) > 1.5 and np.ptp(np.degrees(packets[:, 4])) > 1.5
+    assert np.ptp(np.degrees(packets[:, 3])) > 1.0 and np.ptp(np.degrees(packets[:, 4])) > 1.0
+    rates = np.degrees(packets[:, 17:19])  # wx, wy: of the order of the real sample's
+    assert 1.0 < np.abs(rates).max() < 2.5
 
 
 def test_timestamps_exact(out):
@@ -344,23 +506,14 @@ def test_scene_json_describes_drive(out):
     assert {"building", "car", "truck", "pole", "vegetation", "traffic sign"} <= classes
 
 
-def test_per_ray_poses_for_rolling_scans():
+def test_per_ray_poses_equal_to_one_pose_give_the_same_scan():
     drive = plan_drive(SynthConfig(frames=1, size=(64, 32)))
     T = drive.T_world_velo()[0]
     single = scan(drive.scene, T)
-    n = len(beam_directions())
-    same = scan(drive.scene, np.broadcast_to(T, (n, 4, 4)).copy())
+    same = scan(drive.scene, np.broadcast_to(T, (len(beam_directions()), 4, 4)).copy())
     np.testing.assert_array_equal(same.points, single.points)
-    # a rolling capture: every ray at its own time within one rotation
-    t = np.linspace(-0.05, 0.05, n)
-    poses = pose_world_imu(drive.profile, t) @ np.linalg.inv(drive.calib.T_velo_imu)
-    rolled = scan(drive.scene, poses)
-    own = poses[rolled.rays]
-    world = np.einsum("nij,nj->ni", own[:, :3, :3], rolled.points[:, :3].astype(float)) \
-        + own[:, :3, 3]
-    ground = np.isin(rolled.labels, (0, 1, 9))
-    np.testing.assert_allclose(world[ground, 2], 0.0, atol=1e-3)
-    assert not np.array_equal(rolled.labels, single.labels)
+    np.testing.assert_allclose(same.world, single.world, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(_apply(T, single.points[:, :3]), single.world, atol=1e-4)
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -371,6 +524,8 @@ def test_per_ray_poses_for_rolling_scans():
     ({"date": "2011_02_30"}, "date must be a calendar day"),
     ({"drive": 10_000}, "drive must be an integer in 0..9999"),
     ({"seed": -1}, "seed must be an integer >= 0"),
+    ({"lidar": "global"}, "lidar must be one of rolling, instant"),
+    ({"lidar": None}, "lidar must be one of rolling, instant"),
 ])
 def test_bad_arguments_rejected(tmp_path, kwargs, message):
     with pytest.raises(GeoprepError, match=re.escape(message)):
@@ -380,12 +535,16 @@ def test_bad_arguments_rejected(tmp_path, kwargs, message):
 
 def test_summary_and_other_drive_names(tmp_path):
     summary = run_synth(tmp_path, frames=1, size=(64, 32), seed=3, date="2012_03_04",
-                        drive=17, progress=False)
+                        drive=17, lidar="instant", progress=False)
     assert summary.drive_dir == tmp_path / "2012_03_04" / "2012_03_04_drive_0017_sync"
     assert summary.truth_dir == tmp_path / "truth" / "2012_03_04_drive_0017_sync"
-    assert dataclasses.astuple(summary)[4:7] == (1, (64, 32), 3)
+    assert dataclasses.astuple(summary)[4:8] == (1, (64, 32), 3, "instant")
     text = format_summary(summary)
-    assert "1 frames 64x32" in text and str(summary.drive_dir) in text
+    assert "1 frames 64x32" in text and "instant LiDAR" in text and str(summary.drive_dir) in text
+    assert json.loads((summary.truth_dir / "scene.json").read_text())["lidar"] == "instant"
+    stamps = json.loads((summary.truth_dir / "timestamps_ns.json").read_text())
+    times = np.load(summary.truth_dir / "velodyne_time_ns" / "0000000000.npy")
+    assert np.all(times == stamps["velodyne_points"][0])
     assert len(pykitti.raw(str(tmp_path), "2012_03_04", "0017")) == 1
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoprep.geometry.plane import Plane, fit_plane_ransac
-from geoprep.geometry.rotations import angle_between_deg
+from geoprep.geometry.scan_depth import ScanMotion, compensate
 
 
 @dataclass(frozen=True)
@@ -38,26 +38,22 @@ class RoadCorridor:
 
 
 def road_plane_cam(points_velo: np.ndarray, T_cam_velo: np.ndarray,
-                   corridor: RoadCorridor = RoadCorridor()) -> Plane | None:
+                   corridor: RoadCorridor = RoadCorridor(),
+                   motion: ScanMotion | None = None) -> Plane | None:
     """Fit the road plane in the camera frame; its normal points down (camera +y).
 
+    With ``motion`` the candidate points are first motion-compensated to the trigger
+    time (a rolling scan otherwise tilts the plane by the pitch/roll rate).
     Shape: (N, >=3) Velodyne points, (4, 4) Velodyne -> camera.
     Returns None when fewer than 50 candidate points remain.
     """
     candidates = points_velo[corridor.mask(points_velo), :3].astype(np.float64)
     if candidates.shape[0] < 50:
         return None
+    if motion is not None:
+        candidates = compensate(candidates, motion)
     points_cam = candidates @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
     plane = fit_plane_ransac(points_cam, threshold=corridor.threshold)
     sign = 1.0 if plane.normal[1] >= 0 else -1.0
     return Plane(normal=sign * plane.normal, offset=sign * plane.offset,
                  inliers=plane.inliers, rms=plane.rms)
-
-
-def lidar_plane_angle_deg(points_velo: np.ndarray, T_cam_velo: np.ndarray,
-                          gravity_cam: np.ndarray) -> float:
-    """Angle (deg) between the LiDAR road normal and ``gravity_cam`` (3,); NaN if no fit."""
-    plane = road_plane_cam(points_velo, T_cam_velo)
-    if plane is None:
-        return float("nan")
-    return float(angle_between_deg(plane.normal[None], np.asarray(gravity_cam)[None])[0])

@@ -30,27 +30,33 @@ class ScanMotion:
     Attributes:
         omega: (3,) angular rate (rad/s). velocity: (3,) velocity of its origin (m/s).
         spin_period: seconds per spin (``timestamps_end - timestamps_start``).
+        reference_offset: the time to compensate to, minus the trigger time (s); 0 =
+            the trigger (the images' capture time).
     """
 
     omega: np.ndarray
     velocity: np.ndarray
     spin_period: float
+    reference_offset: float = 0.0
 
     @classmethod
     def from_oxts(cls, roll: float, pitch: float, velocity_level: np.ndarray,
                   omega_imu: np.ndarray, T_velo_imu: np.ndarray,
-                  spin_period: float = NOMINAL_SPIN_PERIOD) -> ScanMotion:
+                  spin_period: float = NOMINAL_SPIN_PERIOD, reference_offset: float = 0.0
+                  ) -> ScanMotion:
         """From one OXTS packet's roll, pitch, (vf, vl, vu), (wx, wy, wz)."""
         omega, velocity = velodyne_twist(roll, pitch, velocity_level, omega_imu, T_velo_imu)
-        return cls(omega=omega, velocity=velocity, spin_period=float(spin_period))
+        return cls(omega=omega, velocity=velocity, spin_period=float(spin_period),
+                   reference_offset=float(reference_offset))
 
 
 def compensate(points_velo: np.ndarray, motion: ScanMotion) -> np.ndarray:
-    """All points of a rolling scan in the Velodyne frame at the trigger time.
+    """All points of a rolling scan in the Velodyne frame at the trigger time (plus
+    ``motion.reference_offset``).
 
     Shape: (N, >=3) raw points -> (N, 3) float64.
     """
-    dt = capture_offsets(points_velo, motion.spin_period)
+    dt = capture_offsets(points_velo, motion.spin_period) - motion.reference_offset
     return deskew(points_velo, dt, motion.omega, motion.velocity)
 
 
@@ -66,7 +72,8 @@ def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion 
     Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
     """
     if motion is not None:
-        margin = displacement_bound(motion.spin_period, motion.omega, motion.velocity)
+        margin = displacement_bound(motion.spin_period + 2 * abs(motion.reference_offset),
+                                    motion.omega, motion.velocity)
         near = frustum_mask(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
                             min_depth, margin)
         points_velo = compensate(np.asarray(points_velo)[near], motion)

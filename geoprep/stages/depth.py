@@ -23,15 +23,14 @@ from tqdm import tqdm
 from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.geometry.projection import DepthKind
-from geoprep.geometry.scan_depth import NOMINAL_SPIN_PERIOD, ScanMotion, scan_depth
+from geoprep.geometry.scan_depth import ScanMotion, scan_depth
 from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
 from geoprep.io.preview import read_color_image, write_png
 from geoprep.kitti.calib import CameraCalib, Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
-from geoprep.kitti.oxts import OxtsTable, read_oxts
+from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
-from geoprep.kitti.timestamps import MISSING, read_timestamps
 from geoprep.kitti.velodyne import load_velodyne
 
 DEPTH_DIR = "depth"
@@ -131,56 +130,6 @@ def parse_frames(spec: str) -> set[int]:
             raise ValueError(f"bad frame range {part.strip()!r}: use e.g. 0-99,120")
         frames.update(range(int(lo), int(hi if sep else lo) + 1))
     return frames
-
-
-def spin_periods(drive: DriveRef) -> np.ndarray:
-    """(F,) seconds per spin from ``timestamps_end - timestamps_start`` (NaN where unknown)."""
-    folder = drive.path / "velodyne_points"
-    try:
-        start = read_timestamps(folder / "timestamps_start.txt").ns
-        end = read_timestamps(folder / "timestamps_end.txt").ns
-    except GeoprepError:
-        return np.full(0, np.nan)
-    n = min(start.size, end.size)
-    valid = (start[:n] != MISSING) & (end[:n] != MISSING)
-    return np.where(valid, (end[:n] - start[:n]) / 1e9, np.nan)
-
-
-@dataclass
-class DriveMotion:
-    """Per-frame scan motion of one drive, or why there is none."""
-
-    oxts: OxtsTable | None
-    periods: np.ndarray
-    warning: str | None = None
-
-    def motion(self, frame: int, calib: Calibration) -> ScanMotion | None:
-        if self.oxts is None:
-            return None
-        hit = np.flatnonzero(self.oxts.frames == frame)
-        if hit.size == 0:
-            return None
-        i = int(hit[0])
-        finite = self.periods[np.isfinite(self.periods)]
-        period = (self.periods[frame] if frame < self.periods.size
-                  and np.isfinite(self.periods[frame])
-                  else float(np.median(finite)) if finite.size else NOMINAL_SPIN_PERIOD)
-        return ScanMotion.from_oxts(
-            float(self.oxts.column("roll")[i]), float(self.oxts.column("pitch")[i]),
-            self.oxts.columns("vf", "vl", "vu")[i], self.oxts.columns("wx", "wy", "wz")[i],
-            calib.T_velo_imu, float(period))
-
-
-def drive_motion(drive: DriveRef, compensate: bool) -> DriveMotion:
-    """OXTS and spin periods for compensation; without OXTS a warning, no compensation."""
-    if not compensate:
-        return DriveMotion(oxts=None, periods=np.zeros(0))
-    try:
-        oxts = read_oxts(drive.path, on_error="skip")
-    except GeoprepError as error:
-        return DriveMotion(oxts=None, periods=np.zeros(0),
-                           warning=f"no motion compensation for {drive.name}: {error}")
-    return DriveMotion(oxts=oxts, periods=spin_periods(drive))
 
 
 @dataclass

@@ -36,6 +36,7 @@ from geoprep.io.preview import draw_caption, draw_segment, read_color_image, wri
 from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.oxts import OxtsTable, read_oxts
+from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.schemas import validate_table
 from geoprep.workdir import record_raw_root
@@ -120,22 +121,26 @@ class GravitySummary:
     skipped: list[dict]
 
 
-def _lidar_angles(drive: DriveRef, calib: Calibration, gravity: np.ndarray, frames: np.ndarray,
+def _lidar_angles(drive: DriveRef, calib: Calibration, gravity: np.ndarray, oxts: OxtsTable,
                   options: GravityOptions, progress: bool) -> tuple[np.ndarray, list[Skipped]]:
-    """(F,) road-plane vs gravity angle (deg, NaN where not checked) for ``frames``."""
+    """(F,) road-plane vs gravity angle (deg, NaN where not checked) per packet; each
+    scan is motion-compensated with its frame's packet before the fit."""
+    frames = oxts.frames
     angles = np.full(frames.size, np.nan)
     if options.lidar_stride <= 0:
         return angles, []
     with_scan = np.flatnonzero(np.isin(frames, drive.frames("velodyne_points")))
     with_scan = with_scan[::options.lidar_stride]
     T_cam_velo = calib.camera(2).T_cam_velo
+    motions = DriveMotion.of(drive, oxts)
 
     def check(i: int) -> float | GeoprepError:
         try:
             points = load_velodyne(drive.sensor_file("velodyne_points", int(frames[i])))
         except GeoprepError as error:
             return error
-        plane = road_plane_cam(points, T_cam_velo)
+        plane = road_plane_cam(points, T_cam_velo, motion=motions.motion(
+            int(frames[i]), calib, at_packet_time=True))
         if plane is None:
             return float("nan")
         return float(angle_between_deg(plane.normal[None], gravity[i][None])[0])
@@ -187,8 +192,8 @@ def process_drive(drive: DriveRef, calib: Calibration, options: GravityOptions,
     """Read, compute and check one drive (raises GeoprepError on bad input under ``fail``)."""
     oxts = read_oxts(drive.path, on_error=options.on_error)
     gravity = compute_gravity(oxts, calib)
-    lidar, lidar_skips = _lidar_angles(drive, calib, gravity.chosen(options.method),
-                                       gravity.frames, options, progress)
+    lidar, lidar_skips = _lidar_angles(drive, calib, gravity.chosen(options.method), oxts,
+                                       options, progress)
     return DriveResult(drive=drive, gravity=gravity, lidar_plane_deg=lidar,
                        inventory=drive.inventory(), skipped=oxts.skipped + tuple(lidar_skips))
 

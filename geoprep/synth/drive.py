@@ -1,9 +1,14 @@
 """One synthetic drive: its configuration, everything fixed before rendering (calibration,
 timestamps, motion, scene, poses, gravity truth), and the rendering of one frame.
 
-Each frame is rendered at its image_02 timestamp: both cameras and the LiDAR scan use
-the IMU pose at that time (``SynthDrive.T_world_imu_render``). OXTS packets and
-``SynthDrive.T_world_imu`` are at the OXTS timestamps. Motion time 0 is oxts[0].
+Each frame is rendered at its trigger time t_trig (``velodyne_points/timestamps.txt``,
+the Velodyne facing forward): both cameras expose at the IMU pose of that time
+(``SynthDrive.T_world_imu_render``); their timestamps come ~10.5 ms later (latency). The
+LiDAR spin follows the convention of :mod:`geoprep.synth.lidar`: with ``lidar="rolling"``
+every beam is cast from the Velodyne pose at its own capture time t(phi) and reported in
+the Velodyne frame of that time; with ``"instant"`` all beams come from the pose at
+t_trig. OXTS packets and ``SynthDrive.T_world_imu`` are at the OXTS timestamps. Motion
+time 0 is oxts[0].
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import numpy as np
 from geoprep.errors import GeoprepError
 from geoprep.synth.calib import SynthCalib, make_calib
 from geoprep.synth.camera import CameraImage, render_camera
-from geoprep.synth.lidar import LidarScan, scan
+from geoprep.synth.lidar import LidarScan, capture_times_ns, ray_columns, scan
 from geoprep.synth.motion import MotionProfile, oxts_packets, pose_world_imu, \
     profile_from_seed, station
 from geoprep.synth.scene import Scene, build_scene
@@ -25,6 +30,9 @@ from geoprep.synth.timestamps import seconds_since, sensor_times_ns
 
 CAMERAS = (2, 3)
 """The rendered rectified colour cameras."""
+LIDAR_MODES = ("rolling", "instant")
+"""Values of ``SynthConfig.lidar``: each beam from the pose at its own capture time
+(realistic, KITTI's raw scans), or every beam from the pose at t_trig."""
 _SCENE_BEHIND, _SCENE_AHEAD = 40.0, 150.0  # m of street before the start / after the end
 
 
@@ -45,7 +53,8 @@ class SynthConfig:
 
     Raises:
         GeoprepError: frames < 1, size below 64x32, seed < 0, drive outside 0..9999,
-            or date not a real ``YYYY_MM_DD`` day from 1970 on.
+            date not a real ``YYYY_MM_DD`` day from 1970 on, or lidar not in
+            :data:`LIDAR_MODES`.
     """
 
     frames: int = 20
@@ -53,6 +62,7 @@ class SynthConfig:
     seed: int = 0
     date: str = "2011_01_01"
     drive: int = 1
+    lidar: str = "rolling"
 
     def __post_init__(self) -> None:
         if not _is_int(self.frames) or self.frames < 1:
@@ -71,6 +81,9 @@ class SynthConfig:
                 and _is_calendar_day(self.date)):
             raise GeoprepError(f"date must be a calendar day from 1970 on, written "
                                f"YYYY_MM_DD, got {self.date!r}")
+        if not (isinstance(self.lidar, str) and self.lidar in LIDAR_MODES):
+            raise GeoprepError(f"lidar must be one of {', '.join(LIDAR_MODES)}, "
+                               f"got {self.lidar!r}")
         for name in ("frames", "seed", "drive"):
             object.__setattr__(self, name, int(getattr(self, name)))
 
@@ -89,7 +102,8 @@ class SynthDrive:
         times_ns: (F,) int64 timestamps per sensor (see ``timestamps.SENSORS``).
         oxts: (F, 30) packets at the OXTS timestamps.
         T_world_imu: (F, 4, 4) IMU pose at the OXTS timestamps (what the packets encode).
-        T_world_imu_render: (F, 4, 4) IMU pose at the image_02 timestamps (the render pose).
+        T_world_imu_render: (F, 4, 4) IMU pose at the trigger times t_trig (the render
+            pose of the cameras and of the Velodyne facing forward).
     """
 
     config: SynthConfig
@@ -106,8 +120,23 @@ class SynthDrive:
         return self.T_world_imu_render @ np.linalg.inv(self.calib.T_cam_imu(camera))
 
     def T_world_velo(self) -> np.ndarray:
-        """(F, 4, 4) render poses of the Velodyne."""
+        """(F, 4, 4) render poses of the Velodyne (at t_trig)."""
         return self.T_world_imu_render @ np.linalg.inv(self.calib.T_velo_imu)
+
+    def T_world_velo_at(self, t_ns: np.ndarray) -> np.ndarray:
+        """(K, 4, 4) Velodyne poses at the (K,) int64 times ``t_ns`` (ns since the epoch)."""
+        t_s = seconds_since(t_ns, int(self.times_ns["oxts"][0]))
+        return pose_world_imu(self.profile, t_s) @ np.linalg.inv(self.calib.T_velo_imu)
+
+    def column_times_ns(self, frame: int) -> np.ndarray:
+        """(AZIMUTH_STEPS,) int64 capture time of each azimuth column of ``frame``'s scan:
+        t(phi) over the spin (rolling), or t_trig for all (instant)."""
+        trigger = int(self.times_ns["velodyne_points"][frame])
+        if self.config.lidar == "instant":
+            return capture_times_ns(trigger, 0)
+        spin = self.times_ns["velodyne_points_end"][frame] \
+            - self.times_ns["velodyne_points_start"][frame]
+        return capture_times_ns(trigger, int(spin))
 
     @property
     def gravity_cam(self) -> np.ndarray:
@@ -128,10 +157,14 @@ class SynthDrive:
 
 @dataclass(frozen=True, eq=False)
 class FrameData:
-    """One rendered frame: the camera 2 and 3 images and the LiDAR scan."""
+    """One rendered frame: the camera 2 and 3 images and the LiDAR scan; for the N scan
+    points, deskewed (N, 3) float64 in the Velodyne frame at t_trig and time_ns (N,)
+    int64 capture times."""
 
     images: tuple[CameraImage, CameraImage]
     scan: LidarScan
+    deskewed: np.ndarray
+    time_ns: np.ndarray
 
 
 def plan_drive(config: SynthConfig) -> SynthDrive:
@@ -141,7 +174,7 @@ def plan_drive(config: SynthConfig) -> SynthDrive:
     times = sensor_times_ns(config.seed, config.frames, config.date)
     origin = int(times["oxts"][0])
     t_oxts = seconds_since(times["oxts"], origin)
-    t_render = seconds_since(times["image_02"], origin)
+    t_render = seconds_since(times["velodyne_points"], origin)
     u = station(profile, t_render)[0]
     scene = build_scene(profile, config.seed,
                         (float(u.min()) - _SCENE_BEHIND, float(u.max()) + _SCENE_AHEAD))
@@ -152,8 +185,14 @@ def plan_drive(config: SynthConfig) -> SynthDrive:
 
 
 def render_frame(drive: SynthDrive, frame: int) -> FrameData:
-    """Render both cameras and the LiDAR scan of ``frame`` at its render pose."""
+    """Render both cameras of ``frame`` at t_trig and its LiDAR scan (rolling or instant)."""
     calib = drive.calib
     images = tuple(render_camera(drive.scene, calib.K, calib.size, drive.T_world_cam(n)[frame])
                    for n in CAMERAS)
-    return FrameData(images, scan(drive.scene, drive.T_world_velo()[frame]))
+    times, columns = drive.column_times_ns(frame), ray_columns()
+    T_trig = drive.T_world_velo()[frame]
+    poses = T_trig if drive.config.lidar == "instant" else drive.T_world_velo_at(times)[columns]
+    lidar = scan(drive.scene, poses)
+    T_velo_world = np.linalg.inv(T_trig)
+    deskewed = lidar.world @ T_velo_world[:3, :3].T + T_velo_world[:3, 3]
+    return FrameData(images, lidar, deskewed, times[columns[lidar.rays]])

@@ -1,9 +1,23 @@
-"""An HDL-64E-like scan in the Velodyne frame (x forward, y left, z up).
+"""An HDL-64E-like scan in the Velodyne frame (x forward, y left, z up), and its timing.
 
 64 beams (32 from +2 deg to -8.33 deg, 32 from -8.87 deg to -24.9 deg), 2000 azimuth
 steps of 0.18 deg over the full turn, returns up to :data:`MAX_RANGE` m, none from the
 sky. Rays are ordered ring-major like KITTI's files: top beam first, azimuth from 0
 (forward) increasing counter-clockwise. Every ray may carry its own sensor pose.
+
+Spin convention (KITTI raw scans are not motion-compensated):
+
+- The HDL-64 spins **clockwise seen from above**: azimuth phi = atan2(y, x) in the
+  Velodyne frame (x forward, y left, z up) *decreases* with time. The spin starts facing
+  backwards (phi = +pi, at ``timestamps_start``), passes the left side (phi = +pi/2),
+  faces forward (phi = 0) at the trigger time t_trig = ``timestamps.txt``, then the right
+  side, and ends facing backwards (phi = -pi) at ``timestamps_end``.
+- A beam fired at sensor azimuth phi in (-pi, pi] is captured at
+  t(phi) = t_trig - (phi / 2 pi) * T_spin, with T_spin = t_end - t_start.
+- A point is reported in the Velodyne frame *at its own capture time* (that is what the
+  raw ``.bin`` holds).
+
+All 64 beams of one azimuth step fire together, at that step's capture time.
 """
 
 from __future__ import annotations
@@ -29,17 +43,43 @@ MAX_RANGE = 120.0
 @dataclass(frozen=True, eq=False)
 class LidarScan:
     """points (N, 4) float32 x, y, z (Velodyne frame of each point's ray), reflectance
-    in [0, 1]; labels (N,) uint8 train ids; rays (N,) int64 index of each point's ray."""
+    in [0, 1]; labels (N,) uint8 train ids; rays (N,) int64 index of each point's ray;
+    world (N, 3) float64 world hit points."""
 
     points: np.ndarray
     labels: np.ndarray
     rays: np.ndarray
+    world: np.ndarray
+
+
+def _signed_steps() -> np.ndarray:
+    """(AZIMUTH_STEPS,) int steps k of each azimuth column, k in (-S/2, S/2] with
+    S = AZIMUTH_STEPS: phi = 2 pi k / S."""
+    k = np.arange(AZIMUTH_STEPS)
+    return np.where(k > AZIMUTH_STEPS // 2, k - AZIMUTH_STEPS, k)
+
+
+def column_azimuths() -> np.ndarray:
+    """(AZIMUTH_STEPS,) sensor azimuth phi in (-pi, pi] of each azimuth column (rad)."""
+    return _signed_steps() * (math.pi / (AZIMUTH_STEPS // 2))
+
+
+def ray_columns() -> np.ndarray:
+    """(64 * AZIMUTH_STEPS,) azimuth column of each ray (ring-major order)."""
+    return np.tile(np.arange(AZIMUTH_STEPS), len(BEAM_ELEVATIONS))
+
+
+def capture_times_ns(trigger_ns: int, spin_ns: int) -> np.ndarray:
+    """(AZIMUTH_STEPS,) int64 capture time of each azimuth column,
+    t(phi) = t_trig - (phi / 2 pi) T_spin rounded to the ns (t_trig at phi = 0; t_start at
+    phi = pi for an even T_spin in ns, as :mod:`geoprep.synth.timestamps` writes it)."""
+    offset = np.rint(_signed_steps() * float(spin_ns) / AZIMUTH_STEPS).astype(np.int64)
+    return np.int64(trigger_ns) - offset
 
 
 def beam_directions() -> np.ndarray:
     """(64 * AZIMUTH_STEPS, 3) unit ray directions in the Velodyne frame, ring-major."""
-    azimuth = np.arange(AZIMUTH_STEPS) * (2 * math.pi / AZIMUTH_STEPS)
-    el, az = np.meshgrid(BEAM_ELEVATIONS, azimuth, indexing="ij")
+    el, az = np.meshgrid(BEAM_ELEVATIONS, column_azimuths(), indexing="ij")
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)],
                     -1).reshape(-1, 3)
 
@@ -104,4 +144,4 @@ def scan(scene: Scene, T_world_velo: np.ndarray) -> LidarScan:
     xyz = surface.t[rays, None] * sensor_dirs[rays]
     intensity = shading.reflectance(surface.point[rays], surface.label[rays])
     points = np.column_stack([xyz, intensity]).astype(np.float32)
-    return LidarScan(points, surface.label[rays], rays)
+    return LidarScan(points, surface.label[rays], rays, surface.point[rays])

@@ -42,7 +42,8 @@ class MotionProfile:
 
     ``accel_scale`` scales the speed oscillation and the path's lateral amplitude, hence
     all horizontal acceleration (0: constant speed on a straight line); ``tilt_scale``
-    scales the roll and pitch amplitudes (0: level).
+    scales the roll and pitch amplitudes (0: level). Roll and pitch rates peak at ~2 deg/s
+    (std ~1.4 deg/s, as wx, wy on the real 2011_09_26 sample).
     """
 
     heading: float = 0.0
@@ -54,10 +55,10 @@ class MotionProfile:
     curve_wavelength: float = 160.0
     curve_phase: float = 0.0
     roll_amp: float = math.radians(2.0)
-    roll_omega: float = 2.3
+    roll_omega: float = 1.0
     roll_phase: float = 0.0
     pitch_amp: float = math.radians(1.5)
-    pitch_omega: float = 3.1
+    pitch_omega: float = 1.3
     pitch_phase: float = 0.0
     imu_height: float = 0.93
     accel_scale: float = 1.0

@@ -1,9 +1,13 @@
 """Per-sensor frame timestamps (integer ns since the Unix epoch, read as UTC) and KITTI's
 ``YYYY-MM-DD HH:MM:SS.nnnnnnnnn`` text.
 
-OXTS ticks at ~10 Hz with up to +-2 ms jitter; image_02 is ~4 ms before it, image_03
-~0.5 ms before image_02 (as in the real data), the Velodyne scan time ~10 ms before
-image_02 with its sweep start / end half a rotation (~51.6 ms) either side.
+OXTS ticks at ~10 Hz with up to +-2 ms jitter. The Velodyne trigger time t_trig
+(``velodyne_points/timestamps.txt``, the instant the scanner faces forward and triggers
+the cameras) is ~14.5 ms before it; the spin runs from ``timestamps_start`` =
+t_trig - T_spin / 2 to ``timestamps_end`` = t_trig + T_spin / 2 with T_spin ~ 103.26 ms
+(see :mod:`geoprep.synth.lidar` for the spin convention). The cameras expose at t_trig;
+their timestamps carry a latency as in the real data: image_02 ~10.5 ms after t_trig,
+image_03 ~0.6 ms before image_02.
 """
 
 from __future__ import annotations
@@ -42,11 +46,11 @@ def sensor_times_ns(seed: int, frames: int, date: str) -> dict[str, np.ndarray]:
     jitter = rng.integers(-2 * _MS, 2 * _MS, frames)
     jitter[0] = 0
     oxts = drive_start_ns(date) + np.arange(frames, dtype=np.int64) * 100 * _MS + jitter
-    image_02 = oxts - 4 * _MS + rng.integers(-300 * _US, 300 * _US, frames)
-    image_03 = image_02 - 500 * _US + rng.integers(-100 * _US, 100 * _US, frames)
-    velodyne = image_02 - 10 * _MS + rng.integers(-200 * _US, 200 * _US, frames)
-    half_turn = 51_600 * _US + rng.integers(-50 * _US, 50 * _US, frames)
-    times = (oxts, image_02, image_03, velodyne, velodyne - half_turn, velodyne + half_turn)
+    trigger = oxts - 14_500 * _US + rng.integers(-300 * _US, 300 * _US, frames)
+    image_02 = trigger + 10_500 * _US + rng.integers(-100 * _US, 100 * _US, frames)
+    image_03 = image_02 - 600 * _US + rng.integers(-100 * _US, 100 * _US, frames)
+    half_spin = 51_630 * _US + rng.integers(-100 * _US, 100 * _US, frames)
+    times = (oxts, image_02, image_03, trigger, trigger - half_spin, trigger + half_spin)
     return {name: np.asarray(t, dtype=np.int64) for name, t in zip(SENSORS, times)}
 
 

@@ -37,7 +37,8 @@ class DrivePaths:
     def frame_dirs(self) -> tuple[Path, ...]:
         """Every folder that holds one file per frame."""
         raw = ("oxts/data", "image_02/data", "image_03/data", "velodyne_points/data")
-        truth = ("depth_02", "depth_03", "labels_02", "labels_03", "velodyne_labels")
+        truth = ("depth_02", "depth_03", "labels_02", "labels_03", "velodyne_labels",
+                 "velodyne_deskewed", "velodyne_time_ns")
         return tuple(self.drive_dir / p for p in raw) + tuple(self.truth_dir / p for p in truth)
 
 
@@ -80,12 +81,13 @@ def dataformat_text() -> str:
 
 
 def scene_document(drive: SynthDrive) -> dict:
-    """``scene.json``: the arguments, time origin, motion parameters and objects."""
+    """``scene.json``: the arguments (LiDAR mode included), time origin, the timestamps
+    the frames are rendered at, motion parameters and objects."""
     config = drive.config
     return {"seed": config.seed, "frames": config.frames, "size": list(config.size),
             "date": config.date, "drive": config.drive, "drive_name": config.drive_name,
             "time_origin_ns": int(drive.times_ns["oxts"][0]),
-            "render_timestamps": "image_02",
+            "lidar": config.lidar, "render_timestamps": "velodyne_points",
             "motion": dataclasses.asdict(drive.profile),
             "objects": drive.scene.to_json()}
 
@@ -121,7 +123,8 @@ def write_drive_files(paths: DrivePaths, drive: SynthDrive) -> None:
 
 
 def write_frame(paths: DrivePaths, frame: int, data: FrameData) -> None:
-    """Images, scan and truth maps of one frame."""
+    """Images, scan and truth of one frame: depth and labels per camera; per scan point
+    (``.bin`` order) labels, deskewed xyz (Velodyne at t_trig) and capture time."""
     stem = f"{frame:010d}"
     for camera, image in zip(CAMERAS, data.images):
         atomic_write_bytes(paths.drive_dir / f"image_0{camera}" / "data" / f"{stem}.png",
@@ -132,5 +135,7 @@ def write_frame(paths: DrivePaths, frame: int, data: FrameData) -> None:
                            png_bytes(image.labels))
     atomic_write_bytes(paths.drive_dir / "velodyne_points" / "data" / f"{stem}.bin",
                        data.scan.points.tobytes())
-    atomic_write_bytes(paths.truth_dir / "velodyne_labels" / f"{stem}.npy",
-                       npy_bytes(data.scan.labels))
+    for folder, array in (("velodyne_labels", data.scan.labels),
+                          ("velodyne_deskewed", data.deskewed),
+                          ("velodyne_time_ns", data.time_ns)):
+        atomic_write_bytes(paths.truth_dir / folder / f"{stem}.npy", npy_bytes(array))
