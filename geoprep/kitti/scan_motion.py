@@ -55,10 +55,12 @@ class DriveMotion:
 
     def motion(self, frame: int, calib: Calibration, at_packet_time: bool = False
                ) -> ScanMotion | None:
-        """The scan motion of ``frame`` from its OXTS packet; None without one.
+        """The scan motion of ``frame``; None without its OXTS packet.
 
-        ``at_packet_time``: compensate to the packet's timestamp instead of the scan's
-        trigger (where both are known), e.g. to compare with that packet's gravity.
+        Attitude, velocity and angular rate are interpolated linearly between the two
+        packets nearest the scan's trigger time (extrapolated before the first one;
+        packets come at ~10 Hz, ~15 ms from the trigger); ``at_packet_time`` compensates to the packet's own timestamp instead
+        of the trigger, e.g. to compare with that packet's gravity.
         """
         if self.oxts is None:
             return None
@@ -70,13 +72,20 @@ class DriveMotion:
         period = (self.periods[frame] if frame < self.periods.size
                   and np.isfinite(self.periods[frame])
                   else float(np.median(finite)) if finite.size else NOMINAL_SPIN_PERIOD)
-        offset = 0.0
-        if at_packet_time and frame < self.triggers_ns.size and self.triggers_ns[frame] != MISSING:
-            offset = (int(self.oxts.timestamps_ns[i]) - int(self.triggers_ns[frame])) / 1e9
-        return ScanMotion.from_oxts(
-            float(self.oxts.column("roll")[i]), float(self.oxts.column("pitch")[i]),
-            self.oxts.columns("vf", "vl", "vu")[i], self.oxts.columns("wx", "wy", "wz")[i],
-            calib.T_velo_imu, float(period), reference_offset=offset)
+        fields = self.oxts.columns("roll", "pitch", "vf", "vl", "vu", "wx", "wy", "wz")
+        packet_ns = int(self.oxts.timestamps_ns[i])
+        trigger_ns = (int(self.triggers_ns[frame]) if frame < self.triggers_ns.size
+                      and self.triggers_ns[frame] != MISSING else packet_ns)
+        state = fields[i]
+        if len(self.oxts) >= 2:  # linear inter-/extrapolation from the two nearest packets
+            t = (self.oxts.timestamps_ns - packet_ns) / 1e9
+            at = (trigger_ns - packet_ns) / 1e9
+            j = int(np.clip(np.searchsorted(t, at) - 1, 0, t.size - 2))
+            w = (at - t[j]) / (t[j + 1] - t[j])
+            state = (1 - w) * fields[j] + w * fields[j + 1]
+        offset = (packet_ns - trigger_ns) / 1e9 if at_packet_time else 0.0
+        return ScanMotion.from_oxts(float(state[0]), float(state[1]), state[2:5], state[5:8],
+                                    calib.T_velo_imu, float(period), reference_offset=offset)
 
 
 def drive_motion(drive: DriveRef, compensate: bool) -> DriveMotion:
