@@ -155,10 +155,6 @@ def test_export_eval_skips_a_missing_drive(raw, tmp_path):
         assert np.count_nonzero(npz["depth_00000"]) > 15000
 
 
-@pytest.mark.xfail(strict=True, reason="export_eval (geoprep/stages/depth.py:372) builds the "
-                   "drive path as raw_root / date / drive, so a date-folder or drive-folder "
-                   "root, which `geoprep depth` accepts, gives 'drive not found' for every "
-                   "sample")
 @pytest.mark.parametrize("level", ["date folder", "drive folder"])
 def test_export_eval_accepts_every_raw_root(raw, tmp_path, level):
     root = raw / DATE if level == "date folder" else raw / DATE / DRIVE
@@ -169,14 +165,19 @@ def test_export_eval_accepts_every_raw_root(raw, tmp_path, level):
         assert npz["samples"].tolist() == [good]
 
 
-@pytest.mark.xfail(strict=True, reason="drive_motion reads OXTS with on_error='skip' "
-                   "(geoprep/kitti/scan_motion.py:96) and DriveMotion.motion returns None for "
-                   "the lost packet (:68), so the frame is written without deskew, silently")
 def test_bad_oxts_packet_is_not_silently_left_uncompensated(raw, tmp_path):
+    """A frame whose packet is bad cannot be compensated: an error naming the packet, or
+    under skip a recorded skip of that frame (never a silently uncompensated map)."""
     packet = raw / DATE / DRIVE / "oxts" / "data" / f"{BAD_FRAME:010d}.txt"
     packet.write_text("1 " * 29)
-    result = _depth(raw, tmp_path / "work")
-    assert packet.name in result.output, result.output  # an error or a warning naming it
+    failed = _depth(raw, tmp_path / "work")
+    assert failed.exit_code == 1
+    assert f"{packet.name}:1: expected 30 fields, found 29" in failed.output
+    skipped = _depth(raw, tmp_path / "work", "--on-error", "skip")
+    assert skipped.exit_code == 0, skipped.output
+    assert "skipped 1 frame(s)" in skipped.output and packet.name in skipped.output
+    assert not depth_png_path(tmp_path / "work", DRIVE, 2, BAD_FRAME).exists()
+    assert depth_png_path(tmp_path / "work", DRIVE, 2, BAD_FRAME + 1).exists()
 
 
 @pytest.mark.parametrize("extra", [("--frames", "abc"), ("--camera", "4")])

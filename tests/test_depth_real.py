@@ -13,7 +13,7 @@ from geoprep.kitti.calib import load_calibration
 from geoprep.kitti.oxts import read_oxts
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.kitti.discovery import find_drives
-from geoprep.kitti.scan_motion import spin_periods
+from geoprep.kitti.scan_motion import drive_motion, spin_periods
 from geoprep.stages.depth import depth_png_path
 from tests.conftest import DATE, DRIVE, copy_sample
 
@@ -47,14 +47,10 @@ def test_valid_pixel_counts_are_plausible_and_stable(depth_run):
 def test_png_is_exactly_the_quantised_projection(depth_run, kitti_sample):
     workdir, _ = depth_run
     calib = load_calibration(kitti_sample / DATE)
-    oxts = read_oxts(kitti_sample / DATE / DRIVE)
-    scan = load_velodyne(kitti_sample / DATE / DRIVE / "velodyne_points/data/0000000003.bin")
     (drive,) = find_drives(kitti_sample)
-    period = spin_periods(drive)[3]
-    assert period == pytest.approx(0.1033, abs=2e-4)
-    motion = ScanMotion.from_oxts(oxts.column("roll")[3], oxts.column("pitch")[3],
-                                  oxts.columns("vf", "vl", "vu")[3],
-                                  oxts.columns("wx", "wy", "wz")[3], calib.T_velo_imu, period)
+    assert spin_periods(drive)[3] == pytest.approx(0.1033, abs=2e-4)
+    motion = drive_motion(drive, True).motion(3, calib)
+    scan = load_velodyne(kitti_sample / DATE / DRIVE / "velodyne_points/data/0000000003.bin")
     expected = scan_depth(scan, calib.camera(2), motion)
     written = _map(workdir, 2, 3)
     np.testing.assert_array_equal(depth_to_uint16(written), depth_to_uint16(expected))

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geoprep.errors import GeoprepError
+from geoprep.errors import GeoprepError, OnError
 from geoprep.geometry.scan_depth import NOMINAL_SPIN_PERIOD, ScanMotion
 from geoprep.kitti.calib import Calibration
 from geoprep.kitti.discovery import DriveRef
@@ -39,19 +39,23 @@ class DriveMotion:
     Attributes:
         oxts: the drive's packets (None: no compensation). periods: (F,) spin periods (s,
             NaN unknown). triggers_ns: (F,) scan trigger times (``MISSING`` unknown).
+        lost_frames: frames whose packet file exists but was skipped as bad.
     """
 
     oxts: OxtsTable | None
     periods: np.ndarray
     triggers_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     warning: str | None = None
+    lost_frames: frozenset[int] = frozenset()
 
     @classmethod
     def of(cls, drive: DriveRef, oxts: OxtsTable) -> DriveMotion:
         """From packets already read and the drive's Velodyne timestamp files."""
         folder = drive.path / "velodyne_points"
+        lost = frozenset(drive.frames("oxts").tolist()) - frozenset(oxts.frames.tolist())
         return cls(oxts=oxts, periods=spin_periods(drive),
-                   triggers_ns=_timestamps_or_empty(folder / "timestamps.txt"))
+                   triggers_ns=_timestamps_or_empty(folder / "timestamps.txt"),
+                   lost_frames=lost)
 
     def motion(self, frame: int, calib: Calibration, at_packet_time: bool = False
                ) -> ScanMotion | None:
@@ -88,13 +92,17 @@ class DriveMotion:
                                     calib.T_velo_imu, float(period), reference_offset=offset)
 
 
-def drive_motion(drive: DriveRef, compensate: bool) -> DriveMotion:
-    """OXTS and Velodyne timing for compensation; without OXTS a warning and none."""
+def drive_motion(drive: DriveRef, compensate: bool, on_error: OnError = "fail") -> DriveMotion:
+    """OXTS and Velodyne timing for compensation of ``drive``'s scans.
+
+    A drive without any OXTS packet gets no compensation and a warning. A bad packet
+    raises under ``fail``; under ``skip`` its frame is listed in
+    :attr:`DriveMotion.lost_frames` so that the caller can skip it too.
+    """
     if not compensate:
         return DriveMotion(oxts=None, periods=np.zeros(0))
-    try:
-        oxts = read_oxts(drive.path, on_error="skip")
-    except GeoprepError as error:
+    if drive.frames("oxts").size == 0:
         return DriveMotion(oxts=None, periods=np.zeros(0),
-                           warning=f"no motion compensation for {drive.name}: {error}")
-    return DriveMotion.of(drive, oxts)
+                           warning=f"no motion compensation for {drive.name}: the drive has "
+                                   "no OXTS packets")
+    return DriveMotion.of(drive, read_oxts(drive.path, on_error=on_error))

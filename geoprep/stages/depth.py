@@ -139,6 +139,7 @@ class Plan:
     jobs: list[FrameJob] = field(default_factory=list)
     existing: int = 0
     warnings: list[str] = field(default_factory=list)
+    skipped: list[Skipped] = field(default_factory=list)
     missing_samples: int = 0
     drives: dict[str, dict] = field(default_factory=dict)
 
@@ -173,10 +174,16 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
         if drive.date_dir not in calibs:
             calibs[drive.date_dir] = load_calibration(drive.date_dir)
         calib = calibs[drive.date_dir]
-        motion = drive_motion(drive, options.compensate)
+        motion = drive_motion(drive, options.compensate, options.on_error)
         if motion.warning:
             plan.warnings.append(motion.warning)
         info = {"frames": len(wanted), "deskew": motion.oxts is not None, "existing": 0}
+        for frame in sorted(motion.lost_frames & wanted.keys()):
+            plan.skipped.append(Skipped(path=str(drive.sensor_file("oxts", frame)), line=None,
+                                        reason="OXTS packet unusable, so the scan cannot be "
+                                               "motion-compensated; frame not written"))
+            del wanted[frame]
+        uncompensated = 0
         for frame, cams in wanted.items():
             outputs = tuple(str(depth_png_path(workdir, drive.name, c, frame,
                                                options.legacy_eigen)) for c in cams)
@@ -184,12 +191,16 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
                 plan.existing += 1
                 info["existing"] += 1
                 continue
+            job_motion = motion.motion(frame, calib)
+            uncompensated += motion.oxts is not None and job_motion is None
             plan.jobs.append(FrameJob(
                 drive=drive.name, frame=frame,
                 scan=str(drive.sensor_file("velodyne_points", frame)),
                 cameras=tuple(calib.camera(c) for c in cams), outputs=outputs,
-                motion=motion.motion(frame, calib), min_depth=options.min_depth,
-                kind=options.kind))
+                motion=job_motion, min_depth=options.min_depth, kind=options.kind))
+        if uncompensated:
+            plan.warnings.append(f"{drive.name}: {uncompensated} frame(s) have no OXTS packet "
+                                 "and are written without motion compensation")
         plan.drives[drive.name] = info
     return plan
 
@@ -275,7 +286,8 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
     _check_fingerprint(workdir, options)
     plan = plan_depth(raw_root, workdir, options, frames, samples)
     workers = options.workers or os.cpu_count() or 1
-    results, skipped = _execute(plan.jobs, workers, options.on_error, progress)
+    results, failed = _execute(plan.jobs, workers, options.on_error, progress)
+    skipped = plan.skipped + failed
     valid = _valid_stats(results, options.cameras)
     previews = _previews(raw_root, workdir, options, plan, progress)
     report = workdir / DEPTH_DIR / "report.json"
@@ -362,21 +374,25 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
     Raises:
         GeoprepError: a sample's drive, scan or calibration is missing or bad (``fail``).
     """
+    drives = {(d.date, d.name): d for d in find_drives(raw_root)}
     calibs: dict[Path, Calibration] = {}
     motions: dict[str, DriveMotion] = {}
     arrays: dict[str, np.ndarray] = {}
     kept: list[str] = []
     skipped: list[Skipped] = []
     for sample in tqdm(split, disable=not progress, desc="export-eval", unit="sample"):
-        drive = DriveRef(date=sample.date, name=sample.drive,
-                         path=raw_root / sample.date / sample.drive)
         try:
-            if not drive.path.is_dir():
-                raise GeoprepError(f"split sample {sample.line()!r}: drive not found", drive.path)
+            drive = drives.get((sample.date, sample.drive))
+            if drive is None:
+                raise GeoprepError(f"split sample {sample.line()!r}: drive not found under the "
+                                   "raw root", raw_root / sample.date / sample.drive)
             if drive.date_dir not in calibs:
                 calibs[drive.date_dir] = load_calibration(drive.date_dir)
             if drive.name not in motions:
-                motions[drive.name] = drive_motion(drive, options.compensate)
+                motions[drive.name] = drive_motion(drive, options.compensate, options.on_error)
+            if sample.frame in motions[drive.name].lost_frames:
+                raise GeoprepError("OXTS packet unusable, so the scan cannot be "
+                                   "motion-compensated", drive.sensor_file("oxts", sample.frame))
             calib = calibs[drive.date_dir]
             job = FrameJob(drive=drive.name, frame=sample.frame,
                            scan=str(drive.sensor_file("velodyne_points", sample.frame)),
