@@ -76,6 +76,7 @@ def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion 
                                     motion.omega, motion.velocity)
         near = frustum_mask(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
                             min_depth, margin)
-        points_velo = compensate(np.asarray(points_velo)[near], motion)
+        # np.take: boolean row indexing of (N, 4) is ~5x slower in numpy here
+        points_velo = compensate(np.take(points_velo, np.flatnonzero(near), axis=0), motion)
     return sparse_depth(points_velo, camera.T_cam_velo, camera.K, camera.S_rect, min_depth,
                         kind)
