@@ -45,6 +45,11 @@ class CameraChoice(str, Enum):
     both = "both"
 
 
+class LidarChoice(str, Enum):
+    rolling = "rolling"
+    instant = "instant"
+
+
 class MethodChoice(str, Enum):
     attitude = "attitude"
     accel = "accel"
@@ -221,6 +226,10 @@ def synth(
                                                   "same seed, same bytes.")] = 0,
     date: Annotated[str, typer.Option(help="Date folder name, YYYY_MM_DD.")] = "2011_01_01",
     drive: Annotated[int, typer.Option(min=0, max=9999, help="Drive number.")] = 1,
+    lidar: Annotated[LidarChoice, typer.Option(
+        help="rolling: each beam captured at its own time while the car moves, like a real "
+             "HDL-64 (clockwise spin, cameras triggered facing forward); instant: the whole "
+             "scan at the trigger time (exact, for tests).")] = LidarChoice.rolling,
     quiet: QuietOpt = False,
 ) -> None:
     """A synthetic drive in exact KITTI raw layout, from an analytic scene with known truth.
@@ -234,7 +243,7 @@ def synth(
     from geoprep.stages.synth import format_summary, run_synth
 
     summary = run_synth(out, frames=frames, size=parse_size(size), seed=seed, date=date,
-                        drive=drive, progress=not quiet)
+                        drive=drive, lidar=lidar.value, progress=not quiet)
     typer.echo(format_summary(summary))
 
 
@@ -249,9 +258,10 @@ def demo(
 ) -> None:
     """The main job on the embedded default: no KITTI download needed.
 
-    Synthesises a drive into `<workdir>/synthetic`, runs `geoprep gravity` on it (with two
-    horizon previews) and checks the stored gravity against the synthetic truth; exits 1
-    if any estimate is off by more than 1e-6 deg.
+    Synthesises a drive (rolling LiDAR) into `<workdir>/synthetic`, runs `geoprep gravity`
+    and `geoprep depth` on it (with previews) and checks both against the synthetic
+    truth; exits 1 if gravity is off by more than 1e-6 deg or fewer than 97% of the depth
+    pixels agree with the analytic depth.
     """
     from geoprep.stages.demo import format_summary, run_demo
     from geoprep.workdir import workdir_path
@@ -259,8 +269,8 @@ def demo(
     summary = run_demo(workdir_path(workdir), frames=frames, size=parse_size(size), seed=seed,
                        progress=not quiet)
     typer.echo(format_summary(summary))
-    if max(summary.max_error_deg.values()) > 1e-6:
-        raise GeoprepError("gravity does not match the synthetic truth", summary.gravity.output)
+    if not summary.passed:
+        raise GeoprepError("the outputs do not match the synthetic truth (see above)")
 
 
 def main() -> None:
