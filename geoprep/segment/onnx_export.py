@@ -16,8 +16,8 @@ import numpy as np
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_path
 from geoprep.schemas import load_schema
+from geoprep.segment.preprocess import METADATA_PREFIX
 
-METADATA_PREFIX = "geoprep."
 INPUT_NAME, OUTPUT_NAME = "image", "logits"
 
 

@@ -1,0 +1,126 @@
+"""Loading a segmentation ONNX model with onnxruntime and checking its contract.
+
+Contract: one float32 input (N, 3, H, W) -- H and W fixed (read from the graph) or
+symbolic -- and an output (N, C, h, w) of logits or probabilities with h <= H, w <= W,
+C covered by the category map.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from geoprep.errors import GeoprepError
+from geoprep.segment.categories import CategoryMap, category_map
+from geoprep.segment.preprocess import Preprocess
+
+PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider",
+                       "CPUExecutionProvider")
+
+
+@dataclass(frozen=True)
+class SegModel:
+    """A loaded, checked model.
+
+    Attributes:
+        path, sha256: the file and its digest. session: the onnxruntime session.
+        input_name, output_name: graph I/O. fixed_size: (H, W) of a fixed-size model,
+        else None. fixed_batch: N if the graph fixes it, else None. num_classes: C if the graph fixes it, else None (checked on first
+        run). preprocess, categories: what the input needs and how classes group.
+    """
+
+    path: Path
+    sha256: str
+    session: Any
+    input_name: str
+    output_name: str
+    fixed_size: tuple[int, int] | None
+    fixed_batch: int | None
+    num_classes: int | None
+    preprocess: Preprocess
+    categories: CategoryMap
+
+    @property
+    def providers(self) -> list[str]:
+        return list(self.session.get_providers())
+
+
+def default_providers() -> list[str]:
+    """The available onnxruntime providers, fastest first (TensorRT, CUDA, CPU)."""
+    import onnxruntime as ort
+
+    available = set(ort.get_available_providers())
+    return [p for p in PREFERRED_PROVIDERS if p in available]
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_model(path: str | Path, providers: list[str] | None = None, threads: int = 0,
+               overrides: dict[str, Any] | None = None) -> SegModel:
+    """Open ``path`` with onnxruntime and check it against the contract.
+
+    Args:
+        providers: onnxruntime execution providers (default: :func:`default_providers`).
+        threads: intra-op threads (0 = onnxruntime's default, all cores).
+        overrides: preprocessing values that win over the model's metadata (flags).
+
+    Raises:
+        GeoprepError: unreadable or not ONNX, wrong input rank/channels/type, output not
+            4-D, or more classes than the category map covers; names the file.
+    """
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise GeoprepError("model file not found", path)
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.intra_op_num_threads = threads
+    try:
+        session = ort.InferenceSession(str(path), options,
+                                       providers=providers or default_providers())
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise GeoprepError(f"not a loadable ONNX model: {str(exc).splitlines()[0][:200]}",
+                           path) from None
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if len(inputs) != 1:
+        raise GeoprepError(f"model must have one input, has {len(inputs)}", path)
+    shape, kind = inputs[0].shape, inputs[0].type
+    if len(shape) != 4:
+        raise GeoprepError(f"input {inputs[0].name!r} must be (N, 3, H, W), has shape {shape}",
+                           path)
+    if isinstance(shape[1], int) and shape[1] != 3:
+        raise GeoprepError(f"input {inputs[0].name!r} must have 3 channels, has {shape[1]}",
+                           path)
+    if kind != "tensor(float)":
+        raise GeoprepError(f"input {inputs[0].name!r} must be float32, is {kind}", path)
+    out_shape = outputs[0].shape
+    if len(out_shape) != 4:
+        raise GeoprepError(f"output {outputs[0].name!r} must be (N, C, h, w), has shape "
+                           f"{out_shape}", path)
+    preprocess = Preprocess.resolve(session.get_modelmeta().custom_metadata_map,
+                                    overrides or {})
+    categories = category_map(preprocess.category_map)
+    num_classes = out_shape[1] if isinstance(out_shape[1], int) else None
+    check_class_count(num_classes, categories, path)
+    fixed = (shape[2], shape[3]) if all(isinstance(d, int) for d in shape[2:]) else None
+    return SegModel(path=path, sha256=file_sha256(path), session=session,
+                    input_name=inputs[0].name, output_name=outputs[0].name, fixed_size=fixed,
+                    fixed_batch=shape[0] if isinstance(shape[0], int) else None,
+                    num_classes=num_classes, preprocess=preprocess, categories=categories)
+
+
+def check_class_count(num_classes: int | None, categories: CategoryMap, path: Path) -> None:
+    """Raise if the model has more classes than the category map covers."""
+    if num_classes is not None and num_classes > categories.num_classes:
+        raise GeoprepError(f"model outputs {num_classes} classes but category map "
+                           f"{categories.name!r} covers {categories.num_classes}; choose "
+                           "another with --category-map", path)

@@ -1,0 +1,316 @@
+"""Stage ``geoprep segment``: semantic category masks for every image, with onnxruntime.
+
+Writes ``<workdir>/masks/<drive>/image_0X/<frame>.png`` (uint8 category ids in the map's
+order, 255 = void), with ``--save-classes`` also ``image_0X_classes/`` (raw class ids),
+``<workdir>/masks/report.json`` and optional colour previews. Images are decoded and
+masks encoded in worker threads while ``session.run`` works on the current batch.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from geoprep import __version__
+from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
+from geoprep.io.preview import write_png
+from geoprep.kitti.discovery import find_drives
+from geoprep.segment.categories import VOID, CategoryMap
+from geoprep.segment.inference import FixedMode, predict_logits
+from geoprep.segment.model import SegModel, load_model
+from geoprep.segment.preprocess import to_input
+
+MASK_DIR = "masks"
+PREVIEW_DIR = "previews/segment"
+STAGES = ("decode", "preprocess", "run", "postprocess", "encode")
+
+
+def mask_path(workdir: Path, drive: str, camera: int, frame: int, classes: bool = False) -> Path:
+    """``<workdir>/masks/<drive>/image_0<camera>[_classes]/<frame>.png``."""
+    folder = f"image_0{camera}_classes" if classes else f"image_0{camera}"
+    return workdir / MASK_DIR / drive / folder / f"{frame:010d}.png"
+
+
+@dataclass(frozen=True)
+class SegmentOptions:
+    """Options of the segment stage (see ``geoprep segment --help``)."""
+
+    model: Path
+    cameras: tuple[int, ...] = (2,)
+    batch: int = 4
+    threads: int = 0
+    providers: tuple[str, ...] | None = None
+    overrides: dict = field(default_factory=dict)
+    fixed_mode: FixedMode = "slide"
+    save_classes: bool = False
+    preview: int = 0
+    force: bool = False
+    on_error: OnError = "fail"
+    io_workers: int = 2
+
+
+@dataclass(frozen=True)
+class Item:
+    """One image to segment and where its outputs go."""
+
+    drive: str
+    camera: int
+    frame: int
+    image: Path
+    mask: Path
+    classes: Path | None
+
+
+@dataclass
+class Tally:
+    """Per-stage seconds and per-drive category pixel counts of a run."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+    pixels: dict[str, np.ndarray] = field(default_factory=dict)
+    frames: int = 0
+
+    def add(self, stage: str, start: float) -> None:
+        self.seconds[stage] += time.perf_counter() - start
+
+
+def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] | GeoprepError:
+    """Decode and preprocess one image (worker thread): (3, H, W) float32 model input,
+    decode and preprocess seconds; or the error naming the file."""
+    start = time.perf_counter()
+    image = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+    if image is None:
+        return GeoprepError("image missing, corrupt or not a PNG", item.image)
+    decoded = time.perf_counter()
+    tensor = to_input(image[None], model.preprocess)[0]
+    return tensor, decoded - start, time.perf_counter() - decoded
+
+
+def finish(item: Item, logits: np.ndarray, categories: CategoryMap
+           ) -> tuple[np.ndarray, float, float]:
+    """Argmax, category lookup and atomic PNG writes of one frame (worker thread).
+
+    Returns the (256,) category pixel counts, postprocess and encode seconds.
+    """
+    start = time.perf_counter()
+    classes = logits.argmax(axis=0).astype(np.uint8)
+    mask = categories.to_categories(classes)
+    counts = np.bincount(mask.ravel(), minlength=256)
+    encoded = time.perf_counter()
+    for path, image in ((item.mask, mask), (item.classes, classes)):
+        if path is not None:
+            ok, data = cv2.imencode(".png", image)
+            if not ok:
+                raise GeoprepError("PNG encoding failed", path)
+            atomic_write_bytes(path, data.tobytes())
+    return counts, encoded - start, time.perf_counter() - encoded
+
+
+def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> tuple[list[Item], int]:
+    """Every image of the chosen cameras without a finished mask; and the count done."""
+    items, done = [], 0
+    for drive in find_drives(raw_root):
+        for camera in options.cameras:
+            for frame in drive.frames(f"image_0{camera}").tolist():
+                item = Item(drive=drive.name, camera=camera, frame=frame,
+                            image=drive.sensor_file(f"image_0{camera}", frame),
+                            mask=mask_path(workdir, drive.name, camera, frame),
+                            classes=mask_path(workdir, drive.name, camera, frame, True)
+                            if options.save_classes else None)
+                outputs = [p for p in (item.mask, item.classes) if p is not None]
+                if not options.force and all(p.exists() for p in outputs):
+                    done += 1
+                else:
+                    items.append(item)
+    return items, done
+
+
+def _same_size_runs(loaded: list[tuple[Item, np.ndarray]]):
+    """Split a chunk into runs of equal input size (frames of one camera of a drive match)."""
+    run: list[tuple[Item, np.ndarray]] = []
+    for entry in loaded:
+        if run and entry[1].shape != run[0][1].shape:
+            yield run
+            run = []
+        run.append(entry)
+    if run:
+        yield run
+
+
+def process(items: list[Item], model: SegModel, options: SegmentOptions, progress: bool
+            ) -> tuple[Tally, list[Skipped]]:
+    """Decode + preprocess (threads, two batches ahead) -> run (this thread) ->
+    argmax + encode (threads), so that ``session.run`` is never kept waiting."""
+    tally, skipped = Tally(), []
+    chunks = [items[i:i + options.batch] for i in range(0, len(items), options.batch)]
+    bar = tqdm(total=len(items), disable=not progress, desc="segment", unit="frame")
+    with ThreadPoolExecutor(max(1, options.io_workers)) as pool:
+        pending: deque[list[Future]] = deque(
+            [pool.submit(load_input, item, model) for item in chunk] for chunk in chunks[:2])
+        finishing: list[tuple[str, Future]] = []
+        for index, chunk in enumerate(chunks):
+            results = [f.result() for f in pending.popleft()]
+            if index + 2 < len(chunks):
+                pending.append([pool.submit(load_input, item, model)
+                                for item in chunks[index + 2]])
+            loaded = []
+            for item, result in zip(chunk, results):
+                if isinstance(result, GeoprepError):
+                    if options.on_error == "fail":
+                        raise result
+                    skipped.append(Skipped.from_error(result))
+                    continue
+                loaded.append((item, result[0]))
+                tally.seconds["decode"] += result[1]
+                tally.seconds["preprocess"] += result[2]
+            for run in _same_size_runs(loaded):
+                start = time.perf_counter()
+                logits = predict_logits(model, np.stack([t for _, t in run]), options.fixed_mode)
+                tally.add("run", start)
+                finishing += [(item.drive, pool.submit(finish, item, logit, model.categories))
+                              for (item, _), logit in zip(run, logits)]
+                tally.frames += len(run)
+            bar.update(len(chunk))
+        for drive, future in finishing:
+            counts, post, encode = future.result()
+            tally.pixels[drive] = tally.pixels.get(drive, 0) + counts
+            tally.seconds["postprocess"] += post
+            tally.seconds["encode"] += encode
+    bar.close()
+    return tally, skipped
+
+
+PALETTE = np.array([[128, 64, 128], [60, 20, 220], [142, 0, 0], [70, 70, 70],
+                    [0, 220, 220], [35, 142, 107], [180, 130, 70], [0, 0, 255],
+                    [255, 0, 255], [0, 255, 0]], dtype=np.uint8)
+"""BGR colours of category ids 0.. (Cityscapes' colours for flat, human, vehicle,
+construction, object, nature, sky; then extra for longer maps); void is black."""
+
+
+def colour_overlay(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Half-transparent category colours over a (H, W, 3) BGR image."""
+    lut = np.zeros((256, 3), dtype=np.uint8)
+    lut[:len(PALETTE)] = PALETTE
+    colours = lut[mask]
+    out = ((image.astype(np.uint16) + colours) // 2).astype(np.uint8)
+    out[mask == VOID] = image[mask == VOID] // 3
+    return out
+
+
+def _previews(items: list[Item], workdir: Path, count: int) -> list[str]:
+    """Overlays for ``count`` evenly spread frames per drive and camera."""
+    groups: dict[tuple[str, int], list[Item]] = {}
+    for item in items:
+        groups.setdefault((item.drive, item.camera), []).append(item)
+    written = []
+    for (drive, camera), group in groups.items():
+        picks = np.unique(np.linspace(0, len(group) - 1, min(count, len(group))).round())
+        for index in picks.astype(int):
+            item = group[index]
+            image, mask = cv2.imread(str(item.image)), cv2.imread(str(item.mask), -1)
+            if image is None or mask is None:
+                continue
+            path = workdir / PREVIEW_DIR / drive / f"image_0{camera}" / f"{item.frame:010d}.png"
+            write_png(path, colour_overlay(image, mask))
+            written.append(str(path))
+    return written
+
+
+@dataclass(frozen=True)
+class SegmentSummary:
+    """Outcome of a segment run."""
+
+    root: Path
+    written: int
+    existing: int
+    seconds: float
+    stage_seconds: dict[str, float]
+    fractions: dict[str, dict[str, float]]
+    skipped: list[dict]
+    previews: list[str]
+    providers: list[str]
+    report: Path
+
+
+def fractions(pixels: dict[str, np.ndarray], categories: CategoryMap) -> dict[str, dict]:
+    """Per drive: the fraction of pixels in each category (and void)."""
+    out = {}
+    for drive, counts in pixels.items():
+        total = max(int(counts.sum()), 1)
+        out[drive] = {name: float(counts[i]) / total for i, name in enumerate(categories.categories)}
+        out[drive]["void"] = float(counts[VOID]) / total
+    return out
+
+
+def _check_fingerprint(workdir: Path, model: SegModel, options: SegmentOptions) -> None:
+    path = workdir / MASK_DIR / "options.json"
+    current = json.loads(json.dumps({  # as JSON reads it back (tuples -> lists)
+        "model_sha256": model.sha256, "category_map": model.categories.name,
+        "preprocess": asdict(model.preprocess), "fixed_mode": options.fixed_mode}))
+    if path.exists() and not options.force:
+        previous = json.loads(path.read_text(encoding="utf-8"))
+        if previous != current:
+            raise GeoprepError("existing masks were made with another model or options; pass "
+                               "--force to rebuild them", path)
+    atomic_write_text(path, json.dumps(current, indent=2, sort_keys=True) + "\n")
+
+
+def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True
+                ) -> SegmentSummary:
+    """Segment every image of the chosen cameras; masks are atomic and resumable.
+
+    Raises:
+        GeoprepError: a model that breaks the contract, or (``fail``) a bad image; masks
+            written before the error stay and a re-run resumes after them.
+    """
+    started = time.perf_counter()
+    model = load_model(options.model, list(options.providers) if options.providers else None,
+                       options.threads, options.overrides)
+    _check_fingerprint(workdir, model, options)
+    items, existing = plan_items(raw_root, workdir, options)
+    tally, skipped = process(items, model, options, progress)
+    written = [i for i in items if i.mask.exists()]
+    previews = _previews(written, workdir, options.preview) if options.preview else []
+    summary = SegmentSummary(
+        root=workdir / MASK_DIR, written=tally.frames, existing=existing,
+        seconds=time.perf_counter() - started, stage_seconds=tally.seconds,
+        fractions=fractions(tally.pixels, model.categories),
+        skipped=[asdict(s) for s in skipped], previews=previews, providers=model.providers,
+        report=workdir / MASK_DIR / "report.json")
+    atomic_write_text(summary.report, json.dumps({
+        "geoprep_version": __version__, "raw_root": str(raw_root), "model": str(model.path),
+        "model_sha256": model.sha256, "providers": model.providers,
+        "category_map": model.categories.name, "categories": list(model.categories.categories),
+        "preprocess": asdict(model.preprocess), "written": summary.written,
+        "existing": existing, "stage_seconds": tally.seconds,
+        "category_fractions": summary.fractions, "skipped": summary.skipped}, indent=2) + "\n")
+    return summary
+
+
+def format_summary(summary: SegmentSummary) -> str:
+    """A one-screen human summary of a segment run."""
+    per = max(summary.written, 1)
+    stages = ", ".join(f"{k} {1000 * v / per:.1f}" for k, v in summary.stage_seconds.items())
+    lines = [f"segment: wrote {summary.written} mask(s), {summary.existing} already done, in "
+             f"{summary.seconds:.1f} s ({summary.written / max(summary.seconds, 1e-9):.1f} "
+             f"frames/s) on {', '.join(summary.providers)} -> {summary.root}",
+             f"  ms/frame by stage: {stages}"]
+    for drive, fr in summary.fractions.items():
+        parts = ", ".join(f"{k} {100 * v:.1f}%" for k, v in fr.items() if v > 0)
+        lines.append(f"  {drive}: {parts}")
+    if summary.previews:
+        lines.append(f"  previews: {len(summary.previews)} in "
+                     f"{Path(summary.previews[0]).parents[1]}")
+    if summary.skipped:
+        lines.append(f"  skipped {len(summary.skipped)} image(s):")
+        lines += [f"    {s['path']}: {s['reason']}" for s in summary.skipped[:10]]
+    lines.append(f"  report {summary.report}")
+    return "\n".join(lines)
