@@ -182,15 +182,19 @@ class PSPNet(nn.Module):
         return upsample(self.cls(self.ppm(x)), image.shape[-2:])
 
 
-def release_state_dict(checkpoint: Mapping[str, object]) -> dict[str, Tensor]:
+def release_state_dict(checkpoint: object) -> dict[str, Tensor]:
     """The model weights of a loaded release checkpoint, ``module.`` prefixes removed.
 
     The release saves ``{'epoch', 'state_dict', 'optimizer'}`` from a (Distributed)DataParallel
     model; a bare state dict (with or without the prefix) is accepted too.
+
+    Raises:
+        GeoprepError: neither of those.
     """
-    state = checkpoint.get("state_dict", checkpoint)
-    if not isinstance(state, Mapping):
-        raise GeoprepError("checkpoint's 'state_dict' is not a mapping of tensors")
+    state = checkpoint.get("state_dict", checkpoint) if isinstance(checkpoint, Mapping) else None
+    if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
+        raise GeoprepError("not a PSPNet checkpoint: expected {'state_dict': {name: tensor}} "
+                           "or {name: tensor}")
     return {key.removeprefix(PREFIX): value for key, value in state.items()}
 
 
@@ -222,9 +226,10 @@ def load_checkpoint(model: PSPNet, path: str | Path) -> None:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, pickle.UnpicklingError) as error:
         raise GeoprepError(f"cannot read the checkpoint: {error}", path) from None
-    if not isinstance(checkpoint, Mapping):
-        raise GeoprepError("not a checkpoint: expected a dict of tensors", path)
-    state = release_state_dict(checkpoint)
+    try:
+        state = release_state_dict(checkpoint)
+    except GeoprepError as error:
+        raise GeoprepError(error.reason, path) from None
     problem = mismatch(model, state)
     if problem:
         raise GeoprepError(f"checkpoint does not fit PSPNet-{model.layers} with {model.classes} "

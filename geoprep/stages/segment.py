@@ -226,12 +226,14 @@ def _previews(items: list[Item], workdir: Path, count: int) -> list[str]:
 
 @dataclass(frozen=True)
 class SegmentSummary:
-    """Outcome of a segment run."""
+    """Outcome of a segment run (``pipeline_seconds``: decode to written masks, without
+    loading the model)."""
 
     root: Path
     written: int
     existing: int
     seconds: float
+    pipeline_seconds: float
     stage_seconds: dict[str, float]
     fractions: dict[str, dict[str, float]]
     skipped: list[dict]
@@ -276,12 +278,15 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
                        options.threads, options.overrides)
     _check_fingerprint(workdir, model, options)
     items, existing = plan_items(raw_root, workdir, options)
+    pipeline_start = time.perf_counter()
     tally, skipped = process(items, model, options, progress)
+    pipeline_seconds = time.perf_counter() - pipeline_start
     written = [i for i in items if i.mask.exists()]
     previews = _previews(written, workdir, options.preview) if options.preview else []
     summary = SegmentSummary(
         root=workdir / MASK_DIR, written=tally.frames, existing=existing,
-        seconds=time.perf_counter() - started, stage_seconds=tally.seconds,
+        seconds=time.perf_counter() - started, pipeline_seconds=pipeline_seconds,
+        stage_seconds=tally.seconds,
         fractions=fractions(tally.pixels, model.categories),
         skipped=[asdict(s) for s in skipped], previews=previews, providers=model.providers,
         report=workdir / MASK_DIR / "report.json")

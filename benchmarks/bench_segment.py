@@ -1,0 +1,70 @@
+"""Throughput of ``geoprep segment`` against a bare ``session.run`` loop, same model.
+
+The bare loop gets already-decoded, already-normalised, already-padded inputs and only
+calls ``session.run`` batch after batch: the floor for this model on this machine.
+geoprep also decodes PNGs, preprocesses, upsamples, takes the argmax, maps categories
+and encodes/writes masks (in threads, overlapped with the model). Prints frames/s of
+both, geoprep's overhead (goal <= 10%), and ms/frame per stage. Usage:
+  python benchmarks/bench_segment.py [--model M.onnx] [--frames 24] [--batch 4]
+Default model: geoprep/models/demo_segmenter.onnx.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=REPO / "geoprep/models/demo_segmenter.onnx")
+    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=0)
+    args = parser.parse_args()
+
+    from geoprep.segment.model import load_model
+    from geoprep.segment.preprocess import pad_to_multiple, to_input
+    from geoprep.stages.segment import SegmentOptions, run_segment
+    from geoprep.stages.synth import run_synth
+
+    work = Path(tempfile.mkdtemp())
+    synth = run_synth(work / "raw", frames=args.frames, seed=11, progress=False)
+    model = load_model(args.model, threads=args.threads)
+    images = [cv2.imread(str(p)) for p in sorted((synth.drive_dir / "image_02/data").glob("*.png"))]
+    inputs = pad_to_multiple(to_input(np.stack(images), model.preprocess),
+                             model.preprocess.pad_multiple)
+    batches = [inputs[i:i + args.batch] for i in range(0, len(inputs), args.batch)]
+    model.session.run([model.output_name], {model.input_name: batches[0]})  # warm-up
+
+    start = time.perf_counter()
+    for batch in batches:
+        model.session.run([model.output_name], {model.input_name: batch})
+    bare = time.perf_counter() - start
+
+    options = SegmentOptions(model=args.model, batch=args.batch, threads=args.threads,
+                             force=True)
+    run_segment(synth.root, work / "warm", options, progress=False)
+    summary = run_segment(synth.root, work / "work", options, progress=False)
+    ours = summary.pipeline_seconds
+
+    n = len(images)
+    print(f"model {args.model.name} ({model.providers[0]}), {n} frames "
+          f"{images[0].shape[1]}x{images[0].shape[0]}, batch {args.batch}")
+    print(f"  bare session.run loop: {n / bare:7.2f} frames/s  ({1000 * bare / n:6.1f} ms/frame)")
+    print(f"  geoprep segment:       {n / ours:7.2f} frames/s  ({1000 * ours / n:6.1f} ms/frame)")
+    print(f"  overhead: {100 * (ours / bare - 1):+.1f}%   (goal <= +10%)")
+    print("  geoprep ms/frame by stage (decode, preprocess, encode run in threads beside run):")
+    for stage, seconds in summary.stage_seconds.items():
+        print(f"    {stage:12s} {1000 * seconds / n:6.1f}")
+
+
+if __name__ == "__main__":
+    main()
