@@ -182,19 +182,19 @@ class PSPNet(nn.Module):
         return upsample(self.cls(self.ppm(x)), image.shape[-2:])
 
 
-def release_state_dict(checkpoint: object) -> dict[str, Tensor]:
+def release_state_dict(checkpoint: object, path: str | Path | None = None) -> dict[str, Tensor]:
     """The model weights of a loaded release checkpoint, ``module.`` prefixes removed.
 
     The release saves ``{'epoch', 'state_dict', 'optimizer'}`` from a (Distributed)DataParallel
     model; a bare state dict (with or without the prefix) is accepted too.
 
     Raises:
-        GeoprepError: neither of those.
+        GeoprepError: neither of those (``path`` names the file in the message).
     """
     state = checkpoint.get("state_dict", checkpoint) if isinstance(checkpoint, Mapping) else None
     if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
         raise GeoprepError("not a PSPNet checkpoint: expected {'state_dict': {name: tensor}} "
-                           "or {name: tensor}")
+                           "or {name: tensor}", path)
     return {key.removeprefix(PREFIX): value for key, value in state.items()}
 
 
@@ -206,12 +206,13 @@ def mismatch(model: nn.Module, state: Mapping[str, Tensor]) -> str:
     for label, keys in (("missing", sorted(expected.keys() - got.keys())),
                         ("unexpected", sorted(got.keys() - expected.keys()))):
         if keys:
-            problems.append(f"{len(keys)} {label} keys ({', '.join(keys[:4])}"
-                            f"{', ...' if len(keys) > 4 else ''})")
+            problems.append(f"{label} keys ({len(keys)}): {', '.join(keys[:4])}"
+                            f"{', ...' if len(keys) > 4 else ''}")
     shapes = [f"{key} {got[key]} != {expected[key]}"
               for key in sorted(expected.keys() & got.keys()) if got[key] != expected[key]]
     if shapes:
-        problems.append(f"{len(shapes)} shape mismatches ({'; '.join(shapes[:3])})")
+        problems.append(f"shapes, checkpoint != model ({len(shapes)}): {', '.join(shapes[:3])}"
+                        f"{', ...' if len(shapes) > 3 else ''}")
     return "; ".join(problems)
 
 
@@ -226,10 +227,7 @@ def load_checkpoint(model: PSPNet, path: str | Path) -> None:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, pickle.UnpicklingError) as error:
         raise GeoprepError(f"cannot read the checkpoint: {error}", path) from None
-    try:
-        state = release_state_dict(checkpoint)
-    except GeoprepError as error:
-        raise GeoprepError(error.reason, path) from None
+    state = release_state_dict(checkpoint, path)
     problem = mismatch(model, state)
     if problem:
         raise GeoprepError(f"checkpoint does not fit PSPNet-{model.layers} with {model.classes} "

@@ -24,6 +24,7 @@ from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.geometry.projection import DepthKind
 from geoprep.geometry.scan_depth import ScanMotion, scan_depth
+from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
 from geoprep.io.preview import read_color_image, write_png
@@ -426,11 +427,5 @@ def format_summary(summary: DepthSummary) -> str:
         lines.append(f"  {summary.missing_samples} split sample(s) have no scan under the raw "
                      "root")
     lines += [f"  warning: {w}" for w in summary.warnings]
-    if summary.previews:
-        lines.append(f"  previews: {len(summary.previews)} in "
-                     f"{Path(summary.previews[0]).parents[1]}")
-    if summary.skipped:
-        lines.append(f"  skipped {len(summary.skipped)} frame(s):")
-        lines += [f"    {s['path']}: {s['reason']}" for s in summary.skipped[:10]]
-    lines.append(f"  report {summary.report}")
+    lines += tail_lines(summary.previews, summary.skipped, "frame", summary.report)
     return "\n".join(lines)

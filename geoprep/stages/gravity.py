@@ -31,6 +31,7 @@ from geoprep.geometry.gravity import (
 from geoprep.geometry.horizon import horizon_line, line_in_image
 from geoprep.geometry.road import road_plane_cam
 from geoprep.geometry.rotations import angle_between_deg
+from geoprep.stages.summary_lines import skipped_lines
 from geoprep.io.atomic import atomic_path, atomic_write_text
 from geoprep.io.preview import draw_caption, draw_segment, read_color_image, write_png
 from geoprep.kitti.calib import Calibration, load_calibration
@@ -315,10 +316,5 @@ def format_summary(summary: GravitySummary) -> str:
                   f"    LiDAR road normal vs gravity: {_fmt(d['lidar_plane_deg'])}"]
         if d["previews"]:
             lines.append(f"    previews: {len(d['previews'])} in {Path(d['previews'][0]).parent}")
-    if summary.skipped:
-        lines.append(f"  skipped {len(summary.skipped)} item(s):")
-        lines += [f"    {s['path']}{':' + str(s['line']) if s['line'] else ''}: {s['reason']}"
-                  for s in summary.skipped[:10]]
-        if len(summary.skipped) > 10:
-            lines.append(f"    ... and {len(summary.skipped) - 10} more (see the report)")
+    lines += skipped_lines(summary.skipped, "item")
     return "\n".join(lines)

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.kitti.discovery import find_drives
@@ -311,11 +312,5 @@ def format_summary(summary: SegmentSummary) -> str:
     for drive, fr in summary.fractions.items():
         parts = ", ".join(f"{k} {100 * v:.1f}%" for k, v in fr.items() if v > 0)
         lines.append(f"  {drive}: {parts}")
-    if summary.previews:
-        lines.append(f"  previews: {len(summary.previews)} in "
-                     f"{Path(summary.previews[0]).parents[1]}")
-    if summary.skipped:
-        lines.append(f"  skipped {len(summary.skipped)} image(s):")
-        lines += [f"    {s['path']}: {s['reason']}" for s in summary.skipped[:10]]
-    lines.append(f"  report {summary.report}")
+    lines += tail_lines(summary.previews, summary.skipped, "image", summary.report)
     return "\n".join(lines)
