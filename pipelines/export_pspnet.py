@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import torch
+from onnxruntime.capi.onnxruntime_pybind11_state import Fail, InvalidArgument, RuntimeException
 from torch import Tensor, nn
 
 from geoprep.errors import GeoprepError
@@ -28,6 +29,8 @@ from pspnet import BLOCKS, PSPNet, load_checkpoint
 TOLERANCE = 1e-3
 """Largest |onnxruntime - torch| logit difference the export may show."""
 MIN_SIZE = 16
+"""Smallest example side: torch.export specializes sizes 0 and 1, and at 16 pixels every
+feature map still has 3 cells."""
 
 
 def size(text: str) -> int:
@@ -48,8 +51,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     "(input 'image' (N, 3, H, W) normalized RGB, output 'logits' (N, C, H, W)) "
                     "whose metadata carries PSPNet's preprocessing (RGB, x/255, ImageNet "
                     "mean/std, pad to a multiple of 8) and its category map, then run it in "
-                    "onnxruntime and torch on a random input and fail (exit 1) if the logits "
-                    "differ by more than %g. Exit codes: 0 ok, 1 failed, 2 bad usage."
+                    "onnxruntime and torch on a random input (of another size than the "
+                    "example, for a dynamic export) and fail (exit 1) if the logits differ by "
+                    "more than %g. Exit codes: 0 ok, 1 failed, 2 bad usage."
                     % TOLERANCE,
         epilog="The training-only auxiliary head is read from the checkpoint but not exported. "
                "Without --checkpoint the weights are random (an UNTRAINED model, for testing "
@@ -71,8 +75,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "map written to the metadata, the schemas/category_maps.json map "
                              "with that many classes (19: cityscapes19; default: %(default)s)")
     parser.add_argument("--height", type=size, default=713,
-                        help="height of the example input the model is traced with "
-                             "(default: %(default)s, the release's Cityscapes crop)")
+                        help="height of the example input the model is traced with, at "
+                             "least %d; a dynamic export takes any size (default: "
+                             "%%(default)s, the release's Cityscapes crop)" % MIN_SIZE)
     parser.add_argument("--width", type=size, default=713,
                         help="width of the example input (default: %(default)s)")
     parser.add_argument("--fixed-size", action="store_true",
@@ -93,7 +98,8 @@ def category_map_for(classes: int) -> str:
     maps = load_schema("category_maps")["maps"]
     names = [name for name, entry in maps.items() if len(entry["classes"]) == classes]
     if len(names) != 1:
-        sizes = ", ".join(f"{name} ({len(entry['classes'])})" for name, entry in sorted(maps.items()))
+        sizes = ", ".join(f"{name} ({len(entry['classes'])})"
+                          for name, entry in sorted(maps.items()))
         raise GeoprepError(f"no single category map has {classes} classes; maps: {sizes}")
     return names[0]
 
@@ -106,19 +112,22 @@ def preprocessing(classes: int) -> dict[str, object]:
 
 
 def untrained_model(layers: int, classes: int, seed: int) -> PSPNet:
-    """Random PSPNet: the release's initialization, BN parameters and statistics drawn within
-    10% of identity, and a small classifier (std 0.01).
+    """Random PSPNet: He-normal (fan-out) convs, as the release's ResNet initializes its
+    own; BN parameters and statistics within 10% of identity; a small classifier (std 0.01).
 
     Non-identity BN values make the check see them. Near-identity BN keeps the network well
-    conditioned (calibrated BN statistics make a random net chaotic: float32 rounding grows
-    to ~1e-3 of the logits), and the small classifier keeps the logits at a trained model's
-    scale (~10, not ~1e3), so that the absolute tolerance means what it means for one.
+    conditioned (BN statistics calibrated on random images make a random net chaotic: its
+    float32 rounding error is ~100x larger), and the small classifier keeps the logits at a
+    trained model's scale (~10-100, not ~1e3), so that the absolute tolerance means what it
+    means for one.
     """
     torch.manual_seed(seed)
     model = PSPNet(layers, classes)
     with torch.no_grad():
         for module in model.modules():
-            if isinstance(module, nn.BatchNorm2d):
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(module, nn.BatchNorm2d):
                 for tensor, center in ((module.weight, 1.0), (module.bias, 0.0),
                                        (module.running_mean, 0.0), (module.running_var, 1.0)):
                     tensor.uniform_(center - 0.1, center + 0.1)
@@ -142,7 +151,8 @@ def export_checked(model: PSPNet, preprocess: dict[str, object],
     Prints the max abs logit difference. A failed check leaves ``args.output`` as it was.
 
     Raises:
-        GeoprepError: the difference exceeds ``TOLERANCE``.
+        GeoprepError: onnxruntime cannot run the export, or the difference exceeds
+        ``TOLERANCE``.
     """
     output = args.output
     staging = output.with_name(f".{output.name}.unchecked.onnx")
@@ -150,9 +160,14 @@ def export_checked(model: PSPNet, preprocess: dict[str, object],
     try:
         export_onnx(model, example, staging, preprocess, dynamic_hw=not args.fixed_size)
         inputs = check_input(args)
-        difference = max_abs_difference(staging, model, inputs)
-        print(f"max |onnxruntime - torch| logit difference: {difference:.3g} on a "
-              f"{'x'.join(map(str, inputs.shape))} input (limit {TOLERANCE:g})")
+        shape = "x".join(map(str, inputs.shape))
+        try:
+            difference = max_abs_difference(staging, model, inputs)
+        except (Fail, InvalidArgument, RuntimeException) as error:
+            raise GeoprepError(f"ONNX check failed: onnxruntime cannot run the export on a "
+                               f"{shape} input ({error}); nothing written", output) from None
+        print(f"max |onnxruntime - torch| logit difference: {difference:.3g} on a {shape} "
+              f"input (limit {TOLERANCE:g})")
         if not difference <= TOLERANCE:
             raise GeoprepError(f"ONNX check failed: logits differ by {difference:.3g} > "
                                f"{TOLERANCE:g}; nothing written", output)

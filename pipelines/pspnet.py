@@ -17,8 +17,8 @@ checkpoints (``train_epoch_200.pth`` and the like) load with ``strict=True``:
   that checkpoints load strictly, never run by :meth:`PSPNet.forward`.
 
 The logits are upsampled bilinearly (``align_corners=True``) to the input size, as the
-release does at test time (where inputs are 8k+1 pixels and its output size equals the
-input's).
+release does at test time. The release takes 8k+1-pixel inputs only; other sizes are
+zero-padded to 8k+1 (see :meth:`PSPNet.forward`).
 """
 
 from __future__ import annotations
@@ -34,6 +34,8 @@ from torch import Tensor, nn
 from geoprep.errors import GeoprepError
 
 BINS = (1, 2, 3, 6)
+STRIDE = 8
+"""Output stride of the dilated backbone."""
 BLOCKS = {50: (3, 4, 6, 3), 101: (3, 4, 23, 3)}
 """Bottlenecks per stage for each supported depth."""
 PREFIX = "module."
@@ -117,13 +119,22 @@ class AdaptiveAvgPool(nn.Module):
         return rows @ x @ cols.transpose(0, 1)
 
 
+def padding_to_8k1(length: int) -> int:
+    """Pixels that make ``length`` a multiple of ``STRIDE`` plus one (0 if it is one).
+
+    Written so that torch.export can reason about a symbolic ``length`` (``(1 - n) % 8``
+    defeats its solver).
+    """
+    return (STRIDE - (length - 1) % STRIDE) % STRIDE
+
+
 def upsample(x: Tensor, size: Sequence[int]) -> Tensor:
     """Bilinear resize of (N, C, h, w) to (N, C, *size) with ``align_corners=True``."""
     return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
 
 
 class PPM(nn.Module):
-    """Pyramid pooling: (N, C, h, w) -> (N, 2C, h, w), the input and one C/len(bins) branch a bin."""
+    """Pyramid pooling: (N, C, h, w) -> (N, 2C, h, w), the input and a C/len(bins) branch a bin."""
 
     def __init__(self, channels: int, bins: Sequence[int] = BINS):
         super().__init__()
@@ -165,21 +176,20 @@ class PSPNet(nn.Module):
         self.ppm = PPM(2048)
         self.cls = head(4096, 512, classes)
         self.aux = head(1024, 256, classes)
-        self.init_weights()
-
-    def init_weights(self) -> None:
-        """The release's initialization: He-normal (fan-out) convs, BN scale 1 and shift 0."""
-        for module in self.modules():
-            if isinstance(module, nn.Conv2d):
-                nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(module, nn.BatchNorm2d):
-                nn.init.ones_(module.weight)
-                nn.init.zeros_(module.bias)
 
     def forward(self, image: Tensor) -> Tensor:
-        """(N, 3, H, W) -> (N, classes, H, W) logits."""
-        x = self.layer4(self.layer3(self.layer2(self.layer1(self.layer0(image)))))
-        return upsample(self.cls(self.ppm(x)), image.shape[-2:])
+        """(N, 3, H, W) -> (N, classes, H, W) logits.
+
+        The image is zero-padded (the mean colour, as the release pads its test crops)
+        bottom/right to 8k+1 pixels, the size the release requires, for which the
+        ``align_corners`` upsampling lines up with the input grid; the logits are cropped
+        back to H, W.
+        """
+        height, width = image.shape[-2:]
+        padded = F.pad(image, (0, padding_to_8k1(width), 0, padding_to_8k1(height)))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(self.layer0(padded)))))
+        logits = upsample(self.cls(self.ppm(x)), padded.shape[-2:])
+        return logits[..., :height, :width]
 
 
 def release_state_dict(checkpoint: object, path: str | Path | None = None) -> dict[str, Tensor]:

@@ -50,12 +50,23 @@ def dims(value_info: onnx.ValueInfoProto) -> list[str | int]:
 
 
 def release_checkpoint(model: torch.nn.Module, path: Path) -> Path:
-    """Save ``model`` as the release's train.py does: DataParallel keys, epoch, optimizer."""
+    """Save ``model`` as the release's train.py does: DataParallel keys, epoch, optimizer,
+    in the pre-zip format of the PyTorch versions it was trained with (1.0-1.4)."""
     wrapped = torch.nn.DataParallel(model)
     optimizer = torch.optim.SGD(wrapped.parameters(), lr=0.01, momentum=0.9, weight_decay=1e-4)
     torch.save({"epoch": 200, "state_dict": wrapped.state_dict(),
-                "optimizer": optimizer.state_dict()}, path)
+                "optimizer": optimizer.state_dict()}, path, _use_new_zipfile_serialization=False)
     return path
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Run torch single-threaded here: these tensors are tiny, and where the second core is
+    busy, torch's two-thread pool waits milliseconds per op (a forward: 1.2 s, not 0.07 s)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -85,9 +96,18 @@ def exported(tmp_path_factory) -> tuple[Path, int, str, str]:
     return path, status, out, err
 
 
+@pytest.fixture(scope="module")
+def fixed_export(checkpoint, tmp_path_factory) -> tuple[Path, int, str, str]:
+    """The CLI's fixed-size export of ``checkpoint``: (path, status, stdout, stderr)."""
+    path = tmp_path_factory.mktemp("fixed") / "fixed.onnx"
+    status, out, err = run_main([str(path), "--checkpoint", str(checkpoint), "--layers", "50",
+                                 "--height", "41", "--width", "49", "--fixed-size"])
+    return path, status, out, err
+
+
 # --- the model -------------------------------------------------------------------------
 
-@pytest.mark.parametrize("shape", [(1, 3, 33, 47), (1, 3, 40, 30)])
+@pytest.mark.parametrize("shape", [(1, 3, 17, 31), (2, 3, 24, 18)])
 def test_logits_have_the_input_size_at_output_stride_8(model, shape):
     features = []
     hook = model.layer4.register_forward_hook(lambda m, i, o: features.append(o.shape))
@@ -98,7 +118,16 @@ def test_logits_have_the_input_size_at_output_stride_8(model, shape):
         hook.remove()
     n, _, h, w = shape
     assert logits.shape == (n, 19, h, w)
-    assert features == [(n, 2048, (h - 1) // 8 + 1, (w - 1) // 8 + 1)]
+    # the input is padded to 8k+1 first: 17 -> 17, 31 -> 33, 24 -> 25, 18 -> 25
+    assert features == [(n, 2048, -(-(h - 1) // 8) + 1, -(-(w - 1) // 8) + 1)]
+
+
+def test_other_sizes_are_the_release_on_the_mean_padded_8k1_image(model):
+    assert [pspnet.padding_to_8k1(n) for n in (17, 18, 24, 25)] == [0, 7, 1, 0]
+    image = torch.randn(1, 3, 18, 24)
+    with torch.no_grad():
+        padded = model(F.pad(image, (0, 1, 0, 7)))  # zeros: the mean colour once normalized
+        torch.testing.assert_close(model(image), padded[..., :18, :24], rtol=0, atol=0)
 
 
 def test_state_dict_has_the_release_layout(model):
@@ -195,7 +224,8 @@ def test_export_is_one_file_with_symbolic_sizes(exported):
     assert [p.name for p in path.parent.iterdir()] == ["pspnet.onnx"]
     graph = onnx.load(str(path), load_external_data=False).graph
     assert not any(t.data_location == onnx.TensorProto.EXTERNAL for t in graph.initializer)
-    assert [i.name for i in graph.input] == ["image"] and [o.name for o in graph.output] == ["logits"]
+    assert [i.name for i in graph.input] == ["image"]
+    assert [o.name for o in graph.output] == ["logits"]
     image, logits = dims(graph.input[0]), dims(graph.output[0])
     assert image[1] == 3 and logits[1] == 19
     assert all(isinstance(d, str) and d for d in (image[0], image[2], image[3]))
@@ -222,10 +252,8 @@ def test_cli_prints_the_difference_and_warns_of_random_weights(exported):
     assert "wrote" in out and "MiB" in out
 
 
-def test_fixed_size_export_of_a_checkpoint(checkpoint, other_model, tmp_path):
-    path = tmp_path / "fixed.onnx"
-    status, out, err = run_main([str(path), "--checkpoint", str(checkpoint), "--layers", "50",
-                                 "--height", "41", "--width", "49", "--fixed-size"])
+def test_fixed_size_export_of_a_checkpoint(fixed_export, other_model):
+    path, status, out, err = fixed_export
     assert status == 0, err
     assert "RANDOM" not in err and "logit difference" in out and "1x3x41x49" in out
     graph = onnx.load(str(path)).graph
@@ -235,20 +263,22 @@ def test_fixed_size_export_of_a_checkpoint(checkpoint, other_model, tmp_path):
                                   other_model.cls[4].bias.detach().numpy())
 
 
-def test_failed_check_exits_nonzero_and_writes_nothing(exported, tmp_path, monkeypatch):
-    def export_the_seed_0_model(model, example, path, preprocess, dynamic_hw=True):
-        shutil.copy(exported[0], path)  # the wrong weights for --seed 1
-        return Path(path)
-
-    monkeypatch.setattr(export_pspnet, "export_onnx", export_the_seed_0_model)
+@pytest.mark.parametrize("source, complaint", [
+    ("exported", r"logits differ by \S+ > 0.001"),  # the seed-0 weights for --seed 1
+    ("fixed_export", r"onnxruntime cannot run the export on a 2x3x41x36 input"),  # 41x49 only
+], ids=["wrong-weights", "unrunnable"])
+def test_failed_check_exits_nonzero_and_writes_nothing(source, complaint, request, tmp_path,
+                                                       monkeypatch):
+    wrong = request.getfixturevalue(source)[0]
+    monkeypatch.setattr(export_pspnet, "export_onnx",
+                        lambda model, example, path, *args, **kwargs: shutil.copy(wrong, path))
     path = tmp_path / "pspnet.onnx"
     path.write_bytes(b"the previous model")
-    status, out, err = run_main([str(path), "--layers", "50", "--height", "33", "--width", "33",
-                                 "--seed", "1"])
+    status, _, err = run_main([str(path), "--layers", "50", "--height", "33", "--width", "33",
+                               "--seed", "1"])
     assert status == 1
-    difference = float(re.search(r"logit difference: (\S+)", out).group(1))
-    assert difference > 1e-3
-    assert f"error: {path}: ONNX check failed" in err and "nothing written" in err
+    assert re.search(f"error: {re.escape(str(path))}: ONNX check failed: {complaint}", err), err
+    assert "nothing written" in err
     assert path.read_bytes() == b"the previous model"
     assert [p.name for p in tmp_path.iterdir()] == ["pspnet.onnx"]
 
