@@ -6,7 +6,7 @@ geoprep also decodes PNGs, preprocesses, upsamples, takes the argmax, maps categ
 and encodes/writes masks (in threads, overlapped with the model). Prints frames/s of
 both, geoprep's overhead (goal <= 10%), and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx] [--frames 24] [--batch 4]
-Default model: geoprep/models/demo_segmenter.onnx.
+Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
 """
 
 from __future__ import annotations
@@ -19,12 +19,23 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+def small_model(path: Path) -> Path:
+    """Export a small fully-convolutional 19-class net (random weights) to ``path``."""
+    import torch
+
+    from geoprep.segment.onnx_export import export_onnx
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Conv2d(3, 16, 3, stride=2, padding=1), torch.nn.ReLU(),
+        torch.nn.Conv2d(16, 32, 3, stride=2, padding=1), torch.nn.ReLU(),
+        torch.nn.Conv2d(32, 32, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(32, 19, 1))
+    return export_onnx(net, torch.randn(1, 3, 64, 64), path, {"pad_multiple": 4})
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, default=REPO / "geoprep/models/demo_segmenter.onnx")
+    parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--threads", type=int, default=0)
@@ -36,6 +47,8 @@ def main() -> None:
     from geoprep.stages.synth import run_synth
 
     work = Path(tempfile.mkdtemp())
+    if args.model is None:
+        args.model = small_model(work / "small.onnx")
     synth = run_synth(work / "raw", frames=args.frames, seed=11, progress=False)
     model = load_model(args.model, threads=args.threads)
     images = [cv2.imread(str(p)) for p in sorted((synth.drive_dir / "image_02/data").glob("*.png"))]

@@ -246,8 +246,7 @@ def segment(
     model: Annotated[Path, typer.Option(
         help="Segmentation model, ONNX: one float32 input (N, 3, H, W) with fixed or "
              "dynamic H, W; output (N, C, h, w) logits or probabilities, h <= H, w <= W. "
-             "`pipelines/export_pspnet.py` exports PSPNet; the project's demo model is "
-             "`geoprep/models/demo_segmenter.onnx`.", show_default=False)] = ...,
+             "`pipelines/export_pspnet.py` exports PSPNet.", show_default=False)] = ...,
     camera: Annotated[CameraChoice, typer.Option(
         help="Which images: 2 (image_02), 3 (image_03) or both.")] = CameraChoice.left,
     batch: Annotated[int, typer.Option(min=1, help="Frames per session.run.")] = 4,
