@@ -1,0 +1,75 @@
+"""Shared pieces of the command line: the Typer app, common options, error mapping.
+
+Exit codes: 0 ok, 1 failed (bad input or a failed stage), 2 bad usage.
+"""
+
+from __future__ import annotations
+
+import functools
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Callable, TypeVar
+
+import typer
+
+from geoprep.errors import GeoprepError
+
+app = typer.Typer(
+    name="geoprep",
+    help="Data preparation for geo-supervised depth prediction on KITTI: gravity in the "
+         "camera frame from OXTS, synthetic KITTI drives with known truth, and (in later "
+         "stages) depth ground truth, semantic masks and training shards.",
+    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+F = TypeVar("F", bound=Callable[..., None])
+
+WorkdirOpt = Annotated[Path | None, typer.Option(
+    "--workdir", "-w", envvar="GEOPREP_WORKDIR", show_default="./geoprep-work",
+    help="Folder holding every stage's outputs (gravity.parquet, depth/, masks/, shards/) "
+         "and geoprep.json, which records the raw root for later stages.")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+
+
+class OnErrorChoice(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+class CameraChoice(str, Enum):
+    left = "2"
+    right = "3"
+    both = "both"
+
+
+@app.callback()
+def _group() -> None:
+    """Staged CLIs over a shared --workdir; run `geoprep COMMAND --help` for each."""
+
+
+def handles_errors(command: F) -> F:
+    """Print a GeoprepError as one line on stderr and exit with status 1."""
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except GeoprepError as error:
+            typer.echo(f"error: {error}", err=True)
+            raise typer.Exit(1) from None
+    return wrapper  # type: ignore[return-value]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"1242x375"`` -> (1242, 375); raises typer.BadParameter otherwise."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WIDTHxHEIGHT such as 1242x375, got {text!r}") from None
+    return width, height
+
+
+def cameras_of(choice: CameraChoice) -> tuple[int, ...]:
+    """``--camera`` -> camera numbers: (2,), (3,) or (2, 3)."""
+    return (2, 3) if choice is CameraChoice.both else (int(choice.value),)

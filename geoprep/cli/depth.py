@@ -1,0 +1,98 @@
+"""``geoprep depth``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, WorkdirOpt, app, cameras_of,
+                            handles_errors)
+
+@app.command()
+@handles_errors
+def depth(
+    raw: Annotated[Path | None, typer.Argument(
+        help="KITTI raw root (as for `geoprep gravity`). Default: the root recorded in the "
+             "workdir.", show_default=False)] = None,
+    camera: Annotated[CameraChoice, typer.Option(
+        help="Rectified camera(s) to project into: 2 (left colour, image_02), 3 (right, "
+             "image_03) or both.")] = CameraChoice.left,
+    split: Annotated[Path | None, typer.Option(
+        help="Only the samples of a split file (`2011_09_26/2011_09_26_drive_0002_sync "
+             "0000000069 l` lines; l = image_02, r = image_03); --camera is then ignored "
+             "in favour of each sample's side.", show_default=False)] = None,
+    frames: Annotated[str | None, typer.Option(
+        help="Only these frame numbers of every drive, e.g. `0-99,120`.",
+        show_default=False)] = None,
+    legacy_eigen: Annotated[bool, typer.Option(
+        "--legacy-eigen",
+        help="Reproduce the historical Eigen-split ground truth behind published numbers: "
+             "depth = the point's LiDAR x (monodepth2's vel_depth=True), no motion "
+             "compensation. Written to `proj_depth/velodyne_raw_legacy_eigen/`. Default: "
+             "camera-z depth, as KITTI's own projected depth.")] = False,
+    deskew: Annotated[bool, typer.Option(
+        "--deskew/--no-deskew",
+        help="Motion-compensate each rolling scan to the camera trigger time with the "
+             "frame's OXTS velocity and angular rate (on by default; drives without OXTS "
+             "fall back to none, with a warning).")] = True,
+    min_depth: Annotated[float, typer.Option(
+        min=0.0, help="Drop points closer than this camera z (m).")] = 0.1,
+    preview: Annotated[int, typer.Option(
+        min=0, help="Write N colour-mapped depth-over-image previews per drive and camera "
+                    "to `<workdir>/previews/depth/`.")] = 0,
+    workers: Annotated[int, typer.Option(
+        min=0, help="Processes projecting frames in parallel; 0 = one per CPU core.")] = 0,
+    force: Annotated[bool, typer.Option(
+        "--force", help="Rewrite frames already written (default: resume, skipping "
+                        "them).")] = False,
+    on_error: Annotated[OnErrorChoice, typer.Option(
+        help="fail: stop at the first bad scan (maps already written stay; a re-run "
+             "resumes). skip: leave the frame out and record it in `depth/report.json` and "
+             "the summary.")] = OnErrorChoice.fail,
+    export_eval: Annotated[tuple[Path, Path] | None, typer.Option(
+        metavar="SPLIT_FILE OUT",
+        help="Instead of PNGs, write the evaluation ground truth of a split file as one "
+             "compressed .npz at OUT (keys `samples` and `depth_00000`..., float32 maps at "
+             "native size, loadable with allow_pickle=False).", show_default=False)] = None,
+    workdir: WorkdirOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Velodyne scans -> sparse depth ground truth, in KITTI's own layout and convention.
+
+    Writes `<workdir>/depth/<drive>/proj_depth/velodyne_raw/image_0X/<frame>.png`: uint16,
+    depth * 256, 0 = no measurement, at the camera's native S_rect size. A point lands at
+    (round(u), round(v)) of `P_rect_0X R_rect_00 T_cam0_velo X`; points with camera z
+    below --min-depth are dropped; the nearest point wins a pixel.
+    """
+    from geoprep.kitti.splits import read_split
+    from geoprep.stages.depth import DepthOptions, export_eval as export, format_summary
+    from geoprep.stages.depth import parse_frames, run_depth
+    from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
+
+    wd = workdir_path(workdir)
+    root = resolve_raw_root(raw, wd)
+    cameras = cameras_of(camera)
+    if split is not None or export_eval is not None:
+        cameras = (2, 3)
+    options = DepthOptions(cameras=cameras, deskew=deskew, legacy_eigen=legacy_eigen,
+                           min_depth=min_depth, preview=preview, workers=workers,
+                           force=force, on_error=on_error.value)
+    if export_eval is not None:
+        split_file, out = export_eval
+        count, skipped = export(read_split(split_file), out, root, options,
+                                progress=not quiet)
+        typer.echo(f"export-eval: {count} sample(s) of {split_file} -> {out}"
+                   + (f"; skipped {len(skipped)}" if skipped else ""))
+        for s in skipped[:10]:
+            typer.echo(f"  skipped {s.path}: {s.reason}")
+        return
+    try:
+        chosen = parse_frames(frames) if frames else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--frames") from None
+    summary = run_depth(root, wd, options, frames=chosen,
+                        samples=read_split(split) if split else None, progress=not quiet)
+    record_raw_root(wd, root)
+    typer.echo(format_summary(summary))
