@@ -35,12 +35,19 @@ def load_schema(name: str) -> dict[str, Any]:
 
 
 def _arrow_type(spec: str) -> pa.DataType:
+    """``float64``, ``fixed_size_list<T>[k]``, ``list<T>`` or ``struct<a: T, b: U>``."""
     if spec.startswith("fixed_size_list<") and spec.endswith("]"):
         inner, size = spec[len("fixed_size_list<"):].split(">[")
         return pa.list_(_arrow_type(inner), int(size[:-1]))
+    if spec.startswith("list<") and spec.endswith(">"):
+        return pa.list_(_arrow_type(spec[len("list<"):-1]))
+    if spec.startswith("struct<") and spec.endswith(">"):
+        members = (m.split(":") for m in spec[len("struct<"):-1].split(","))
+        return pa.struct([(name.strip(), _arrow_type(kind.strip())) for name, kind in members])
     simple = {"string": pa.string(), "float64": pa.float64(), "float32": pa.float32(),
               "int64": pa.int64(), "int32": pa.int32(), "int16": pa.int16(),
-              "int8": pa.int8(), "uint8": pa.uint8(), "bool": pa.bool_(), "binary": pa.binary()}
+              "int8": pa.int8(), "uint8": pa.uint8(), "uint16": pa.uint16(),
+              "uint32": pa.uint32(), "bool": pa.bool_(), "binary": pa.binary()}
     if spec not in simple:
         raise GeoprepError(f"unknown column type {spec!r}", schema_dir())
     return simple[spec]
