@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from geoprep.cli import app
 from geoprep.errors import GeoprepError
 from geoprep.segment.categories import VOID, category_map, map_names
-from geoprep.segment.inference import predict_logits, resize_maps
+from geoprep.segment.inference import (argmax_channels, classes_from_logits, predict_coarse,
+                                       predict_logits, resize_maps)
 from geoprep.segment.model import load_model
 from geoprep.segment.preprocess import Preprocess, to_input
 from geoprep.stages.segment import mask_path
@@ -93,6 +94,26 @@ def test_masks_of_a_known_model_are_exact(tmp_path, pool):
     np.testing.assert_array_equal(classes, expected)
     categories = model.categories.to_categories(classes.astype(np.uint8))
     assert set(np.unique(categories)) == {2, 5, 6}  # vehicle, nature, sky
+
+
+def test_argmax_channels_equals_numpy_including_ties():
+    rng = np.random.default_rng(3)
+    logits = rng.integers(0, 4, (19, 37, 53)).astype(np.float32)  # many ties
+    np.testing.assert_array_equal(argmax_channels(logits), logits.argmax(0))
+    logits = rng.standard_normal((7, 20, 30)).astype(np.float32)
+    np.testing.assert_array_equal(argmax_channels(logits), logits.argmax(0))
+
+
+def test_coarse_logits_upsampled_in_the_workers_give_the_direct_classes(tmp_path):
+    """What ``geoprep segment`` does in its threads equals argmax of the full logits."""
+    model = load_model(onnx_models.colour_classes(tmp_path / "c.onnx", pool=8),
+                       overrides={"pad_multiple": 8})
+    image, _ = _regions(height=61, width=93)
+    batch = to_input(image[None], model.preprocess)
+    coarse, padded = predict_coarse(model, batch)
+    assert padded == (64, 96) and coarse.shape == (1, 19, 8, 12)
+    np.testing.assert_array_equal(classes_from_logits(coarse[0], padded, (61, 93)),
+                                  predict_logits(model, batch).argmax(1)[0])
 
 
 def test_fixed_size_model_slide_and_resize_paths_agree_with_a_direct_reference(tmp_path):

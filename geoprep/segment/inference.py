@@ -1,6 +1,10 @@
 """Running a segmentation model on frames of any size: dynamic models whole (padded),
 fixed-size models by sliding-window crops (overlap averaged in logit space) or by
-resizing; logits upsampled bilinearly to the input size before the argmax."""
+resizing; logits upsampled bilinearly to the input size before the argmax.
+
+:func:`predict_coarse` returns what the model gave before upsampling, so that
+``geoprep segment`` can upsample and take the argmax (:func:`classes_from_logits`) in
+worker threads while the next batch runs."""
 
 from __future__ import annotations
 
@@ -45,7 +49,7 @@ def _as_logits(output: np.ndarray, model: SegModel) -> np.ndarray:
 
 
 def run_model(model: SegModel, batch: np.ndarray) -> np.ndarray:
-    """``session.run``: (N, 3, H, W) input -> (N, C, H, W) logits at the input size
+    """``session.run``: (N, 3, H, W) input -> (N, C, h, w) logits, h <= H and w <= W
     (in chunks of the model's fixed batch size, if it has one)."""
     step = model.fixed_batch or batch.shape[0]
     output = np.concatenate([
@@ -56,7 +60,40 @@ def run_model(model: SegModel, batch: np.ndarray) -> np.ndarray:
     if logits.shape[2] > height or logits.shape[3] > width:
         raise GeoprepError(f"model output {logits.shape[2:]} is larger than its input "
                            f"{(height, width)}", model.path)
-    return np.stack([resize_maps(item, (height, width)) for item in logits])
+    return logits
+
+
+def run_upsampled(model: SegModel, batch: np.ndarray) -> np.ndarray:
+    """:func:`run_model` with the logits upsampled to the input: (N, 3, H, W) -> (N, C, H, W)."""
+    return np.stack([resize_maps(item, batch.shape[2:]) for item in run_model(model, batch)])
+
+
+def argmax_channels(logits: np.ndarray) -> np.ndarray:
+    """(C, H, W) -> (H, W) uint8 index of the largest channel, the first on ties (as
+    ``np.argmax(axis=0)``, which is slower here: it reduces across strided memory)."""
+    if logits.shape[0] > 256:
+        raise ValueError(f"{logits.shape[0]} channels do not fit uint8 class ids")
+    best = logits[0].copy()
+    index = np.zeros(logits.shape[1:], dtype=np.uint8)
+    better = np.empty(logits.shape[1:], dtype=bool)
+    for channel in range(1, logits.shape[0]):
+        np.greater(logits[channel], best, out=better)
+        np.maximum(best, logits[channel], out=best)
+        np.copyto(index, channel, where=better)
+    return index
+
+
+def upsample_logits(logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int]
+                    ) -> np.ndarray:
+    """(C, h, w) model logits -> (C, H, W): upsampled to the ``padded`` input size the
+    model saw, then cropped to the frame's ``size`` (H, W)."""
+    return resize_maps(logits, padded)[:, :size[0], :size[1]]
+
+
+def classes_from_logits(logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int]
+                        ) -> np.ndarray:
+    """(C, h, w) model logits -> (H, W) uint8 class ids (see :func:`upsample_logits`)."""
+    return argmax_channels(upsample_logits(logits, padded, size))
 
 
 def crop_origins(length: int, crop: int) -> list[int]:
@@ -81,7 +118,7 @@ def slide(model: SegModel, batch: np.ndarray, crop: tuple[int, int]) -> np.ndarr
     count = np.zeros(padded.shape[2:], dtype=np.float32)
     for y in crop_origins(padded.shape[2], ch):
         for x in crop_origins(padded.shape[3], cw):
-            logits = run_model(model, np.ascontiguousarray(padded[:, :, y:y + ch, x:x + cw]))
+            logits = run_upsampled(model, np.ascontiguousarray(padded[:, :, y:y + ch, x:x + cw]))
             if total is None:
                 total = np.zeros((n, logits.shape[1], *padded.shape[2:]), dtype=np.float32)
             total[:, :, y:y + ch, x:x + cw] += logits
@@ -93,23 +130,24 @@ def resize_through(model: SegModel, batch: np.ndarray, size: tuple[int, int]) ->
     """Resize (N, 3, H, W) to the model's ``size``, run, resize the logits back."""
     height, width = batch.shape[2:]
     resized = np.stack([resize_maps(item, size) for item in batch])
-    logits = run_model(model, resized)
-    return np.stack([resize_maps(item, (height, width)) for item in logits])
+    return np.stack([resize_maps(item, (height, width)) for item in run_upsampled(model, resized)])
+
+
+def predict_coarse(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "slide"
+                   ) -> tuple[np.ndarray, tuple[int, int]]:
+    """Logits before upsampling for a (N, 3, H, W) float32 batch: (N, C, h, w) and the
+    (H', W') they cover: a dynamic model's padded input, or (H, W) for fixed-size models
+    (whose crops are upsampled and merged here)."""
+    if model.fixed_size is None:
+        padded = pad_to_multiple(batch, model.preprocess.pad_multiple)
+        return run_model(model, padded), padded.shape[2:]
+    if fixed_mode == "slide":
+        return slide(model, batch, model.fixed_size), batch.shape[2:]
+    return resize_through(model, batch, model.fixed_size), batch.shape[2:]
 
 
 def predict_logits(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "slide"
                    ) -> np.ndarray:
     """Logits at full input size for a (N, 3, H, W) float32 batch -> (N, C, H, W)."""
-    height, width = batch.shape[2:]
-    if model.fixed_size is None:
-        logits = run_model(model, pad_to_multiple(batch, model.preprocess.pad_multiple))
-        return logits[:, :, :height, :width]
-    if fixed_mode == "slide":
-        return slide(model, batch, model.fixed_size)
-    return resize_through(model, batch, model.fixed_size)
-
-
-def predict_classes(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "slide"
-                    ) -> np.ndarray:
-    """(N, 3, H, W) model input -> (N, H, W) uint8 class ids (argmax of the logits)."""
-    return predict_logits(model, batch, fixed_mode).argmax(axis=1).astype(np.uint8)
+    logits, padded = predict_coarse(model, batch, fixed_mode)
+    return np.stack([upsample_logits(item, padded, batch.shape[2:]) for item in logits])

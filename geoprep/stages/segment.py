@@ -26,7 +26,7 @@ from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.kitti.discovery import find_drives
 from geoprep.segment.categories import VOID, CategoryMap
-from geoprep.segment.inference import FixedMode, predict_logits
+from geoprep.segment.inference import FixedMode, classes_from_logits, predict_coarse
 from geoprep.segment.model import SegModel, load_model
 from geoprep.segment.preprocess import to_input
 
@@ -95,14 +95,15 @@ def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] |
     return tensor, decoded - start, time.perf_counter() - decoded
 
 
-def finish(item: Item, logits: np.ndarray, categories: CategoryMap
-           ) -> tuple[np.ndarray, float, float]:
-    """Argmax, category lookup and atomic PNG writes of one frame (worker thread).
+def finish(item: Item, logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int],
+           categories: CategoryMap) -> tuple[np.ndarray, float, float]:
+    """Upsampling, argmax, category lookup and atomic PNG writes of one frame (worker
+    thread); (C, h, w) ``logits`` cover the ``padded`` input of a (H, W) ``size`` frame.
 
     Returns the (256,) category pixel counts, postprocess and encode seconds.
     """
     start = time.perf_counter()
-    classes = logits.argmax(axis=0).astype(np.uint8)
+    classes = classes_from_logits(logits, padded, size)
     mask = categories.to_categories(classes)
     counts = np.bincount(mask.ravel(), minlength=256)
     encoded = time.perf_counter()
@@ -174,9 +175,11 @@ def process(items: list[Item], model: SegModel, options: SegmentOptions, progres
                 tally.seconds["preprocess"] += result[2]
             for run in _same_size_runs(loaded):
                 start = time.perf_counter()
-                logits = predict_logits(model, np.stack([t for _, t in run]), options.fixed_mode)
+                batch = np.stack([t for _, t in run])
+                logits, padded = predict_coarse(model, batch, options.fixed_mode)
                 tally.add("run", start)
-                finishing += [(item.drive, pool.submit(finish, item, logit, model.categories))
+                finishing += [(item.drive, pool.submit(finish, item, logit, padded,
+                                                       batch.shape[2:], model.categories))
                               for (item, _), logit in zip(run, logits)]
                 tally.frames += len(run)
             bar.update(len(chunk))
