@@ -50,3 +50,39 @@ def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     k = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+def textured_planes(K: np.ndarray, height: int, width: int, planes: list[tuple[np.ndarray, float]],
+                    R_wc: np.ndarray | None = None, t_wc: np.ndarray | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render the nearest of several world planes n.X = c from a camera at pose (R_wc, t_wc).
+
+    A pixel's world ray is t_wc + lam R_wc K^-1 [u, v, 1], and lam is its camera-z depth.
+    The texture is a smooth function of the world point (periods of metres), so every view
+    of a surface agrees. Returns (H, W) depth (m), (H, W, 3) float image in [0, 1] and
+    (H, W) int index of the plane seen (-1 where none).
+    """
+    R_wc = np.eye(3) if R_wc is None else R_wc
+    t_wc = np.zeros(3) if t_wc is None else np.asarray(t_wc, dtype=np.float64)
+    dirs = rays(K, height, width) @ R_wc.T
+    best = np.full((height, width), np.inf)
+    which = np.full((height, width), -1)
+    for i, (normal, offset) in enumerate(planes):
+        facing = dirs @ normal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = (offset - normal @ t_wc) / facing
+        hit = (np.abs(facing) > 1e-9) & (lam > 1e-6) & (lam < best)
+        best = np.where(hit, lam, best)
+        which = np.where(hit, i, which)
+    depth = np.where(which >= 0, best, 1.0)
+    X = t_wc + depth[..., None] * dirs
+    phases = np.array([0.0, 2.1, 4.2])
+    image = (0.5 + 0.2 * np.sin(3.1 * X[..., :1] + 1.3 * X[..., 2:] + phases)
+             + 0.2 * np.sin(2.3 * X[..., 1:2] - 0.7 * X[..., 2:] + 1.7 * X[..., :1] + 2 * phases))
+    return depth, np.clip(image, 0.0, 1.0), which
+
+
+def street(camera_height: float = 1.65, wall_depth: float = 15.0) -> list[tuple[np.ndarray, float]]:
+    """A road plane (y = camera_height, y down) and a wall facing the camera at z =
+    wall_depth, in the frame of a level camera at the origin."""
+    return [(np.array([0.0, 1.0, 0.0]), camera_height), (np.array([0.0, 0.0, 1.0]), wall_depth)]
