@@ -1,0 +1,108 @@
+"""Image bytes in shards: copy native PNGs, or resize once and encode; decode back.
+
+Codecs (``geoprep.image_codec`` in the shard metadata): ``png`` (native: KITTI's own
+PNG bytes; resized: 8-bit RGB PNG), ``jpeg`` (RGB, quality :data:`JPEG_QUALITY`) and
+``raw`` (uint8 RGB, row-major (H, W, 3), no header: the size is the record's
+``image_size``). ``raw`` is the default for resized shards: decoding is a memory copy
+(at 640x192: ~0.01 ms against ~4 ms for PNG and ~0.8 ms for JPEG q95, which is also
+lossy), at 1.5x the bytes of PNG (see ``benchmarks/bench_codec.py``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geoprep.errors import GeoprepError
+from geoprep.io.png_check import read_png_checked
+from geoprep.shards.schema import Codec
+
+JPEG_QUALITY = 95
+
+
+def _decode_png(data: bytes, path: str | Path, flags: int) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if image is None:
+        raise GeoprepError("PNG not decodable", path)
+    return image
+
+
+def _encode(image: np.ndarray, codec: Codec) -> bytes:
+    """PNG/JPEG bytes of a BGR (H, W, 3) or (H, W) uint8 image (OpenCV order)."""
+    if codec == "jpeg":
+        ok, out = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    else:
+        ok, out = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise GeoprepError(f"{codec} encoding failed")
+    return out.tobytes()
+
+
+def stored_image(path: str | Path, native_size: tuple[int, int],
+                 resize: tuple[int, int] | None, codec: Codec) -> bytes:
+    """The bytes to store for a KITTI colour PNG at ``path``.
+
+    Native (``resize`` None): the file's bytes, unchanged, after a structure and CRC
+    check and a size check against ``native_size`` (W, H). Resized: decoded, resized
+    once with ``cv2.INTER_AREA`` to ``resize`` (W, H), encoded with ``codec``.
+
+    Raises:
+        GeoprepError: missing, corrupt or wrongly sized image (names the file).
+    """
+    data = read_png_checked(path, native_size, 3, "image")
+    if resize is None:
+        return data
+    image = cv2.resize(_decode_png(data, path, cv2.IMREAD_COLOR), resize,
+                       interpolation=cv2.INTER_AREA)
+    if codec == "raw":
+        return np.ascontiguousarray(image[..., ::-1]).tobytes()
+    return _encode(image, codec)
+
+
+def stored_mask(path: str | Path, image_size: tuple[int, int], resize: tuple[int, int] | None
+                ) -> bytes:
+    """The bytes to store for a category mask PNG: the file itself at native size, or
+    resized to ``resize`` with centre-aligned nearest neighbour (``INTER_NEAREST_EXACT``)
+    and re-encoded as PNG.
+
+    Raises:
+        GeoprepError: missing, corrupt, or not an 8-bit single-channel PNG of the image size.
+    """
+    data = read_png_checked(path, image_size, 1, "mask")
+    if resize is None:
+        return data
+    mask = _decode_png(data, path, cv2.IMREAD_UNCHANGED)
+    return _encode(cv2.resize(mask, resize, interpolation=cv2.INTER_NEAREST_EXACT), "png")
+
+
+def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
+                 where: str | Path = "") -> np.ndarray:
+    """(H, W, 3) uint8 RGB from stored image bytes; ``size`` is the record's (W, H).
+
+    Raises:
+        GeoprepError: undecodable bytes, or a decoded size other than ``size``.
+    """
+    width, height = size
+    if codec == "raw":
+        if len(data) != width * height * 3:
+            raise GeoprepError(f"raw image has {len(data)} bytes, expected {width}x{height}x3",
+                               where)
+        return np.frombuffer(data, np.uint8).reshape(height, width, 3)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise GeoprepError(f"{codec} image not decodable", where)
+    if image.shape[:2] != (height, width):
+        raise GeoprepError(f"image decodes to {image.shape[1]}x{image.shape[0]}, record says "
+                           f"{width}x{height}", where)
+    return image[..., ::-1]
+
+
+def decode_mask(data: bytes, size: tuple[int, int], where: str | Path = "") -> np.ndarray:
+    """(H, W) uint8 category ids from stored mask PNG bytes of ``size`` (W, H)."""
+    mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if mask is None or mask.ndim != 2 or mask.shape != (size[1], size[0]):
+        raise GeoprepError(f"mask not decodable as {size[0]}x{size[1]} single-channel PNG",
+                           where)
+    return mask

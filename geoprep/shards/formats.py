@@ -1,0 +1,196 @@
+"""Shard files: streaming Parquet and HDF5 writers with fixed, timestamp-free options,
+and an HDF5 -> Arrow reader that returns the same table as the Parquet file.
+
+Both writers take Arrow tables (batches of records) and append them, so a shard is
+never held in memory whole. Equal inputs give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+import h5py
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from geoprep.shards.schema import KEY_RECORD_SCHEMA, record_document, record_schema, validate_hdf5
+
+Format = Literal["parquet", "hdf5"]
+FORMATS: tuple[str, ...] = ("parquet", "hdf5")
+SUFFIX = {"parquet": ".parquet", "hdf5": ".h5"}
+IDENTITY = ("date", "drive", "frame", "side", "split")
+HDF5_CHUNK_ROWS = 16
+
+
+def _parquet_options(schema: pa.Schema) -> dict:
+    """Fixed writer options: images stored uncompressed when already compressed (png,
+    jpeg), zstd level 1 elsewhere; statistics and dictionaries only on identity columns."""
+    codec = schema.metadata[b"geoprep.image_codec"].decode()
+    compression = {}
+    for field in schema:
+        paths = ([f"{field.name}.{m.name}" for m in field.type]
+                 if pa.types.is_struct(field.type) else [field.name])
+        for path in paths:
+            encoded = path.endswith(".bytes") and (path.startswith("mask") or codec != "raw")
+            compression[path] = "none" if encoded else "zstd"
+    return {"compression": compression, "compression_level": None,
+            "use_dictionary": ["date", "drive", "side", "split"],
+            "write_statistics": list(IDENTITY), "version": "2.6",
+            "data_page_size": 1 << 20, "store_schema": True}
+
+
+class ParquetShard:
+    """Append record batches to one Parquet file (one row group per batch)."""
+
+    def __init__(self, path: Path, schema: pa.Schema):
+        options = _parquet_options(schema)
+        options.pop("compression_level")
+        self._writer = pq.ParquetWriter(path, schema, **options)
+
+    def write(self, table: pa.Table) -> None:
+        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+def _hdf5_dtype(kind: pa.DataType):
+    if pa.types.is_string(kind):
+        return h5py.string_dtype("utf-8"), ()
+    if pa.types.is_binary(kind):
+        return h5py.vlen_dtype(np.uint8), ()
+    if pa.types.is_list(kind):
+        return h5py.vlen_dtype(kind.value_type.to_pandas_dtype()), ()
+    if pa.types.is_fixed_size_list(kind):
+        return kind.value_type.to_pandas_dtype(), (kind.list_size,)
+    return kind.to_pandas_dtype(), ()
+
+
+def _leaf_types(schema: pa.Schema) -> dict[str, pa.DataType]:
+    """HDF5 dataset path -> Arrow type of the values it holds."""
+    out: dict[str, pa.DataType] = {}
+    for field in schema:
+        if pa.types.is_struct(field.type):
+            out.update({f"{field.name}/{m.name}": m.type for m in field.type})
+        else:
+            out[field.name] = field.type
+        if field.nullable:
+            out[f"valid/{field.name}"] = pa.bool_()
+    return out
+
+
+def _group(file: h5py.File, name: str) -> None:
+    """Create group ``name`` without modification times (h5py offers no flag for it)."""
+    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
+    gcpl.set_obj_track_times(False)
+    gcpl.set_link_creation_order(h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED)
+    h5py.h5g.create(file.id, name.encode(), gcpl=gcpl)
+
+
+def _hdf5_values(column: pa.ChunkedArray | pa.Array, kind: pa.DataType) -> np.ndarray:
+    """Numpy values of one leaf column for h5py (nulls as empty / NaN / zero)."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if pa.types.is_string(kind):
+        return np.array([v or "" for v in array.to_pylist()], dtype=object)
+    out = np.empty(len(array), dtype=object)
+    if pa.types.is_binary(kind):
+        for i, v in enumerate(array.to_pylist()):
+            out[i] = np.frombuffer(v or b"", np.uint8)
+        return out
+    if pa.types.is_list(kind):
+        offsets = array.offsets.to_numpy()
+        offsets = offsets - offsets[0]
+        flat = array.flatten().to_numpy(zero_copy_only=False)
+        for i in range(len(array)):
+            out[i] = flat[offsets[i]:offsets[i + 1]]
+        return out
+    if pa.types.is_fixed_size_list(kind):
+        flat = array.fill_null([np.nan] * kind.list_size) if array.null_count else array
+        return flat.flatten().to_numpy(zero_copy_only=False).reshape(len(array), kind.list_size)
+    return array.to_numpy(zero_copy_only=False)
+
+
+class Hdf5Shard:
+    """Append record batches to one HDF5 file in the layout of ``schemas/shard_record.json``."""
+
+    def __init__(self, path: Path, schema: pa.Schema):
+        self._file = h5py.File(path, "w", track_order=True, libver=("earliest", "v110"))
+        self._leaves = _leaf_types(schema)
+        for key, value in schema.metadata.items():
+            self._file.attrs[key.decode()] = value.decode()
+        self._file.attrs[KEY_RECORD_SCHEMA] = json.dumps(record_document(), sort_keys=True)
+        for path, kind in self._leaves.items():
+            group = path.rpartition("/")[0]
+            if group and group not in self._file:
+                _group(self._file, group)
+            dtype, tail = _hdf5_dtype(kind)
+            self._file.create_dataset(path, shape=(0, *tail), maxshape=(None, *tail),
+                                      chunks=(HDF5_CHUNK_ROWS, *tail), dtype=dtype,
+                                      track_times=False)
+        self._rows = 0
+
+    def write(self, table: pa.Table) -> None:
+        n = table.num_rows
+        for path, kind in self._leaves.items():
+            if path.startswith("valid/"):
+                values = table.column(path[len("valid/"):]).is_valid().to_numpy(
+                    zero_copy_only=False)
+            else:
+                field, _, member = path.partition("/")
+                column = table.column(field).combine_chunks()
+                if member:
+                    column = column.field(member)
+                values = _hdf5_values(column, kind)
+            dataset = self._file[path]
+            dataset.resize(self._rows + n, axis=0)
+            dataset[self._rows:self._rows + n] = values
+        self._rows += n
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_hdf5_table(path: str | Path) -> pa.Table:
+    """The Arrow table of an HDF5 shard: equal to ``pq.read_table`` of its Parquet twin.
+
+    Raises:
+        GeoprepError: the file does not match the record schema (version, datasets).
+    """
+    with h5py.File(path, "r") as f:
+        codec, mode, n = validate_hdf5(f, path)
+        schema = record_schema(codec, mode)
+        columns = []
+        for field in schema:
+            valid = f[f"valid/{field.name}"][:] if field.nullable else None
+            mask = None if valid is None else pa.array(~valid)
+            if pa.types.is_struct(field.type):
+                members = [_arrow_leaf(f[f"{field.name}/{m.name}"], m.type) for m in field.type]
+                columns.append(pa.StructArray.from_arrays(
+                    members, fields=list(field.type), mask=mask))
+            else:
+                columns.append(_arrow_leaf(f[field.name], field.type, mask))
+        return pa.Table.from_arrays(columns, schema=schema)
+
+
+def _arrow_leaf(dataset: h5py.Dataset, kind: pa.DataType, mask: pa.Array | None = None
+                ) -> pa.Array:
+    values = dataset[:]
+    if pa.types.is_string(kind):
+        return pa.array([v.decode("utf-8") for v in values], kind, mask=mask)
+    if pa.types.is_binary(kind):
+        return pa.array([v.tobytes() for v in values], kind, mask=mask)
+    if pa.types.is_list(kind):
+        lengths = np.array([v.size for v in values], dtype=np.int64)
+        offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
+        flat = np.concatenate(list(values)) if len(values) else np.zeros(0)
+        return pa.ListArray.from_arrays(offsets, pa.array(flat, kind.value_type), mask=mask)
+    if pa.types.is_fixed_size_list(kind):
+        array = pa.FixedSizeListArray.from_arrays(pa.array(values.ravel(), kind.value_type),
+                                                  kind.list_size)
+        if mask is None:
+            return array
+        return pa.FixedSizeListArray.from_arrays(array.values, kind.list_size, mask=mask)
+    return pa.array(values, kind, mask=mask)

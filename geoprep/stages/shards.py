@@ -1,0 +1,569 @@
+"""Stage ``geoprep build-shards``: join every stage's output per sample into training
+shards (Parquet and/or HDF5), with a manifest written last.
+
+Planning runs in the main process (split selection, leakage guard, drive interleaving,
+shard packing, and the per-sample values that need whole-drive context: intrinsics,
+gravity rows, OXTS poses, scan motion). Each shard is then one task for a process pool
+or a Dask cluster (:mod:`geoprep.shards.shard_job`); a finished shard is skipped on
+re-run, so an interrupted build resumes to the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import sys
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from geoprep import __version__
+from geoprep.errors import GeoprepError, OnError
+from geoprep.geometry.intrinsics import resized_intrinsics
+from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
+from geoprep.kitti.calib import Calibration, load_calibration
+from geoprep.kitti.discovery import DriveRef, find_drives
+from geoprep.kitti.scan_motion import DriveMotion, drive_motion
+from geoprep.kitti.splits import SIDES, Sample
+from geoprep.shards.formats import FORMATS, Format
+from geoprep.shards.manifest import MANIFEST, MANIFEST_VERSION, sha256_file, write_manifest
+from geoprep.shards.plan import (
+    SplitFile,
+    check_leakage,
+    fraction_splits,
+    interleave,
+    is_test_split,
+    pack_shards,
+    read_split_args,
+)
+from geoprep.shards.records import Encoding, SampleJob, Source, relative
+from geoprep.shards.schema import SCHEMA_NAME, SCHEMA_VERSION, Codec, Mode
+from geoprep.shards.shard_job import ShardJob, ShardResult, SkippedSample, write_shard
+from geoprep.stages.depth import DepthOptions, depth_png_path
+from geoprep.stages.gravity import GRAVITY_FILE
+from geoprep.stages.segment import MASK_DIR, mask_path
+from geoprep.stages.summary_lines import skipped_lines
+
+SHARDS_DIR = "shards"
+DEFAULT_SHARD_MB = 256.0
+OTHER_SIDE = {"l": "r", "r": "l"}
+
+
+@dataclass(frozen=True)
+class ShardOptions:
+    """Options of ``geoprep build-shards`` (see its ``--help``)."""
+
+    splits: tuple[str, ...] = ()
+    formats: tuple[Format, ...] = ("parquet",)
+    samples_per_shard: int | None = None
+    shard_mb: float | None = None
+    mode: Mode = "both"
+    resize: tuple[int, int] | None = None
+    codec: Codec | None = None
+    val_fraction: float = 0.1
+    workers: int = 0
+    scheduler: str | None = None
+    on_error: OnError = "fail"
+    allow_test_leakage: bool = False
+    batch_rows: int = 16
+    min_depth: float = 0.1
+
+    @property
+    def image_codec(self) -> Codec:
+        """``png`` for native images (the bytes are copied); ``raw`` by default resized."""
+        return self.codec or ("raw" if self.resize else "png")
+
+    def validate(self) -> None:
+        """Raise GeoprepError on an inconsistent option set."""
+        if not self.formats or any(f not in FORMATS for f in self.formats):
+            raise GeoprepError(f"--format must be parquet, hdf5 or both, got {self.formats}")
+        if self.resize is None and self.image_codec != "png":
+            raise GeoprepError("--image-codec applies to resized images only (--resize WxH): "
+                               "native images are stored as their original PNG bytes")
+        if self.resize is not None and min(self.resize) < 1:
+            raise GeoprepError(f"--resize must be positive, got {self.resize}")
+        if self.samples_per_shard is not None and self.shard_mb is not None:
+            raise GeoprepError("give --samples-per-shard or --shard-mb, not both")
+        if self.batch_rows < 1:
+            raise GeoprepError("batch rows must be >= 1")
+
+    def fingerprint(self) -> dict:
+        """What determines the bytes of the shards (workers, scheduler, policy do not)."""
+        return {"splits": list(self.splits), "formats": list(self.formats),
+                "samples_per_shard": self.samples_per_shard,
+                "shard_mb": self.shard_mb if self.samples_per_shard else
+                (self.shard_mb or DEFAULT_SHARD_MB), "mode": self.mode,
+                "resize": list(self.resize) if self.resize else None,
+                "image_codec": self.image_codec, "val_fraction": self.val_fraction,
+                "allow_test_leakage": self.allow_test_leakage, "batch_rows": self.batch_rows,
+                "min_depth": self.min_depth, "schema_version": SCHEMA_VERSION,
+                "geoprep_version": __version__}
+
+
+@dataclass
+class DriveContext:
+    """Per-drive values the planner shares between samples."""
+
+    drive: DriveRef
+    calib: Calibration
+    motion: DriveMotion
+    frames: dict[str, set[int]]
+    scans: set[int]
+    T_world_imu: dict[int, np.ndarray]
+
+
+@dataclass
+class BuildPlan:
+    """The shards to write and what planning set aside."""
+
+    shards: list[ShardJob] = field(default_factory=list)
+    skipped: list[SkippedSample] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    leaked: dict[str, int] = field(default_factory=dict)
+    split_files: list[SplitFile] = field(default_factory=list)
+    drives: dict[str, list[str]] = field(default_factory=dict)
+    depth_source: str = "projected inline by the projection core (geoprep depth's)"
+    gravity_method: str = ""
+
+
+def read_gravity(workdir: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]], str]:
+    """(drive, frame) -> gravity_cam from ``<workdir>/gravity.parquet``, and its method.
+
+    Raises:
+        GeoprepError: the file is missing (names ``geoprep gravity``) or unreadable.
+    """
+    path = workdir / GRAVITY_FILE
+    if not path.exists():
+        raise GeoprepError("no gravity table: run `geoprep gravity` first", path)
+    table = pq.read_table(path, columns=["drive", "frame", "gravity_cam", "method"])
+    vectors = table.column("gravity_cam").combine_chunks().flatten().to_numpy().reshape(-1, 3)
+    keys = zip(table.column("drive").to_pylist(), table.column("frame").to_pylist())
+    methods = sorted(set(table.column("method").to_pylist()))
+    return {k: tuple(map(float, v)) for k, v in zip(keys, vectors)}, ",".join(methods)
+
+
+def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError
+                   ) -> DriveContext:
+    if drive.date_dir not in calibs:
+        calibs[drive.date_dir] = load_calibration(drive.date_dir)
+    motion = drive_motion(drive, True, on_error)
+    poses: dict[int, np.ndarray] = {}
+    if motion.oxts is not None and len(motion.oxts):
+        values = motion.oxts.columns("lat", "lon", "alt", "roll", "pitch", "yaw")
+        T = poses_world_imu(*values.T)
+        poses = dict(zip(motion.oxts.frames.tolist(), T))
+    return DriveContext(
+        drive=drive, calib=calibs[drive.date_dir], motion=motion,
+        frames={side: set(drive.frames(f"image_0{cam}").tolist()) for side, cam in SIDES.items()},
+        scans=set(drive.frames("velodyne_points").tolist()), T_world_imu=poses)
+
+
+def _needed(mode: Mode, sample: Sample) -> list[tuple[str, int]]:
+    """(side, frame) images a sample of ``mode`` needs, target first."""
+    need = [(sample.side, sample.frame)]
+    if mode in ("stereo", "both"):
+        need.append((OTHER_SIDE[sample.side], sample.frame))
+    if mode in ("mono", "both"):
+        need += [(sample.side, sample.frame - 1), (sample.side, sample.frame + 1)]
+    return need
+
+
+def _missing_source(ctx: DriveContext | None, sample: Sample, mode: Mode) -> str | None:
+    """Why ``sample`` cannot be built from the raw tree (None if it can)."""
+    if ctx is None:
+        return "drive not found under the raw root"
+    for side, frame in _needed(mode, sample):
+        if frame not in ctx.frames[side]:
+            return (f"no image_0{SIDES[side]} frame {frame} (mode {mode} needs frame ± 1 and "
+                    "the other side)" if frame != sample.frame or side != sample.side
+                    else f"no image_0{SIDES[side]} frame {frame}")
+    if sample.frame not in ctx.scans:
+        return f"no Velodyne scan for frame {sample.frame}"
+    return None
+
+
+def _candidates(contexts: dict[str, DriveContext], mode: Mode) -> list[Sample]:
+    """Every (drive, frame, side) buildable in ``mode`` (for the val-fraction split)."""
+    out = []
+    for ctx in contexts.values():
+        for side in SIDES:
+            for frame in sorted(ctx.frames[side] & ctx.scans):
+                sample = Sample(ctx.drive.date, ctx.drive.name, frame, side)
+                if _missing_source(ctx, sample, mode) is None:
+                    out.append(sample)
+    return out
+
+
+def _depth_reusable(workdir: Path, options: ShardOptions) -> bool:
+    """Whether ``geoprep depth`` maps in the workdir hold exactly the values we project."""
+    path = workdir / "depth" / "velodyne_raw.options.json"
+    if not path.exists():
+        return False
+    wanted = DepthOptions(min_depth=options.min_depth).fingerprint()
+    return json.loads(path.read_text(encoding="utf-8")) == wanted
+
+
+def _pose(ctx: DriveContext, other: int, frame: int, camera: int) -> tuple[float, ...] | None:
+    if other not in ctx.T_world_imu or frame not in ctx.T_world_imu:
+        return None
+    T = relative_camera_poses(ctx.T_world_imu[other], ctx.T_world_imu[frame],
+                              ctx.calib.camera(camera).T_cam_imu)
+    return tuple(T.ravel().tolist())
+
+
+class _Planner:
+    """Turns samples into :class:`SampleJob`s, raising or recording what is missing."""
+
+    def __init__(self, raw_root: Path, workdir: Path, options: ShardOptions,
+                 contexts: dict[str, DriveContext], plan: BuildPlan):
+        self.raw_root, self.workdir, self.options = raw_root, workdir, options
+        self.contexts, self.plan = contexts, plan
+        self.gravity, self.gravity_method = read_gravity(workdir)
+        self.reuse_depth = _depth_reusable(workdir, options)
+        if self.reuse_depth:
+            plan.depth_source = f"read from {workdir / 'depth'} (geoprep depth, same options)"
+        self.checked_masks: set[tuple[str, int]] = set()
+
+    def reject(self, split: str, sample: Sample, path: Path | str, line: int | None,
+               reason: str) -> None:
+        """Raise under ``fail``; record under ``skip``."""
+        if self.options.on_error == "fail":
+            raise GeoprepError(f"sample {sample.line()!r} ({split}): {reason}", path, line)
+        self.plan.skipped.append(SkippedSample(split=split, sample=sample.line(),
+                                               path=str(path), line=line, reason=reason))
+
+    def _source(self, ctx: DriveContext, side: str, frame: int) -> Source:
+        path = ctx.drive.sensor_file(f"image_0{SIDES[side]}", frame)
+        return Source(str(path), relative(path, self.raw_root))
+
+    def job(self, split: str, sample: Sample, origin: SplitFile | None) -> SampleJob | None:
+        """The job of one sample, or None if it was rejected (under ``skip``).
+
+        ``origin``: the split file that named the sample (errors then cite its line).
+        """
+        ctx = self.contexts.get(sample.drive)
+        reason = _missing_source(ctx, sample, self.options.mode)
+        if reason is not None:
+            if origin is None:
+                self.reject(split, sample, self.raw_root / sample.date / sample.drive, None,
+                            reason)
+            else:
+                self.reject(split, sample, origin.path, origin.line_of(sample),
+                            f"the split file names a sample that does not exist: {reason}")
+            return None
+        assert ctx is not None
+        camera = SIDES[sample.side]
+        mask = mask_path(self.workdir, sample.drive, camera, sample.frame)
+        if (sample.drive, camera) not in self.checked_masks:
+            if not mask.parent.is_dir():
+                raise GeoprepError(f"no masks for {sample.drive} image_0{camera}: run `geoprep "
+                                   "segment`", mask.parent)
+            self.checked_masks.add((sample.drive, camera))
+        if not mask.exists():
+            self.reject(split, sample, mask, None, "mask missing: run `geoprep segment` (it "
+                        "resumes and writes only the missing masks)")
+            return None
+        gravity = self.gravity.get((sample.drive, sample.frame))
+        if gravity is None:
+            self.reject(split, sample, self.workdir / GRAVITY_FILE, None,
+                        f"no gravity row for {sample.drive} frame {sample.frame}: run "
+                        "`geoprep gravity` again (or the frame's OXTS packet is bad)")
+            return None
+        if sample.frame in ctx.motion.lost_frames:
+            self.reject(split, sample, ctx.drive.sensor_file("oxts", sample.frame), None,
+                        "OXTS packet unusable, so the scan cannot be motion-compensated")
+            return None
+        return self._assemble(split, sample, ctx, camera, mask, gravity)
+
+    def _assemble(self, split: str, sample: Sample, ctx: DriveContext, camera: int,
+                  mask: Path, gravity: tuple[float, ...]) -> SampleJob:
+        options, calib = self.options, ctx.calib.camera(camera)
+        mode, f = options.mode, sample.frame
+        stereo = mode in ("stereo", "both")
+        mono = mode in ("mono", "both")
+        stored = options.resize or calib.S_rect
+        depth_png = depth_png_path(self.workdir, sample.drive, camera, f)
+        scan = ctx.drive.sensor_file("velodyne_points", f)
+        return SampleJob(
+            split=split, date=sample.date, drive=sample.drive, frame=f, side=sample.side,
+            images=(self._source(ctx, sample.side, f),
+                    self._source(ctx, OTHER_SIDE[sample.side], f) if stereo else None,
+                    self._source(ctx, sample.side, f - 1) if mono else None,
+                    self._source(ctx, sample.side, f + 1) if mono else None),
+            mask=Source(str(mask), relative(mask, self.workdir)),
+            scan=Source(str(scan), relative(scan, self.raw_root)),
+            depth_png=str(depth_png) if self.reuse_depth and depth_png.exists() else None,
+            camera=calib, motion=ctx.motion.motion(f, ctx.calib), min_depth=options.min_depth,
+            image_size=tuple(stored),
+            K=tuple(resized_intrinsics(calib.K, calib.S_rect, stored).ravel().tolist()),
+            baseline_m=ctx.calib.baseline_m, gravity_cam=gravity,
+            T_prev_cur=_pose(ctx, f - 1, f, camera) if mono else None,
+            T_next_cur=_pose(ctx, f + 1, f, camera) if mono else None)
+
+
+def estimated_bytes(job: SampleJob, options: ShardOptions) -> int:
+    """A deterministic size estimate of a record, for ``--shard-mb`` packing."""
+    images = [s for s in job.images if s is not None]
+    if options.resize is None:
+        size = sum(os.path.getsize(s.path) for s in images) + os.path.getsize(job.mask.path)
+    else:
+        w, h = options.resize
+        per_image = {"raw": 3 * w * h, "png": 2 * w * h, "jpeg": w * h // 3}
+        size = len(images) * per_image[options.image_codec] + w * h // 8
+    return size + os.path.getsize(job.scan.path) // 8  # ~1/4 of the points, 6 bytes each
+
+
+def _fraction_mode(split_files: list[SplitFile]) -> bool:
+    """Train/val come from the val fraction when no split file names a non-test split."""
+    return not any(not is_test_split(sf.name) for sf in split_files)
+
+
+def _select(split_files: list[SplitFile], contexts: dict[str, DriveContext],
+            options: ShardOptions, plan: BuildPlan) -> dict[str, list[Sample]]:
+    """split -> its samples: the split files', plus train/val by the val fraction."""
+    selected = {sf.name: list(sf.samples) for sf in split_files}
+    if _fraction_mode(split_files):
+        test_drives = frozenset(s.drive for sf in split_files for s in sf.samples)
+        selected.update(fraction_splits(_candidates(contexts, options.mode),
+                                        options.val_fraction, test_drives))
+    plan.leaked = check_leakage(selected, options.allow_test_leakage)
+    return selected
+
+
+def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPlan:
+    """Decide every shard and its samples (raises or records what is missing)."""
+    options.validate()
+    plan = BuildPlan(split_files=read_split_args(options.splits))
+    drives = {d.name: d for d in find_drives(raw_root)}
+    calibs: dict[Path, Calibration] = {}
+    named = {s.drive for sf in plan.split_files for s in sf.samples}
+    wanted = [d for name, d in drives.items() if _fraction_mode(plan.split_files) or name in named]
+    contexts = {d.name: _drive_context(d, calibs, options.on_error) for d in wanted}
+    plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
+    planner = _Planner(raw_root, workdir, options, contexts, plan)
+    selected = _select(plan.split_files, contexts, options, plan)
+    folder = workdir / SHARDS_DIR
+    encoding = Encoding(resize=options.resize, codec=options.image_codec)
+    shard_bytes = int((options.shard_mb or DEFAULT_SHARD_MB) * 2 ** 20)
+    digest = hashlib.sha256(json.dumps([options.fingerprint(), str(raw_root)]).encode())
+    for split in sorted(selected):
+        origin = {sf.name: sf for sf in plan.split_files}.get(split)
+        jobs = [job for sample in interleave(selected[split])
+                if (job := planner.job(split, sample, origin)) is not None]
+        if not jobs:
+            plan.warnings.append(f"split {split!r} has no buildable sample; no shard written")
+            continue
+        plan.drives[split] = sorted({j.drive for j in jobs})
+        sizes = np.array([estimated_bytes(j, options) for j in jobs], dtype=np.int64)
+        ranges = pack_shards(sizes, options.samples_per_shard,
+                             None if options.samples_per_shard else shard_bytes)
+        for i, r in enumerate(ranges):
+            shard = tuple(jobs[r.start:r.stop])
+            name = f"{split}-{i:05d}"
+            key = digest.copy()
+            key.update(json.dumps([name, [(j.drive, j.frame, j.side) for j in shard]]).encode())
+            plan.shards.append(ShardJob(
+                folder=str(folder), split=split, name=name, samples=shard,
+                formats=options.formats, encoding=encoding, mode=options.mode,
+                on_error=options.on_error, batch_rows=options.batch_rows,
+                fingerprint=key.hexdigest()))
+    plan.gravity_method = planner.gravity_method
+    return plan
+
+
+def _bounded(submit: Callable[[ShardJob], Future], jobs: list[ShardJob], window: int,
+             collect: Callable[[ShardResult], None]) -> None:
+    """Keep at most ``window`` shard tasks in flight; on an error let those finish (their
+    shards are kept) and re-raise."""
+    pending: set[Future] = set()
+    queue: Iterator[ShardJob] = iter(jobs)
+    try:
+        for job in queue:
+            pending.add(submit(job))
+            if len(pending) >= window:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    collect(future.result())
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                collect(future.result())
+    except BaseException:
+        wait(pending)
+        raise
+
+
+def _run_dask(address: str, jobs: list[ShardJob], collect: Callable[[ShardResult], None]
+              ) -> None:
+    """Run the shard tasks on a Dask distributed cluster (workers must see the same
+    paths: a shared filesystem)."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise GeoprepError("--scheduler needs Dask distributed: pip install 'geoprep[dask]'") \
+            from None
+    with Client(address, set_as_default=False) as client:
+        futures = client.map(write_shard, jobs, pure=False)
+        try:
+            for future in as_completed(futures):
+                collect(future.result())
+        except BaseException:
+            client.cancel(futures)
+            raise
+
+
+def execute(jobs: list[ShardJob], options: ShardOptions, progress: bool) -> list[ShardResult]:
+    """Write every shard (inline, process pool or Dask); stop at the first ``fail`` error."""
+    results: list[ShardResult] = []
+    errors: list[SkippedSample] = []
+    bar = tqdm(total=sum(len(j.samples) for j in jobs), disable=not progress,
+               desc="build-shards", unit="sample")
+
+    def collect(result: ShardResult) -> None:
+        bar.update(result.samples + len(result.skipped))
+        if result.error is not None:
+            errors.append(result.error)
+        else:
+            results.append(result)
+
+    workers = options.workers or os.cpu_count() or 1
+    try:
+        if options.scheduler:
+            _run_dask(options.scheduler, jobs, collect)
+        elif workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                collect(write_shard(job))
+                if errors:
+                    break
+        else:
+            with ProcessPoolExecutor(workers) as pool:
+                def submit(job: ShardJob) -> Future:
+                    if errors:
+                        raise _Abort
+                    return pool.submit(write_shard, job)
+                try:
+                    _bounded(submit, jobs, 2 * workers, collect)
+                except _Abort:
+                    pass
+    finally:
+        bar.close()
+    if errors:
+        first = min(errors, key=lambda e: (e.split, e.sample))
+        raise GeoprepError(f"sample {first.sample!r} ({first.split}): {first.reason}; shards "
+                           "finished so far are kept and a re-run resumes after them",
+                           first.path, first.line)
+    return sorted(results, key=lambda r: r.name)
+
+
+class _Abort(Exception):
+    """Stop submitting shard tasks after a ``fail`` error."""
+
+
+@dataclass(frozen=True)
+class BuildSummary:
+    """Outcome of a build."""
+
+    folder: Path
+    manifest: Path
+    splits: dict[str, dict]
+    written: int
+    reused: int
+    samples: int
+    bytes: int
+    seconds: float
+    skipped: list[dict]
+    warnings: list[str]
+
+
+def _segmentation(workdir: Path) -> tuple[str | None, str | None]:
+    """Model sha256 and category map recorded by ``geoprep segment`` (None if absent)."""
+    path = workdir / MASK_DIR / "options.json"
+    if not path.exists():
+        return None, None
+    record = json.loads(path.read_text(encoding="utf-8"))
+    return record.get("model_sha256"), record.get("category_map")
+
+
+def manifest_document(plan: BuildPlan, results: list[ShardResult], options: ShardOptions,
+                      raw_root: Path, workdir: Path, command: str) -> dict:
+    """The manifest (``schemas/manifest.json``): shards, totals, skips, provenance."""
+    splits: dict[str, dict] = {}
+    for r in results:
+        entry = splits.setdefault(r.split, {"samples": 0, "bytes": 0, "shards": [],
+                                            "drives": plan.drives.get(r.split, [])})
+        entry["samples"] += r.samples
+        entry["bytes"] += sum(f["bytes"] for f in r.files)
+        entry["shards"] += list(r.files)
+    skipped = sorted((asdict(s) for s in plan.skipped + [s for r in results for s in r.skipped]),
+                     key=lambda s: (s["split"], s["sample"], s["path"]))
+    model, categories = _segmentation(workdir)
+    return {
+        "manifest_version": MANIFEST_VERSION, "schema": SCHEMA_NAME,
+        "schema_version": SCHEMA_VERSION, "formats": list(options.formats),
+        "image_codec": options.image_codec, "mode": options.mode,
+        "image_size": list(options.resize) if options.resize else None,
+        "splits": splits,
+        "totals": {"samples": sum(s["samples"] for s in splits.values()),
+                   "bytes": sum(s["bytes"] for s in splits.values()),
+                   "shards": sum(len(s["shards"]) for s in splits.values()),
+                   "skipped": len(skipped)},
+        "skipped": skipped,
+        "leakage": {"allowed": options.allow_test_leakage, "leaked": plan.leaked},
+        "provenance": {
+            "geoprep_version": __version__, "command": command, "raw_root": str(raw_root),
+            "workdir": str(workdir),
+            "split_files": [{"split": sf.name, "path": str(sf.path.resolve()),
+                             "sha256": sha256_file(sf.path)} for sf in plan.split_files],
+            "val_fraction": options.val_fraction if _fraction_mode(plan.split_files) else None,
+            "segmentation_model_sha256": model, "category_map": categories,
+            "gravity_method": plan.gravity_method, "depth": plan.depth_source,
+            "options": options.fingerprint()},
+    }
+
+
+def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = ShardOptions(),
+                     progress: bool = True, command: str | None = None) -> BuildSummary:
+    """Plan, write every shard (resuming finished ones), then the manifest.
+
+    Raises:
+        GeoprepError: missing stage outputs (names the command to run), leakage, bad
+            options, or (``fail``) a bad sample; shards finished before stay.
+    """
+    started = time.perf_counter()
+    plan = plan_build(raw_root, workdir, options)
+    folder = workdir / SHARDS_DIR
+    (folder / MANIFEST).unlink(missing_ok=True)
+    results = execute(plan.shards, options, progress)
+    command = shlex.join(sys.argv) if command is None else command
+    doc = manifest_document(plan, results, options, raw_root, workdir, command)
+    manifest = write_manifest(folder, doc)
+    return BuildSummary(
+        folder=folder, manifest=manifest, splits={k: {"samples": v["samples"],
+                                                      "shards": len(v["shards"]),
+                                                      "bytes": v["bytes"]}
+                                                  for k, v in doc["splits"].items()},
+        written=sum(not r.reused for r in results), reused=sum(r.reused for r in results),
+        samples=doc["totals"]["samples"], bytes=doc["totals"]["bytes"],
+        seconds=time.perf_counter() - started, skipped=doc["skipped"], warnings=plan.warnings)
+
+
+def format_summary(summary: BuildSummary) -> str:
+    """A one-screen human summary of a build."""
+    rate = summary.samples / summary.seconds if summary.seconds else 0.0
+    lines = [f"build-shards: {summary.samples} sample(s), {summary.bytes / 2 ** 20:.1f} MiB in "
+             f"{summary.written} new + {summary.reused} reused shard file set(s), "
+             f"{summary.seconds:.1f} s ({rate:.1f} samples/s) -> {summary.folder}"]
+    lines += [f"  {split}: {s['samples']} samples in {s['shards']} file(s), "
+              f"{s['bytes'] / 2 ** 20:.1f} MiB" for split, s in summary.splits.items()]
+    lines += [f"  warning: {w}" for w in summary.warnings]
+    lines += skipped_lines(summary.skipped, "sample")
+    lines.append(f"  manifest {summary.manifest}")
+    return "\n".join(lines)
