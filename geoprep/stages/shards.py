@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shlex
 import sys
 import time
@@ -53,6 +54,7 @@ from geoprep.stages.segment import MASK_DIR, mask_path
 from geoprep.stages.summary_lines import skipped_lines
 
 SHARDS_DIR = "shards"
+STALE_RE = re.compile(r".+-\d{5}\.(parquet|h5|json)")
 DEFAULT_SHARD_MB = 256.0
 OTHER_SIDE = {"l": "r", "r": "l"}
 
@@ -529,6 +531,17 @@ def manifest_document(plan: BuildPlan, results: list[ShardResult], options: Shar
     }
 
 
+def remove_stale(folder: Path, shards: list[ShardJob]) -> list[Path]:
+    """Delete shard files and ``.done`` records of an earlier build that this plan does
+    not produce (other shard counts, splits or formats), so the folder holds one build."""
+    keep = {j.file(fmt) for j in shards for fmt in j.formats} | {j.done_path for j in shards}
+    stale = [p for p in sorted(folder.glob("*/*")) if p.is_file() and p not in keep
+             and STALE_RE.fullmatch(p.name)]
+    for path in stale:
+        path.unlink()
+    return stale
+
+
 def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = ShardOptions(),
                      progress: bool = True, command: str | None = None) -> BuildSummary:
     """Plan, write every shard (resuming finished ones), then the manifest.
@@ -541,6 +554,7 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     plan = plan_build(raw_root, workdir, options)
     folder = workdir / SHARDS_DIR
     (folder / MANIFEST).unlink(missing_ok=True)
+    remove_stale(folder, plan.shards)
     results = execute(plan.shards, options, progress)
     command = shlex.join(sys.argv) if command is None else command
     doc = manifest_document(plan, results, options, raw_root, workdir, command)
