@@ -26,7 +26,7 @@ def test_same_seed_same_network():
     a = DepthNet()
     torch.manual_seed(4)
     b = DepthNet()
-    x = torch.rand(1, 3, 32, 64)
+    x = torch.rand(1, 3, 64, 128)
     assert torch.equal(a(x)[0], b(x)[0])
 
 
@@ -34,7 +34,9 @@ def test_bad_inputs():
     net = DepthNet()
     with pytest.raises(ValueError, match="multiples of 32"):
         net(torch.rand(1, 3, 40, 64))
+    with pytest.raises(ValueError, match="at least 64"):
+        net(torch.rand(1, 3, 32, 64))
     with pytest.raises(ValueError, match="3 channel"):
-        net(torch.rand(1, 1, 32, 64))
+        net(torch.rand(1, 1, 64, 64))
     with pytest.raises(ValueError, match="outputs"):
         DepthNet(outputs=3)

@@ -64,12 +64,14 @@ class DepthNet(nn.Module):
         """Disparity maps, finest first.
 
         Shape:
-            image: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32 -> SCALES tensors,
+            image: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32, >= 64 -> SCALES tensors,
             scale s (B, outputs, H / 2^s, W / 2^s) in [min_disp, max_disp].
         """
         check_map(image, "image", channels=3)
-        if image.shape[2] % DIVISOR or image.shape[3] % DIVISOR:
-            raise ValueError(f"image height and width must be multiples of {DIVISOR}, got {tuple(image.shape[2:])}")
+        h, w = image.shape[2:]
+        if h % DIVISOR or w % DIVISOR or min(h, w) < 2 * DIVISOR:
+            raise ValueError(f"image height and width must be multiples of {DIVISOR}, at least "
+                             f"{2 * DIVISOR}, got {(h, w)}")
         x = (image - _MEAN) / _STD
         features = []
         for stage in self.encoder:
