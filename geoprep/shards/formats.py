@@ -146,7 +146,10 @@ class Hdf5Shard:
                 values = _hdf5_values(column, kind)
             dataset = self._file[path]
             dataset.resize(self._rows + n, axis=0)
-            dataset[self._rows:self._rows + n] = values
+            if values.dtype == object and n == 1:  # h5py broadcasts a lone vlen row wrongly
+                dataset[self._rows] = values[0]
+            else:
+                dataset[self._rows:self._rows + n] = values
         self._rows += n
 
     def close(self) -> None:

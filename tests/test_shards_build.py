@@ -1,0 +1,237 @@
+"""build-shards end to end on synthetic drives: every field equals its source, Parquet and
+HDF5 agree, splits select exactly their samples, the leakage guard, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from geoprep.errors import GeoprepError
+from geoprep.geometry.intrinsics import resized_intrinsics
+from geoprep.geometry.oxts_pose import relative_camera_poses
+from geoprep.io.depth_png import read_depth_png
+from geoprep.kitti.calib import load_calibration
+from geoprep.kitti.splits import Sample
+from geoprep.shards.codec import decode_image, decode_mask
+from geoprep.shards.formats import read_hdf5_table
+from geoprep.shards.manifest import read_manifest
+from geoprep.shards.plan import interleave, pack_shards
+from geoprep.stages.depth import DepthOptions, depth_png_path, run_depth
+from geoprep.stages.segment import mask_path
+from geoprep.stages.shards import ShardOptions, run_build_shards
+from tests.shard_fixtures import synth_workdir
+
+FRAMES = 5
+OPTIONS = ShardOptions(formats=("parquet", "hdf5"), samples_per_shard=4, workers=1,
+                       val_fraction=0.4)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """Two synthetic drives, built natively in both formats; plus depth maps elsewhere."""
+    root = tmp_path_factory.mktemp("shards")
+    raw, work = synth_workdir(root, frames=FRAMES, drives=(1, 2))
+    run_build_shards(raw, work, OPTIONS, progress=False, command="test")
+    depth_work = root / "depth-work"
+    run_depth(raw, depth_work, DepthOptions(cameras=(2, 3), workers=1), progress=False)
+    return raw, work, depth_work
+
+
+def _tables(work: Path, suffix: str):
+    files = sorted((work / "shards").glob(f"*/*{suffix}"))
+    reader = pq.read_table if suffix == ".parquet" else read_hdf5_table
+    return [reader(f) for f in files]
+
+
+def _records(work: Path) -> list[dict]:
+    return [r for t in _tables(work, ".parquet") for r in t.to_pylist()]
+
+
+def test_every_field_equals_its_source(built):
+    raw, work, depth_work = built
+    records = _records(work)
+    # mode both: frames 1..3 have both neighbours; 2 drives x 3 frames x 2 sides
+    assert len(records) == 2 * (FRAMES - 2) * 2
+    gravity = pq.read_table(work / "gravity.parquet").to_pylist()
+    gravity = {(g["drive"], g["frame"]): g["gravity_cam"] for g in gravity}
+    for r in records:
+        drive_dir = raw / r["date"] / r["drive"]
+        camera = 2 if r["side"] == "l" else 3
+        other = 5 - camera
+        calib = load_calibration(drive_dir.parent)
+        f = r["frame"]
+        for field, cam, frame in (("image", camera, f), ("image_stereo", other, f),
+                                  ("image_prev", camera, f - 1), ("image_next", camera, f + 1)):
+            source = drive_dir / f"image_0{cam}" / "data" / f"{frame:010d}.png"
+            assert r[field]["bytes"] == source.read_bytes(), field
+            assert (raw / r[field]["path"]) == source
+        assert r["mask"]["bytes"] == mask_path(work, r["drive"], camera, f).read_bytes()
+        np.testing.assert_array_equal(np.reshape(r["K"], (3, 3)), calib.camera(camera).K)
+        assert r["image_size"] == r["depth_size"] == list(calib.camera(camera).S_rect)
+        assert r["baseline_m"] == calib.baseline_m
+        assert r["gravity_cam"] == gravity[(r["drive"], f)]
+        units = (read_depth_png(depth_png_path(depth_work, r["drive"], camera, f))
+                 * 256).round().astype(np.uint16).ravel()
+        assert units.any()
+        np.testing.assert_array_equal(r["depth_index"], np.flatnonzero(units))
+        np.testing.assert_array_equal(r["depth_value"], units[units > 0])
+        truth = np.load(raw / "truth" / r["drive"] / "T_world_imu.npy", allow_pickle=False)
+        T_cam_imu = calib.camera(camera).T_cam_imu
+        for field, other_frame in (("T_prev_cur", f - 1), ("T_next_cur", f + 1)):
+            want = relative_camera_poses(truth[other_frame], truth[f], T_cam_imu)
+            np.testing.assert_allclose(np.reshape(r[field], (4, 4)), want, atol=2e-4)
+        assert r["scan_path"] == f"{r['date']}/{r['drive']}/velodyne_points/data/{f:010d}.bin"
+
+
+def test_parquet_and_hdf5_return_identical_records(built):
+    _, work, _ = built
+    parquet, hdf5 = _tables(work, ".parquet"), _tables(work, ".h5")
+    assert len(parquet) == len(hdf5) > 1
+    for a, b in zip(parquet, hdf5):
+        assert a.equals(b) and a.schema.metadata == b.schema.metadata
+
+
+def test_manifest_lists_every_shard_and_drives_are_interleaved(built):
+    _, work, _ = built
+    manifest = read_manifest(work / "shards")
+    assert manifest["totals"]["samples"] == 2 * (FRAMES - 2) * 2
+    assert manifest["totals"]["shards"] == sum(len(s["shards"])
+                                               for s in manifest["splits"].values())
+    for split, entry in manifest["splits"].items():
+        assert entry["samples"] * 2 == sum(s["samples"] for s in entry["shards"])
+        first = pq.read_table(work / "shards" / entry["shards"][0]["file"])
+        if len(entry["drives"]) > 1 and first.num_rows > 2:
+            assert len(set(first.column("drive").to_pylist())) > 1, split
+
+
+def test_reused_depth_maps_give_identical_shards(built, tmp_path):
+    raw, work, depth_work = built
+    other = tmp_path / "work"
+    shutil.copytree(work, other, ignore=shutil.ignore_patterns("shards"))
+    shutil.copytree(depth_work / "depth", other / "depth")
+    summary = run_build_shards(raw, other, OPTIONS, progress=False, command="test")
+    assert "read from" in read_manifest(other / "shards")["provenance"]["depth"]
+    assert summary.samples > 0
+    for a in sorted((work / "shards").glob("*/*.*")):
+        b = other / "shards" / a.relative_to(work / "shards")
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
+def test_pool_build_is_byte_identical(built, tmp_path):
+    raw, work, _ = built
+    other = tmp_path / "work"
+    shutil.copytree(work, other, ignore=shutil.ignore_patterns("shards"))
+    from dataclasses import replace
+    run_build_shards(raw, other, replace(OPTIONS, workers=2), progress=False, command="test")
+    digests = [{p.relative_to(w).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in (w / "shards").rglob("*") if p.is_file() and ".done" not in p.parts
+                and p.name != "manifest.json"} for w in (work, other)]
+    assert digests[0] == digests[1] and len(digests[0]) > 2
+    ma = read_manifest(work / "shards")
+    mb = read_manifest(other / "shards")
+    ma["provenance"]["workdir"] = mb["provenance"]["workdir"]
+    assert ma == mb
+
+
+def test_resized_records_match_a_resize_of_the_sources(built, tmp_path):
+    raw, work, _ = built
+    other = tmp_path / "work"
+    shutil.copytree(work, other, ignore=shutil.ignore_patterns("shards"))
+    size = (96, 40)
+    for codec in ("raw", "png"):
+        from dataclasses import replace
+        run_build_shards(raw, other, replace(OPTIONS, resize=size, codec=codec,
+                                             formats=("parquet",), mode="stereo"),
+                         progress=False, command="test")
+        r = _records(other)[0]
+        camera = 2 if r["side"] == "l" else 3
+        src = raw / r["image"]["path"]
+        want = cv2.resize(cv2.imread(str(src)), size, interpolation=cv2.INTER_AREA)[..., ::-1]
+        np.testing.assert_array_equal(decode_image(r["image"]["bytes"], codec, size), want)
+        assert r["image_prev"] is None and r["image_stereo"] is not None
+        mask = cv2.imread(str(mask_path(work, r["drive"], camera, r["frame"])),
+                          cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(
+            decode_mask(r["mask"]["bytes"], size),
+            cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST_EXACT))
+        calib = load_calibration(src.parents[3]).camera(camera)
+        np.testing.assert_allclose(np.reshape(r["K"], (3, 3)),
+                                   resized_intrinsics(calib.K, calib.S_rect, size))
+        assert r["image_size"] == list(size) and r["depth_size"] == list(calib.S_rect)
+        assert max(r["depth_index"]) < calib.S_rect[0] * calib.S_rect[1]
+        assert r["T_prev_cur"] is None
+
+
+def test_resized_intrinsics_follow_the_pixel_centre_convention():
+    """A horizontal ramp I(u, v) = u resized with INTER_AREA holds, at each new pixel,
+    the native coordinate of its centre: K' must map that pixel to the same ray."""
+    native, stored = (300, 90), (100, 30)  # an integer factor: INTER_AREA averages exactly
+    ramp = np.tile(np.arange(native[0], dtype=np.float32), (native[1], 1))
+    small = cv2.resize(ramp, stored, interpolation=cv2.INTER_AREA)
+    K = np.array([[250.0, 0.0, 151.3], [0.0, 240.0, 44.1], [0.0, 0.0, 1.0]])
+    K2 = resized_intrinsics(K, native, stored)
+    u2 = np.arange(stored[0])[1:-1]
+    np.testing.assert_allclose((u2 - K2[0, 2]) / K2[0, 0],
+                               (small[0, 1:-1] - K[0, 2]) / K[0, 0], atol=1e-6)
+    naive = K[0, 2] * stored[0] / native[0]
+    assert abs(naive - K2[0, 2]) > 0.25  # the corner convention would fail this test
+
+
+def test_split_files_select_exactly_their_samples(built, tmp_path):
+    raw, work, _ = built
+    other = tmp_path / "work"
+    shutil.copytree(work, other, ignore=shutil.ignore_patterns("shards"))
+    drive1, drive2 = sorted(p.name for p in (raw / "2011_01_01").iterdir() if p.is_dir())
+    splits = tmp_path / "splits"
+    splits.mkdir()
+    train = [f"2011_01_01/{drive1} {f:010d} {s}" for f, s in ((1, "l"), (3, "r"), (2, "l"))]
+    test = [f"2011_01_01/{drive2} {2:010d} l"]
+    (splits / "train_files.txt").write_text("\n".join(train) + "\n")
+    (splits / "test_files.txt").write_text("\n".join(test) + "\n")
+    from dataclasses import replace
+    run_build_shards(raw, other, replace(OPTIONS, splits=(str(splits),)), progress=False,
+                     command="test")
+    records = _records(other)
+    got = {r["split"]: set() for r in records}
+    for r in records:
+        got[r["split"]].add(f"{r['date']}/{r['drive']} {r['frame']:010d} {r['side']}")
+    assert got == {"train": set(train), "test": set(test)}
+    manifest = read_manifest(other / "shards")
+    assert [s["split"] for s in manifest["provenance"]["split_files"]] == ["test", "train"]
+
+    (splits / "train_files.txt").write_text("\n".join(train + [test[0].replace(" l", " r")]))
+    with pytest.raises(GeoprepError, match="test-split leakage.*--allow-test-leakage"):
+        run_build_shards(raw, other, replace(OPTIONS, splits=(str(splits),)), progress=False)
+    run_build_shards(raw, other, replace(OPTIONS, splits=(str(splits),),
+                                         allow_test_leakage=True), progress=False)
+    leakage = read_manifest(other / "shards")["leakage"]
+    assert leakage == {"allowed": True, "leaked": {"train": 1}}
+
+
+def test_interleave_spreads_drives_and_packing_respects_limits():
+    samples = [Sample("d", "A", f, "l") for f in range(8)] + [Sample("d", "B", f, "l")
+                                                              for f in range(2)]
+    order = [s.drive for s in interleave(samples)]
+    assert order.count("B") == 2 and order.index("B") in (1, 2) and order[-1] == "A"
+    assert "B" in order[:5] and "B" in order[5:]
+    assert [len(r) for r in pack_shards(np.ones(10, np.int64), 4, None)] == [4, 4, 2]
+    ranges = pack_shards(np.array([5, 5, 5, 20, 1, 1]), None, 10)
+    assert [list(r) for r in ranges] == [[0, 1], [2], [3], [4, 5]]
+
+
+def test_missing_stage_outputs_name_the_command(built, tmp_path):
+    raw, work, _ = built
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(GeoprepError, match="run `geoprep gravity`"):
+        run_build_shards(raw, empty, OPTIONS, progress=False)
+    shutil.copy(work / "gravity.parquet", empty / "gravity.parquet")
+    with pytest.raises(GeoprepError, match="no masks for .*drive_0001_sync image_02: run "
+                                           "`geoprep segment`"):
+        run_build_shards(raw, empty, OPTIONS, progress=False)
