@@ -11,7 +11,7 @@ import torch
 from geoprep.train.photometric import appearance_error, min_reprojection_error
 from geoprep.train.regularizers import edge_aware_smoothness, left_right_consistency
 from geoprep.train.ssim import ssim
-from geoprep.train.warp import left_to_right, reproject, right_to_left
+from geoprep.train.warp import from_other_view, reproject
 from tests.train_scenes import BASELINE, depth_to_disparity, intrinsics, rotation, street, textured_planes
 
 H, W = 48, 128
@@ -43,20 +43,26 @@ def interior(error: torch.Tensor, disparity: torch.Tensor, side: str) -> torch.T
     return error[0, 0][inside].mean()
 
 
+RIGHT, LEFT = torch.tensor([1.0]), torch.tensor([-1.0])  # where the other camera is
+
+
 def test_stereo_warp_at_the_true_disparity_reconstructs_both_views():
     left, right, d_l, d_r = stereo_pair()
-    true_l = interior(appearance_error(right_to_left(right, d_l), left), d_l, "left")
-    true_r = interior(appearance_error(left_to_right(left, d_r), right), d_r, "right")
+    true_l = interior(appearance_error(from_other_view(right, d_l, RIGHT), left), d_l, "left")
+    true_r = interior(appearance_error(from_other_view(left, d_r, LEFT), right), d_r, "right")
     assert true_l < 0.01 and true_r < 0.01
     for factor in (0.7, 0.9, 1.1, 1.3):
-        wrong = interior(appearance_error(right_to_left(right, d_l * factor), left), d_l, "left")
+        wrong = interior(appearance_error(from_other_view(right, d_l * factor, RIGHT), left), d_l, "left")
         assert wrong > 3 * true_l
+    wrong_side = interior(appearance_error(from_other_view(right, d_l, LEFT), left), d_l, "left")
+    assert wrong_side > 10 * true_l
     assert interior(appearance_error(right, left), d_l, "left") > 5 * true_l  # no warp at all
 
 
 def test_left_right_consistency_is_small_at_the_true_disparities_only():
     _, _, d_l, d_r = stereo_pair()
-    assert left_right_consistency(d_l, d_r) < 0.05 * left_right_consistency(d_l, d_r * 1.5)
+    assert left_right_consistency(d_l, d_r, RIGHT) < 0.05 * left_right_consistency(d_l, d_r * 1.5, RIGHT)
+    assert torch.isclose(left_right_consistency(d_l, d_r, RIGHT), left_right_consistency(d_r, d_l, LEFT))
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 2.0])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from geoprep.train.checks import check_map
-from geoprep.train.warp import left_to_right, right_to_left
+from geoprep.train.warp import from_other_view
 
 
 def edge_aware_smoothness(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
@@ -27,14 +27,16 @@ def edge_aware_smoothness(disparity: torch.Tensor, image: torch.Tensor) -> torch
     return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
 
 
-def left_right_consistency(disparity_left: torch.Tensor, disparity_right: torch.Tensor) -> torch.Tensor:
-    """The paper's Eq. 7 and its right counterpart: mean |d^L - d^R warped to the left| +
-    mean |d^R - d^L warped to the right|.
+def left_right_consistency(disparity: torch.Tensor, disparity_other: torch.Tensor,
+                           other_side: torch.Tensor) -> torch.Tensor:
+    """The paper's Eq. 7 and its counterpart for the other view: mean |d - d^o warped to
+    this view| + mean |d^o - d warped to the other view|.
 
     Shape:
-        disparity_left, disparity_right: (B, 1, H, W) -> ().
+        disparity, disparity_other: (B, 1, H, W); other_side: (B,) +1 where the other
+        camera is to the right, -1 where to the left (see :func:`from_other_view`) -> ().
     """
-    right_seen_left = right_to_left(disparity_right, disparity_left)
-    left_seen_right = left_to_right(disparity_left, disparity_right)
-    return ((disparity_left - right_seen_left).abs().mean()
-            + (disparity_right - left_seen_right).abs().mean())
+    other_seen_here = from_other_view(disparity_other, disparity, other_side)
+    here_seen_other = from_other_view(disparity, disparity_other, -other_side)
+    return ((disparity - other_seen_here).abs().mean()
+            + (disparity_other - here_seen_other).abs().mean())

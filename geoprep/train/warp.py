@@ -48,25 +48,20 @@ def shift_horizontally(image: torch.Tensor, disparity: torch.Tensor) -> torch.Te
     return sample(image, grid)
 
 
-def right_to_left(right: torch.Tensor, disparity_left: torch.Tensor) -> torch.Tensor:
-    """The left view synthesised from the right one: I^R(u - d^L W, v).
+def from_other_view(other: torch.Tensor, disparity: torch.Tensor, other_side: torch.Tensor) -> torch.Tensor:
+    """This view synthesised from the other camera of a rectified pair: I^o(u - s d W, v).
 
-    A left pixel u sees the point that the right camera (baseline b to the right) sees at
-    u - d^L W. Godard et al. write the same map with the opposite sign of d.
-
-    Shape:
-        right: (B, C, H, W); disparity_left: (B, 1, H, W) >= 0 -> (B, C, H, W).
-    """
-    return shift_horizontally(right, -disparity_left)
-
-
-def left_to_right(left: torch.Tensor, disparity_right: torch.Tensor) -> torch.Tensor:
-    """The right view synthesised from the left one: I^L(u + d^R W, v) (the symmetric term).
+    ``other_side`` s is +1 where the other camera is to the right (a left view, its pixel u
+    sees what the right camera sees at u - d W) and -1 where it is to the left. Godard et
+    al.'s Eq. 6 writes the same map with the opposite sign of d.
 
     Shape:
-        left: (B, C, H, W); disparity_right: (B, 1, H, W) >= 0 -> (B, C, H, W).
+        other: (B, C, H, W); disparity: (B, 1, H, W) >= 0 of this view; other_side: (B,)
+        +1 or -1 -> (B, C, H, W).
     """
-    return shift_horizontally(left, disparity_right)
+    if other_side.shape != (other.shape[0],):
+        raise ValueError(f"other_side must have shape ({other.shape[0]},), got {tuple(other_side.shape)}")
+    return shift_horizontally(other, -other_side.to(disparity)[:, None, None, None] * disparity)
 
 
 def reproject(source: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
