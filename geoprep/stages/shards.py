@@ -54,7 +54,8 @@ from geoprep.stages.segment import MASK_DIR, mask_path
 from geoprep.stages.summary_lines import skipped_lines
 
 SHARDS_DIR = "shards"
-STALE_RE = re.compile(r".+-\d{5}\.(parquet|h5|json)")
+STALE_RE = re.compile(r".+-\d{5}\.(parquet|h5|json)|\..+\.tmp")
+"""Shard files and ``.done`` records, and temporary files an interrupted build left."""
 DEFAULT_SHARD_MB = 256.0
 OTHER_SIDE = {"l": "r", "r": "l"}
 
@@ -533,7 +534,8 @@ def manifest_document(plan: BuildPlan, results: list[ShardResult], options: Shar
 
 def remove_stale(folder: Path, shards: list[ShardJob]) -> list[Path]:
     """Delete shard files and ``.done`` records of an earlier build that this plan does
-    not produce (other shard counts, splits or formats), so the folder holds one build."""
+    not produce (other shard counts, splits or formats), and temporary files of a killed
+    build, so the folder holds one build."""
     keep = {j.file(fmt) for j in shards for fmt in j.formats} | {j.done_path for j in shards}
     stale = [p for p in sorted(folder.glob("*/*")) if p.is_file() and p not in keep
              and STALE_RE.fullmatch(p.name)]
