@@ -413,7 +413,7 @@ def _run_dask(address: str, jobs: list[ShardJob], collect: Callable[[ShardResult
     except ImportError:
         raise GeoprepError("--scheduler needs Dask distributed: pip install 'geoprep[dask]'") \
             from None
-    with Client(address, set_as_default=False) as client:
+    with Client(address) as client:
         futures = client.map(write_shard, jobs, pure=False)
         try:
             for future in as_completed(futures):
