@@ -1,0 +1,237 @@
+"""The shard reader: one record API for Parquet and HDF5, local paths and file:// URIs,
+the schema version check, decoding to tensors, and the formats opened without geoprep
+(plain pyarrow/pandas, plain h5py, Hugging Face datasets)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from geoprep.errors import GeoprepError
+from geoprep.shards.decode import collate, decode_sample, dense_depth
+from geoprep.shards.reader import ShardReader, iter_records, shard_layout
+from geoprep.shards.schema import record_schema
+from geoprep.shards.source import resolve_shards
+from tests.reader_fixtures import SAMPLES, built_shards
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    return built_shards(tmp_path_factory)
+
+
+def _equal(a, b) -> bool:
+    """Deep equality of records: same types, numpy arrays of equal dtype and values."""
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    return type(a) is type(b) and a == b
+
+
+def test_parquet_and_hdf5_give_identical_records(shards):
+    parquet = list(iter_records(shards, fmt="parquet"))
+    hdf5 = list(iter_records(shards, fmt="hdf5"))
+    assert len(parquet) == len(hdf5) == SAMPLES
+    for a, b in zip(parquet, hdf5):
+        assert _equal(a, b), (a["drive"], a["frame"], a["side"])
+    keys = {(r["drive"], r["frame"], r["side"]) for r in parquet}
+    assert len(keys) == SAMPLES  # every sample once
+
+
+def test_record_values_are_the_sources(shards):
+    raw = Path(json.loads((shards / "manifest.json").read_text())["provenance"]["raw_root"])
+    record = next(iter_records(shards))
+    assert record["image"]["bytes"] == (raw / record["image"]["path"]).read_bytes()
+    assert record["mask"]["bytes"] == (shards.parent / record["mask"]["path"]).read_bytes()
+    assert record["K"].shape == (3, 3) and record["K"].dtype == np.float64
+    assert record["T_prev_cur"].shape == (4, 4) and record["gravity_cam"].shape == (3,)
+    assert abs(np.linalg.norm(record["gravity_cam"]) - 1) < 1e-9
+    assert record["image_size"] == record["depth_size"] == (160, 64)
+    assert record["depth_index"].dtype == np.uint32 and record["depth_value"].dtype == np.uint16
+    assert np.all(np.diff(record["depth_index"].astype(np.int64)) > 0)
+    table = pq.read_table(resolve_shards(shards)[0].path).slice(0, 1).to_pylist()[0]
+    assert table["depth_value"] == record["depth_value"].tolist()
+    assert table["K"] == record["K"].ravel().tolist()
+
+
+def test_roots_files_and_file_uris_read_the_same(shards):
+    files = sorted(str(p) for p in (shards / "train").glob("*.parquet"))
+    by_root = list(iter_records(shards, split="train"))
+    by_uri = list(iter_records(shards.as_uri(), split="train"))
+    by_files = list(iter_records([Path(f).as_uri() for f in files]))
+    assert len(by_root) == SAMPLES
+    assert all(_equal(a, b) for a, b in zip(by_root, by_uri))
+    assert sorted((r["drive"], r["frame"], r["side"]) for r in by_files) == \
+        sorted((r["drive"], r["frame"], r["side"]) for r in by_root)
+    h5 = next(iter(resolve_shards(shards, fmt="hdf5")))
+    assert resolve_shards(Path(h5.path).as_uri())[0].format == "hdf5"
+
+
+def test_bad_sources_name_what_is_wrong(shards, tmp_path):
+    with pytest.raises(GeoprepError, match="no such shard file"):
+        resolve_shards(tmp_path / "nothing")
+    with pytest.raises(GeoprepError, match="no manifest: run `geoprep build-shards`"):
+        resolve_shards(tmp_path)
+    with pytest.raises(GeoprepError, match=r"split\(s\) \['val'\] not in the manifest"):
+        resolve_shards(shards, split="val")
+    (tmp_path / "a.txt").write_text("x")
+    with pytest.raises(GeoprepError, match="not a shard file"):
+        resolve_shards(tmp_path / "a.txt")
+    with pytest.raises(GeoprepError, match="cannot open URI"):
+        resolve_shards("nosuchscheme://bucket/shards")
+
+
+def _rewrite_version(src: Path, dst: Path, version: str) -> None:
+    if src.suffix == ".parquet":
+        table = pq.read_table(src)
+        meta = {**table.schema.metadata, b"geoprep.schema_version": version.encode()}
+        pq.write_table(table.replace_schema_metadata(meta), dst)
+    else:
+        shutil.copy(src, dst)
+        with h5py.File(dst, "a") as f:
+            f.attrs["geoprep.schema_version"] = version
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "hdf5"])
+def test_another_schema_version_is_refused_naming_file_and_versions(shards, tmp_path, fmt):
+    shard = resolve_shards(shards, fmt=fmt)[0]
+    bad = tmp_path / f"old{Path(shard.path).suffix}"
+    _rewrite_version(Path(shard.path), bad, "2")
+    with pytest.raises(GeoprepError, match="version '2', but this geoprep reads version 1") as info:
+        list(iter_records(bad))
+    assert str(bad) in str(info.value)
+
+
+def test_a_manifest_count_that_differs_from_the_file_is_refused(shards, tmp_path):
+    copy = tmp_path / "shards"
+    shutil.copytree(shards, copy)
+    doc = json.loads((copy / "manifest.json").read_text())
+    doc["splits"]["train"]["shards"][0]["samples"] += 1
+    (copy / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(GeoprepError, match="the manifest says 4"):
+        list(iter_records(copy))
+
+
+def test_decode_native_sample(shards):
+    record = next(iter_records(shards))
+    sample = decode_sample(record, "png", "both")
+    expected = cv2.imdecode(np.frombuffer(record["image"]["bytes"], np.uint8), cv2.IMREAD_COLOR)
+    for name in ("image", "image_stereo", "image_prev", "image_next"):
+        assert sample[name].shape == (3, 64, 160) and sample[name].dtype == torch.uint8
+    assert torch.equal(sample["image"], torch.from_numpy(expected[..., ::-1].copy()).permute(2, 0, 1))
+    assert sample["mask"].shape == (64, 160) and sample["mask"].dtype == torch.uint8
+    depth = sample["depth"].numpy()
+    assert depth.shape == (64, 160) and depth.dtype == np.float32
+    flat = depth.ravel()
+    np.testing.assert_array_equal(np.flatnonzero(flat), record["depth_index"])
+    np.testing.assert_allclose(flat[record["depth_index"]], record["depth_value"] / 256.0)
+    assert sample["K"].dtype == torch.float32 and sample["T_next_cur"].shape == (4, 4)
+    sparse = decode_sample(record, "png", "both", depth="sparse")
+    assert "depth" not in sparse and torch.equal(
+        torch.from_numpy(dense_depth(sparse["depth_index"].numpy(), record["depth_value"],
+                                     (160, 64))), sample["depth"])
+    batch = collate([sparse, sparse])
+    assert batch["image"].shape == (2, 3, 64, 160) and batch["frame"].dtype == torch.int64
+    assert isinstance(batch["depth_index"], list) and batch["drive"] == [record["drive"]] * 2
+
+
+def test_stereo_mode_without_stereo_image_is_refused(shards):
+    record = next(iter_records(shards))
+    decode_sample({**record, "image_prev": None}, "png", "stereo")  # not needed in stereo
+    with pytest.raises(GeoprepError, match="'image_stereo' is null"):
+        decode_sample({**record, "image_stereo": None}, "png", "stereo")
+
+
+@pytest.mark.parametrize("codec, formats", [("raw", ("parquet",)), ("jpeg", ("parquet", "hdf5"))])
+def test_resized_shards_decode_at_the_stored_size(tmp_path_factory, shards, codec, formats):
+    resized = built_shards(tmp_path_factory, resize=(80, 32), codec=codec, formats=formats)
+    counts, got_codec, mode = shard_layout(resolve_shards(resized))
+    assert (sum(counts), got_codec, mode) == (SAMPLES, codec, "both")
+    native = {(r["drive"], r["frame"], r["side"]): r for r in iter_records(shards)}
+    for fmt in formats:
+        for record in iter_records(resized, fmt=fmt):
+            sample = decode_sample(record, codec, mode)
+            assert sample["image"].shape == (3, 32, 80) and sample["mask"].shape == (32, 80)
+            assert sample["depth"].shape == (64, 160)  # depth stays native
+            source = native[(record["drive"], record["frame"], record["side"])]
+            rgb = cv2.imdecode(np.frombuffer(source["image"]["bytes"], np.uint8),
+                               cv2.IMREAD_COLOR)[..., ::-1]
+            small = cv2.resize(rgb, (80, 32), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+            error = np.abs(sample["image"].numpy().astype(int) - small).mean()
+            assert error < (0.01 if codec == "raw" else 6.0), error
+
+
+def test_a_shard_opens_with_plain_pyarrow_and_pandas(shards):
+    path = sorted((shards / "train").glob("*.parquet"))[0]
+    frame = pq.read_table(path).to_pandas()
+    row = frame.iloc[0]
+    assert pq.read_schema(path).metadata[b"geoprep.schema_version"] == b"1"
+    image = cv2.imdecode(np.frombuffer(row["image"]["bytes"], np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape == (64, 160, 3)
+    K = np.asarray(row["K"]).reshape(3, 3)
+    assert K[2, 2] == 1 and K[0, 0] > 0
+    width, height = row["depth_size"]
+    depth = np.zeros(height * width, np.float32)
+    depth[np.asarray(row["depth_index"])] = np.asarray(row["depth_value"]) / 256.0
+    record = next(iter_records(path))
+    assert np.array_equal(depth.reshape(height, width),
+                          decode_sample(record, "png", "both")["depth"].numpy())
+
+
+def test_a_shard_opens_with_plain_h5py(shards):
+    path = sorted((shards / "train").glob("*.h5"))[0]
+    record = next(iter_records(path))
+    with h5py.File(path, "r") as f:
+        assert f.attrs["geoprep.schema_version"] == "1"
+        assert f.attrs["geoprep.image_codec"] == "png"
+        assert f["image/bytes"][0].tobytes() == record["image"]["bytes"]
+        assert f["drive"].asstr()[0] == record["drive"]
+        np.testing.assert_array_equal(f["K"][0].reshape(3, 3), record["K"])
+        np.testing.assert_array_equal(f["depth_value"][0], record["depth_value"])
+        assert bool(f["valid/T_prev_cur"][0])
+
+
+def test_parquet_shards_load_with_hugging_face_datasets(shards, tmp_path, monkeypatch):
+    datasets = pytest.importorskip("datasets", reason="Hugging Face datasets not installed "
+                                   "(optional test dependency)")
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    files = sorted(str(p) for p in (shards / "train").glob("*.parquet"))
+    ds = datasets.load_dataset("parquet", data_files=files, split="train",
+                               cache_dir=str(tmp_path / "hf"))
+    assert len(ds) == SAMPLES
+    record = next(iter_records(files[0]))
+    row = ds[0]
+    assert (row["drive"], row["frame"], row["side"]) == \
+        (record["drive"], record["frame"], record["side"])
+    assert np.asarray(row["K"]).reshape(3, 3).tolist() == record["K"].tolist()
+    sample = decode_sample(record, "png", "both")
+    # nullable image columns take their Image feature from the schema metadata
+    assert isinstance(ds.features["image_stereo"], datasets.Image)
+    np.testing.assert_array_equal(np.asarray(row["image_stereo"].convert("RGB")),
+                                  sample["image_stereo"].permute(1, 2, 0).numpy())
+    if not record_schema().field("image").nullable:
+        # datasets uses a metadata feature only where its Arrow field equals the file's,
+        # nullability included; non-nullable image/mask fields fall back to structs
+        pytest.xfail("non-nullable Arrow fields image/mask load as struct, not Image")
+    assert isinstance(ds.features["image"], datasets.Image)
+    assert isinstance(ds.features["mask"], datasets.Image)
+    np.testing.assert_array_equal(np.asarray(row["image"].convert("RGB")),
+                                  sample["image"].permute(1, 2, 0).numpy())
+    np.testing.assert_array_equal(np.asarray(row["mask"]), sample["mask"].numpy())
+
+
+def test_reader_closes_and_reports_its_layout(shards):
+    shard = resolve_shards(shards)[0]
+    with ShardReader(shard) as reader:
+        assert (reader.codec, reader.mode, reader.num_rows) == ("png", "both", 3)
+        tail = list(reader.iter_records(1))
+        assert [r["frame"] for r in tail] == [r["frame"] for r in list(reader.iter_records())[1:]]
