@@ -1,0 +1,54 @@
+"""Checkpoints as plain state dicts: written atomically with torch.save, read back with
+``torch.load(..., weights_only=True)`` (no pickled code), checked before use."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from geoprep.errors import GeoprepError
+from geoprep.io.atomic import atomic_path
+
+FORMAT = "geoprep.train.checkpoint/1"
+REQUIRED = ("format", "model", "optimizer", "rng", "epoch", "batch", "step", "config")
+"""Keys of a checkpoint: format tag; model and optimizer state dicts; torch CPU RNG state
+(uint8 tensor); the data position (epoch, batch index within it, both 0-based: the next
+batch to train on) and the global step; the run's config as a JSON string."""
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write ``state`` (the REQUIRED keys, format set here) atomically."""
+    state = {**state, "format": FORMAT}
+    missing = [k for k in REQUIRED if k not in state]
+    if missing:
+        raise ValueError(f"checkpoint state lacks {missing}")
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read and check a checkpoint.
+
+    Raises:
+        GeoprepError: missing, not a torch file, not loadable as weights only (pickled
+            objects), not a dict, or lacking REQUIRED keys / the format tag.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise GeoprepError("checkpoint not found", path)
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises pickle, zip and runtime errors alike
+        raise GeoprepError(f"not a loadable state-dict checkpoint ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0][:200]})", path) from exc
+    if not isinstance(state, dict):
+        raise GeoprepError(f"checkpoint holds a {type(state).__name__}, not a state dict", path)
+    missing = [k for k in REQUIRED if k not in state]
+    if missing or state.get("format") != FORMAT:
+        raise GeoprepError(f"not a geoprep training checkpoint (format {state.get('format')!r}, "
+                           f"missing {', '.join(missing) or 'nothing'})", path)
+    if not isinstance(state["model"], dict) or not all(isinstance(v, torch.Tensor) for v in state["model"].values()):
+        raise GeoprepError("checkpoint's model entry is not a state dict of tensors", path)
+    return state

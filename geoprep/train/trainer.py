@@ -1,0 +1,277 @@
+"""The training loop: a DepthNet, the objective, Adam, over a deterministic batch source,
+with a run folder that can be resumed exactly.
+
+Run folder (``out``): ``config.json``; ``steps.jsonl`` (one record per step: losses,
+samples/s) and ``epochs.jsonl`` (epoch means, validation metrics); ``checkpoints/last.pt``
+(also ``epoch_NNN.pt`` at each epoch end); ``loss_curve.png``; ``qualitative/epoch_NNN.png``.
+A checkpoint holds the model and optimiser state dicts, the torch RNG state and the data
+position (epoch, next batch), so a resumed run takes exactly the steps the uninterrupted
+one would have taken, with the same weights after each.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from geoprep.errors import GeoprepError
+from geoprep.evaluate.protocol import EvalOptions, aggregate, evaluate_image
+from geoprep.io.atomic import atomic_write_text
+from geoprep.io.preview import write_png
+from geoprep.segment.categories import category_map
+from geoprep.train.batch import check_batch, to_device
+from geoprep.train.checkpoint import load_checkpoint, save_checkpoint
+from geoprep.train.figures import loss_curve, qualitative_panel
+from geoprep.train.inference import predict_depth
+from geoprep.train.model import DepthNet
+from geoprep.train.objective import LossWeights, objective
+from geoprep.train.runlog import read_jsonl, write_jsonl
+from geoprep.train.sigl import SiglSpec
+from geoprep.train.sources import BatchSource
+
+RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every"})
+"""Config fields a resumed run may change; any other difference is refused."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a run (written to ``config.json``).
+
+    mode: ``stereo`` or ``mono``. sigl: SIGL on/off. horizontal / vertical: category names
+    (of ``category_map``) regularised by L_HP / L_VP. category_weights: name -> weight
+    (default 1). sigl_weight: SIGL's overall weight; sigl_max_depth: SIGL's depth clamp (m). min_region_pixels: smallest region at
+    the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
+    regularisers. height, width: the input size the source must deliver. max_steps: stop
+    after this many steps in all (a budget; None = all epochs). checkpoint_every: steps.
+    """
+
+    mode: str = "stereo"
+    sigl: bool = True
+    horizontal: tuple[str, ...] = ("flat",)
+    vertical: tuple[str, ...] = ("vehicle", "construction")
+    category_weights: dict[str, float] = field(default_factory=dict)
+    category_map: str = "cityscapes19"
+    sigl_weight: float = 0.01
+    sigl_max_depth: float = 80.0
+    min_region_pixels: int = 256
+    lr_weight: float = 1.0
+    smoothness_weight: float = 1e-3
+    min_disp: float = 0.001
+    max_disp: float = 0.3
+    epochs: int = 1
+    batch_size: int = 4
+    height: int = 192
+    width: int = 640
+    lr: float = 1e-4
+    seed: int = 0
+    device: str = "cpu"
+    max_steps: int | None = None
+    checkpoint_every: int = 200
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        data = json.loads(text)
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise GeoprepError(f"config has unknown fields {sorted(unknown)}")
+        for key in ("horizontal", "vertical"):
+            if key in data:
+                data[key] = tuple(data[key])
+        return cls(**data)
+
+    def sigl_spec(self) -> SiglSpec | None:
+        """The SIGL categories as ids of the category map, or None when SIGL is off."""
+        if not self.sigl:
+            return None
+        names = category_map(self.category_map).categories
+        unknown = [n for n in (*self.horizontal, *self.vertical, *self.category_weights) if n not in names]
+        if unknown:
+            raise GeoprepError(f"unknown categories {unknown}; {self.category_map} has {', '.join(names)}")
+        try:
+            return SiglSpec(horizontal=tuple(names.index(n) for n in self.horizontal),
+                            vertical=tuple(names.index(n) for n in self.vertical),
+                            weights={names.index(n): float(w) for n, w in self.category_weights.items()},
+                            min_pixels=self.min_region_pixels)
+        except ValueError as exc:
+            raise GeoprepError(str(exc)) from exc
+
+    def loss_weights(self) -> LossWeights:
+        return LossWeights(lr=self.lr_weight, smoothness=self.smoothness_weight, sigl=self.sigl_weight,
+                           sigl_max_depth=self.sigl_max_depth)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """steps: global steps done; last_loss: mean total loss of the last epoch (or steps run
+    this call); checkpoint: path of ``last.pt``."""
+
+    steps: int
+    last_loss: float
+    checkpoint: Path
+
+
+def build_model(config: TrainConfig) -> DepthNet:
+    """The run's network, initialised from ``config.seed``."""
+    torch.manual_seed(config.seed)
+    return DepthNet(outputs=2 if config.mode == "stereo" else 1, min_disp=config.min_disp, max_disp=config.max_disp)
+
+
+def _check_resumable(saved: TrainConfig, config: TrainConfig, path: Path) -> None:
+    a, b = asdict(saved), asdict(config)
+    changed = sorted(k for k in a if a[k] != b[k] and k not in RESUMABLE_CHANGES)
+    if changed:
+        raise GeoprepError(f"cannot resume with a different {', '.join(changed)} (saved: "
+                           + ", ".join(f"{k}={a[k]!r}" for k in changed) + ")", path)
+
+
+def _device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise GeoprepError("--device cuda: CUDA is not available here")
+    if name not in ("cpu", "cuda"):
+        raise GeoprepError(f"device must be cpu or cuda, got {name!r}")
+    return torch.device(name)
+
+
+def validation_metrics(model: DepthNet, batches: list[dict[str, torch.Tensor]], mono: bool,
+                       device: torch.device) -> dict[str, float]:
+    """Mean Table 1 metrics over batches holding ``depth_gt`` (at the input size, no crop,
+    cap 80 m, median scaling for mono)."""
+    options = EvalOptions(crop="none", median_scaling=mono)
+    results = []
+    for batch in batches:
+        depth = predict_depth(model, batch["image"].to(device), batch["K"].to(device), batch["baseline_m"].to(device))
+        for pred, gt in zip(depth[:, 0].cpu().numpy(), batch["depth_gt"][:, 0].numpy()):
+            results.append(evaluate_image(1.0 / pred, gt, options))
+    return aggregate(results).metrics
+
+
+def write_qualitative(path: Path, model: DepthNet, batch: dict[str, torch.Tensor], device: torch.device,
+                      count: int = 4) -> None:
+    """Fig. 3-style rows for the first ``count`` samples of ``batch``."""
+    depth = predict_depth(model, batch["image"][:count].to(device), batch["K"][:count].to(device),
+                          batch["baseline_m"][:count].to(device))[:, 0].cpu().numpy()
+    images = batch["image"][:count].permute(0, 2, 3, 1).numpy()
+    gts = batch["depth_gt"][:count, 0].numpy() if "depth_gt" in batch else [None] * len(images)
+    write_png(path, np.concatenate([qualitative_panel(im, d, gt) for im, d, gt in zip(images, depth, gts)], 0))
+
+
+def _plot(out: Path, steps: list[dict[str, Any]]) -> None:
+    keys = [k for k in ("total", "photometric", "lr", "smoothness", "sigl") if any(k in r for r in steps)]
+    img = loss_curve([r["step"] for r in steps], {k: [r.get(k, float("nan")) for r in steps] for k in keys})
+    write_png(out / "loss_curve.png", img)
+
+
+def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = False,
+          val_batches: list[dict[str, torch.Tensor]] | None = None, progress: bool = True) -> TrainResult:
+    """Train (or resume) a run in folder ``out``.
+
+    Args:
+        source: the training batches (see :mod:`geoprep.train.sources`).
+        val_batches: batches with ``depth_gt`` for per-epoch metrics and the qualitative
+            pictures (the first batch); None skips both.
+        resume: continue from ``out/checkpoints/last.pt``; refused if the config differs
+            beyond :data:`RESUMABLE_CHANGES`.
+
+    Raises:
+        GeoprepError: a bad config, batch or checkpoint; an existing run without
+            ``resume``; a source with no batches.
+    """
+    out = Path(out)
+    ckpt_dir = out / "checkpoints"
+    last = ckpt_dir / "last.pt"
+    if len(source) == 0:
+        raise GeoprepError("the training source has no batches (fewer samples than --batch-size?)")
+    device = _device(config.device)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    model = build_model(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    epoch0, batch0, step = 0, 0, 0
+    steps_log: list[dict[str, Any]] = []
+    epochs_log: list[dict[str, Any]] = []
+    if resume:
+        state = load_checkpoint(last, map_location=device)
+        _check_resumable(TrainConfig.from_json(state["config"]), config, last)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"].cpu())
+        epoch0, batch0, step = int(state["epoch"]), int(state["batch"]), int(state["step"])
+        steps_log = [r for r in read_jsonl(out / "steps.jsonl") if r["step"] <= step]
+        epochs_log = [r for r in read_jsonl(out / "epochs.jsonl") if r["epoch"] < epoch0]
+    elif last.exists():
+        raise GeoprepError("a run is already here; pass --resume to continue it or choose another --out", out)
+    atomic_write_text(out / "config.json", config.to_json())
+
+    def checkpoint(epoch: int, batch: int, *extra: Path) -> None:
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(),
+                 "epoch": epoch, "batch": batch, "step": step, "config": config.to_json()}
+        for path in (last, *extra):
+            save_checkpoint(path, state)
+        write_jsonl(out / "steps.jsonl", steps_log)
+        write_jsonl(out / "epochs.jsonl", epochs_log)
+        _plot(out, steps_log)
+
+    model.train()
+    checked = False
+    stopped = False
+    epoch, position = epoch0, batch0
+    for epoch in range(epoch0, config.epochs):
+        start = batch0 if epoch == epoch0 else 0
+        position = start
+        bar = tqdm(total=len(source), initial=start, desc=f"epoch {epoch + 1}/{config.epochs}",
+                   disable=not progress, unit="batch", leave=False)
+        for position, batch in enumerate(source.batches(epoch, start), start):
+            if config.max_steps is not None and step >= config.max_steps:
+                stopped = True
+                break
+            if not checked:
+                check_batch(batch, config.mode, config.sigl)
+                if tuple(batch["image"].shape[-2:]) != (config.height, config.width):
+                    raise GeoprepError(f"batches are {tuple(batch['image'].shape[-2:])}, the config says "
+                                       f"{(config.height, config.width)}")
+                checked = True
+            tic = time.perf_counter()
+            batch = to_device(batch, device)
+            terms = objective(model(batch["image"]), batch, weights, spec)
+            optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            optimizer.step()
+            step += 1
+            rate = batch["image"].shape[0] / (time.perf_counter() - tic)
+            steps_log.append({"step": step, "epoch": epoch, "batch": position,
+                              **{k: v.item() for k, v in terms.items()}, "samples_per_s": rate})
+            bar.update(1)
+            bar.set_postfix(loss=f"{steps_log[-1]['total']:.4f}", samples_s=f"{rate:.1f}")
+            if step % config.checkpoint_every == 0:
+                checkpoint(epoch, position + 1)
+        else:
+            position = len(source)
+        bar.close()
+        if stopped:
+            break
+        this_epoch = [r for r in steps_log if r["epoch"] == epoch]
+        record: dict[str, Any] = {"epoch": epoch, "step": step, "steps": len(this_epoch)}
+        for key in this_epoch[0] if this_epoch else ():
+            if key not in ("step", "epoch", "batch"):
+                record[key] = float(np.mean([r[key] for r in this_epoch]))
+        if val_batches:
+            record.update({f"val/{k}": v for k, v in
+                           validation_metrics(model, val_batches, config.mode == "mono", device).items()})
+            write_qualitative(out / "qualitative" / f"epoch_{epoch + 1:03d}.png", model, val_batches[0], device)
+        epochs_log.append(record)
+        checkpoint(epoch + 1, 0, ckpt_dir / f"epoch_{epoch + 1:03d}.pt")
+    if stopped or not epochs_log or epochs_log[-1]["step"] != step:
+        checkpoint(epoch, position)
+    recent = [r["total"] for r in steps_log[-max(len(source), 1):]]
+    return TrainResult(steps=step, last_loss=float(np.mean(recent)) if recent else float("nan"), checkpoint=last)
