@@ -1,0 +1,179 @@
+"""ShardDataset: the epoch order (shards per rank and worker, shuffle buffer), its
+determinism, and exact mid-epoch resume with and without DataLoader workers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from geoprep.errors import GeoprepError
+from geoprep.shards.dataset import ShardDataset
+from geoprep.shards.order import (
+    buffer_order,
+    part,
+    rank_slice,
+    resume_point,
+    round_robin,
+    segments,
+    shard_order,
+)
+from tests.reader_fixtures import SAMPLES, built_shards
+
+Key = tuple[str, int, str]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    """16 samples in 6 shards of 3, 3, 3, 3, 3, 1."""
+    return built_shards(tmp_path_factory)
+
+
+def _keys(batches) -> list[list[Key]]:
+    return [list(zip(b["drive"], b["frame"].tolist(), b["side"])) for b in batches]
+
+
+def _flat(batches: list[list[Key]]) -> list[Key]:
+    return [k for b in batches for k in b]
+
+
+# -- pure order functions ------------------------------------------------------------
+def test_parts_and_rank_slices_cover_the_sequence_once():
+    assert [part(3, 13, 3, i) for i in range(3)] == [(3, 7), (7, 10), (10, 13)]
+    assert [rank_slice(10, r, 3, even=True) for r in range(3)] == [(0, 3), (3, 6), (6, 9)]
+    assert [rank_slice(10, r, 3, even=False) for r in range(3)] == [(0, 4), (4, 7), (7, 10)]
+    with pytest.raises(GeoprepError, match="rank 3 is not in 0..2"):
+        rank_slice(10, 3, 3, even=True)
+
+
+def test_segments_map_sequence_positions_to_shard_rows():
+    order = np.array([2, 0, 1])
+    counts = [3, 4, 5]  # sequence: shard 2 rows 0-4, shard 0 rows 0-2, shard 1 rows 0-3
+    runs = segments(order, counts, 3, 9)
+    assert [(s.shard, s.start, s.stop) for s in runs] == [(2, 3, 5), (0, 0, 3), (1, 0, 1)]
+
+
+def test_buffer_order_is_a_bounded_permutation():
+    rng = np.random.default_rng(0)
+    out = buffer_order(500, 16, rng)
+    assert sorted(out.tolist()) == list(range(500))
+    assert np.all(out < np.arange(500) + 16)  # never more than the buffer ahead
+    assert not np.array_equal(out, np.arange(500))
+    assert np.array_equal(buffer_order(5, 0, rng), np.arange(5))
+    a, b = (buffer_order(100, 8, np.random.default_rng([1, 2])) for _ in range(2))
+    assert np.array_equal(a, b)
+
+
+def test_shard_order_depends_on_seed_and_epoch_only():
+    assert np.array_equal(shard_order(20, 0, 1, True), shard_order(20, 0, 1, True))
+    assert not np.array_equal(shard_order(20, 0, 1, True), shard_order(20, 0, 2, True))
+    assert np.array_equal(shard_order(5, 7, 3, False), np.arange(5))
+
+
+def test_resume_point_replays_the_dataloader_round_robin():
+    # worker 0: batches 3, 3, 1; worker 1: 3, 3 -> order w0 w1 w0 w1 w0
+    assert list(round_robin([7, 6], 3, drop_last=False)) == [(0, 3), (1, 3), (0, 3), (1, 3),
+                                                             (0, 1)]
+    assert resume_point([7, 6], 3, False, 0) == (0, [0, 0])
+    assert resume_point([7, 6], 3, False, 9) == (1, [6, 3])
+    assert resume_point([7, 6], 3, False, 12) == (0, [6, 6])
+    assert resume_point([7, 6], 3, False, 13) == (0, [7, 6])
+    assert resume_point([7, 6], 3, True, 12) == (0, [6, 6])
+    with pytest.raises(GeoprepError, match="not a batch boundary"):
+        resume_point([7, 6], 3, False, 4)
+
+
+# -- the dataset ---------------------------------------------------------------------
+def _epoch(shards, epoch=0, **kwargs) -> list[list[Key]]:
+    ds = ShardDataset(shards, "train", **{"batch_size": 3, "seed": 5, **kwargs})
+    return _keys(ds.batches(epoch))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_an_epoch_yields_every_sample_once_and_is_deterministic(shards, workers):
+    first = _epoch(shards, num_workers=workers)
+    flat = _flat(first)
+    assert len(flat) == len(set(flat)) == SAMPLES
+    assert first == _epoch(shards, num_workers=workers)
+    assert _flat(_epoch(shards, epoch=1, num_workers=workers)) != flat
+    assert _flat(_epoch(shards, num_workers=workers, seed=6)) != flat
+    unshuffled = _flat(_epoch(shards, num_workers=workers, shuffle=False))
+    assert sorted(unshuffled) == sorted(flat) and unshuffled != flat
+
+
+def test_no_shuffle_single_worker_is_manifest_order(shards):
+    from geoprep.shards.reader import iter_records
+    expected = [(r["drive"], r["frame"], r["side"]) for r in iter_records(shards)]
+    assert _flat(_epoch(shards, shuffle=False)) == expected
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_ranks_split_the_epoch_evenly_and_disjointly(shards, workers):
+    per_rank = [_flat(_epoch(shards, num_workers=workers, rank=r, world_size=3))
+                for r in range(3)]
+    assert [len(r) for r in per_rank] == [SAMPLES // 3] * 3
+    union = [k for r in per_rank for k in r]
+    assert len(set(union)) == len(union) == 3 * (SAMPLES // 3)
+    uneven = [len(_flat(_epoch(shards, rank=r, world_size=3, even=False))) for r in range(3)]
+    assert uneven == [6, 5, 5]
+
+
+def test_drop_last_gives_full_batches(shards):
+    ds = ShardDataset(shards, batch_size=3, num_workers=2, drop_last=True)
+    batches = _keys(ds.batches(0))
+    assert len(batches) == len(ds) == 2 * (8 // 3)
+    assert all(len(b) == 3 for b in batches)
+
+
+def test_batches_are_decoded_tensors(shards):
+    ds = ShardDataset(shards, batch_size=4, num_workers=0, depth="sparse")
+    batch = next(ds.batches(0))
+    assert batch["image"].shape == (4, 3, 64, 160) and batch["image"].dtype == torch.uint8
+    assert batch["mask"].shape == (4, 64, 160) and batch["K"].shape == (4, 3, 3)
+    assert batch["T_prev_cur"].shape == (4, 4, 4) and batch["gravity_cam"].shape == (4, 3)
+    assert len(batch["depth_index"]) == 4 and batch["depth_value"][0].dtype == torch.float32
+
+
+@pytest.mark.parametrize("workers, stop", [(0, 2), (2, 1), (2, 3), (2, 6)])
+def test_resume_mid_epoch_gives_the_remaining_order(shards, workers, stop):
+    kwargs = {"batch_size": 3, "num_workers": workers, "seed": 3, "shuffle_buffer": 4}
+    full = _keys(ShardDataset(shards, "train", **kwargs).batches(2))
+    ds = ShardDataset(shards, "train", **kwargs)
+    ds.set_epoch(2)
+    seen = []
+    for batch in ds.loader():
+        seen += _keys([batch])
+        ds.advance(len(batch["frame"]))
+        if len(seen) == stop:
+            break
+    state = json.loads(json.dumps(ds.state_dict()))  # a checkpoint stores it as JSON
+    assert state["epoch"] == 2 and state["position"] == sum(len(b) for b in seen)
+    resumed = ShardDataset(shards, "train", **{**kwargs, "seed": 0})
+    resumed.load_state_dict(state)
+    rest = _keys(resumed.loader())
+    assert seen + rest == full
+    again = ShardDataset(shards, "train", **kwargs)
+    assert _keys(again.batches(2, start=stop)) == full[stop:]
+    assert again.state_dict()["position"] == SAMPLES
+
+
+def test_resume_refuses_a_state_that_changes_the_order(shards):
+    ds = ShardDataset(shards, batch_size=3, num_workers=2)
+    state = {**ds.state_dict(), "position": 6}
+    with pytest.raises(GeoprepError, match="num_workers 2 \\(now 0\\)"):
+        ShardDataset(shards, batch_size=3).load_state_dict(state)
+    with pytest.raises(GeoprepError, match="world_size 2 \\(now 1\\)"):
+        ds.load_state_dict({**state, "world_size": 2})
+    with pytest.raises(GeoprepError, match="not a batch boundary"):
+        ds.load_state_dict({**state, "position": 4})
+    with pytest.raises(GeoprepError, match="lacks \\['seed'\\]"):
+        ds.load_state_dict({k: v for k, v in state.items() if k != "seed"})
+
+
+def test_a_dataloader_with_other_workers_is_refused(shards):
+    ds = ShardDataset(shards, batch_size=3, num_workers=2)
+    with pytest.raises(GeoprepError, match="num_workers=0 but the dataset was made with "
+                                           "num_workers=2"):
+        next(iter(torch.utils.data.DataLoader(ds, batch_size=None)))
