@@ -42,7 +42,7 @@ def sample(rng: np.random.Generator, height: int, width: int) -> dict[str, np.nd
         depth, image, which = textured_planes(K, height, width, planes, R_wc=R_wc, t_wc=t_wc)
         out[key] = image.transpose(2, 0, 1).astype(np.float32)
         if key == "image":
-            out["depth_gt"] = depth[None].astype(np.float32)
+            out["depth"] = depth.astype(np.float32)
             out["mask"] = np.where(which >= 0, labels[np.maximum(which, 0)], VOID).astype(np.uint8)
     T_cur = _pose(R, t)
     out["T_prev_cur"] = (np.linalg.inv(_pose(*views["image_prev"])) @ T_cur).astype(np.float32)

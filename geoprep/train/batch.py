@@ -9,7 +9,8 @@ Keys (B samples at the model's input size H x W):
 - mono: ``image_prev``, ``image_next`` (B, 3, H, W) and ``T_prev_cur``, ``T_next_cur``
   (B, 4, 4) float, mapping points of this camera into the neighbour's camera frame.
 - SIGL: ``gravity_cam`` (B, 3) float and ``mask`` (B, H, W) uint8 category ids (255 void).
-- evaluation, optional: ``depth_gt`` (B, 1, H, W) float metres, 0 = none.
+- evaluation, optional: ``depth`` (B, Hd, Wd) float ground-truth depth (m, 0 = none) at
+  its native size (the shards' LiDAR maps are never resized).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ _SHAPES: dict[str, tuple[str, ...]] = {
     "image": ("B", 3, "H", "W"), "image_stereo": ("B", 3, "H", "W"), "image_prev": ("B", 3, "H", "W"),
     "image_next": ("B", 3, "H", "W"), "K": ("B", 3, 3), "baseline_m": ("B",), "stereo_side": ("B",),
     "T_prev_cur": ("B", 4, 4), "T_next_cur": ("B", 4, 4), "gravity_cam": ("B", 3), "mask": ("B", "H", "W"),
-    "depth_gt": ("B", 1, "H", "W"),
 }
 MODE_KEYS = {"stereo": ("image_stereo", "stereo_side"),
              "mono": ("image_prev", "image_next", "T_prev_cur", "T_next_cur")}

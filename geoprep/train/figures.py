@@ -91,3 +91,23 @@ def qualitative_panel(image: np.ndarray, pred_depth: np.ndarray, gt_depth: np.nd
             valid = cv2.dilate(valid.astype(np.uint8), kernel) > 0
         panels += [colourise(inv_gt, valid, vmax), colourise(err, valid, abs_rel_max, cv2.COLORMAP_INFERNO)]
     return np.concatenate(panels, axis=1)
+
+
+def resample_sparse(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A (sparse) depth map moved to another size without inventing values: each measured
+    pixel lands on the pixel whose centre is nearest its scaled centre, the nearest depth
+    winning where several land together.
+
+    Shape:
+        depth: (Hd, Wd) m, 0 = none; size: (H, W) -> (H, W).
+    """
+    if depth.shape == tuple(size):
+        return depth
+    height, width = size
+    v, u = np.nonzero(depth > 0)
+    uu = np.clip(np.round((u + 0.5) * width / depth.shape[1] - 0.5).astype(int), 0, width - 1)
+    vv = np.clip(np.round((v + 0.5) * height / depth.shape[0] - 0.5).astype(int), 0, height - 1)
+    out = np.full((height, width), np.inf, depth.dtype)
+    np.minimum.at(out, (vv, uu), depth[v, u])
+    out[np.isinf(out)] = 0
+    return out

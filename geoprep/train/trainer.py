@@ -29,7 +29,7 @@ from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
 from geoprep.train.checkpoint import load_checkpoint, save_checkpoint
-from geoprep.train.figures import loss_curve, qualitative_panel
+from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
 from geoprep.train.objective import LossWeights, objective
@@ -146,13 +146,13 @@ def _device(name: str) -> torch.device:
 
 def validation_metrics(model: DepthNet, batches: list[dict[str, torch.Tensor]], mono: bool,
                        device: torch.device) -> dict[str, float]:
-    """Mean Table 1 metrics over batches holding ``depth_gt`` (at the input size, no crop,
-    cap 80 m, median scaling for mono)."""
+    """Mean Table 1 metrics over batches holding ``depth`` (native-size ground truth; no
+    crop, cap 80 m, median scaling for mono)."""
     options = EvalOptions(crop="none", median_scaling=mono)
     results = []
     for batch in batches:
         depth = predict_depth(model, batch["image"].to(device), batch["K"].to(device), batch["baseline_m"].to(device))
-        for pred, gt in zip(depth[:, 0].cpu().numpy(), batch["depth_gt"][:, 0].numpy()):
+        for pred, gt in zip(depth[:, 0].cpu().numpy(), batch["depth"].numpy()):
             results.append(evaluate_image(1.0 / pred, gt, options))
     return aggregate(results).metrics
 
@@ -163,7 +163,9 @@ def write_qualitative(path: Path, model: DepthNet, batch: dict[str, torch.Tensor
     depth = predict_depth(model, batch["image"][:count].to(device), batch["K"][:count].to(device),
                           batch["baseline_m"][:count].to(device))[:, 0].cpu().numpy()
     images = batch["image"][:count].permute(0, 2, 3, 1).numpy()
-    gts = batch["depth_gt"][:count, 0].numpy() if "depth_gt" in batch else [None] * len(images)
+    size = images.shape[1:3]
+    gts = ([resample_sparse(d, size) for d in batch["depth"][:count].numpy()] if "depth" in batch
+           else [None] * len(images))
     write_png(path, np.concatenate([qualitative_panel(im, d, gt) for im, d, gt in zip(images, depth, gts)], 0))
 
 
@@ -179,7 +181,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
 
     Args:
         source: the training batches (see :mod:`geoprep.train.sources`).
-        val_batches: batches with ``depth_gt`` for per-epoch metrics and the qualitative
+        val_batches: batches with ``depth`` for per-epoch metrics and the qualitative
             pictures (the first batch); None skips both.
         resume: continue from ``out/checkpoints/last.pt``; refused if the config differs
             beyond :data:`RESUMABLE_CHANGES`.

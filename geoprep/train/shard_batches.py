@@ -1,0 +1,63 @@
+"""Training batches from geoprep shards: a :class:`~geoprep.shards.dataset.ShardDataset`
+adapted to the trainer's batch keys (:mod:`geoprep.train.batch`)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from geoprep.errors import GeoprepError
+from geoprep.shards.dataset import ShardDataset
+
+IMAGE_KEYS = ("image", "image_stereo", "image_prev", "image_next")
+SIDE_SIGN = {"l": 1.0, "r": -1.0}
+"""Where the stereo image's camera is, seen from the sample's: image_02 (l) has image_03 to
+its right (+1); image_03 (r) has image_02 to its left (-1)."""
+PASSED = ("K", "gravity_cam", "T_prev_cur", "T_next_cur", "mask", "depth", "baseline_m")
+
+
+def training_batch(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """A decoded shard batch -> trainer keys: uint8 images to float [0, 1], ``side`` to
+    ``stereo_side``; ``depth`` (B, Hd, Wd) native-size ground truth passes through."""
+    out = {k: batch[k].float() / 255.0 for k in IMAGE_KEYS if k in batch}
+    out.update({k: batch[k] for k in PASSED if k in batch})
+    out["stereo_side"] = torch.tensor([SIDE_SIGN[s] for s in batch["side"]], dtype=torch.float32)
+    return out
+
+
+class ShardBatches:
+    """A :class:`~geoprep.train.sources.BatchSource` over one split of a shards root.
+
+    Args:
+        root: ``<workdir>/shards`` (or any location :class:`ShardDataset` takes).
+        split: manifest split, e.g. ``train``.
+        batch_size, seed, num_workers, shuffle: as :class:`ShardDataset` (drop_last on, so
+            every step has ``batch_size`` samples).
+
+    Raises:
+        GeoprepError: as :class:`ShardDataset` (no manifest, wrong schema version, unknown
+            split), or a split with no full batch.
+    """
+
+    def __init__(self, root: str | Path, split: str, batch_size: int, seed: int = 0, num_workers: int = 0,
+                 shuffle: bool = True, drop_last: bool = True):
+        self.dataset = ShardDataset(root, split, batch_size=batch_size, num_workers=num_workers,
+                                    shuffle=shuffle, seed=seed, depth="dense", drop_last=drop_last)
+        if len(self.dataset) == 0:
+            raise GeoprepError(f"split {split!r} has {sum(self.dataset.counts)} samples: not one batch of "
+                               f"{batch_size}", root)
+
+    @property
+    def mode(self) -> str:
+        """The shards' mode: stereo, mono or both."""
+        return self.dataset.mode
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def batches(self, epoch: int, start: int = 0) -> Iterator[dict[str, torch.Tensor]]:
+        for batch in self.dataset.batches(epoch, start):
+            yield training_batch(batch)
