@@ -1,0 +1,162 @@
+"""``geoprep train`` and ``geoprep evaluate``."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors
+
+ShardsArg = Annotated[Path | None, typer.Argument(
+    help="Shards root (holding manifest.json). Default: <workdir>/shards.", show_default=False)]
+
+
+class TrainMode(str, Enum):
+    stereo = "stereo"
+    mono = "mono"
+
+
+class CropChoice(str, Enum):
+    garg = "garg"
+    eigen = "eigen"
+    none = "none"
+
+
+class DeviceChoice(str, Enum):
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def _weights(items: list[str] | None) -> dict[str, float]:
+    out = {}
+    for item in items or ():
+        name, _, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise typer.BadParameter(f"expected NAME=WEIGHT such as vehicle=0.5, got {item!r}") from None
+    return out
+
+
+def _shards(shards: Path | None, workdir: Path | None) -> Path:
+    from geoprep.stages.shards import SHARDS_DIR
+    from geoprep.workdir import workdir_path
+
+    return shards if shards is not None else workdir_path(workdir) / SHARDS_DIR
+
+
+@app.command()
+@handles_errors
+def train(
+    shards: ShardsArg = None,
+    mode: Annotated[TrainMode, typer.Option(
+        help="stereo: left-right view synthesis (Eqs. 6-7; needs shards with image_stereo). "
+             "mono: 3-frame view synthesis with the OXTS poses T_prev_cur, T_next_cur (Eq. 8), "
+             "minimum reprojection and auto-masking.")] = TrainMode.stereo,
+    sigl: Annotated[bool, typer.Option("--sigl/--no-sigl", help="Add the paper's SIGL losses.")] = True,
+    categories: Annotated[str, typer.Option(
+        help="Comma-separated categories SIGL regularises (cityscapes19 names: flat, human, "
+             "vehicle, construction, object, nature, sky).")] = "flat,vehicle,construction",
+    horizontal: Annotated[str, typer.Option(
+        help="Which of --categories get L_HP (horizontal plane, Eq. 3); the rest get L_VP "
+             "(vertical plane, Eq. 4).")] = "flat",
+    category_weight: Annotated[list[str] | None, typer.Option(
+        "--category-weight", metavar="NAME=W", help="Per-category SIGL weight (default 1), repeatable.",
+        show_default=False)] = None,
+    sigl_weight: Annotated[float, typer.Option(min=0.0, help="SIGL's overall weight (terms are in m^2).")] = 0.01,
+    min_region_pixels: Annotated[int, typer.Option(
+        min=1, help="Smallest category region SIGL uses, in input pixels (1/4 per scale).")] = 256,
+    epochs: Annotated[int, typer.Option(min=1)] = 1,
+    max_steps: Annotated[int | None, typer.Option(
+        min=1, help="Stop after this many steps in all (a budget).", show_default=False)] = None,
+    batch_size: Annotated[int, typer.Option(min=1)] = 4,
+    height: Annotated[int, typer.Option(min=64, help="Input height; the shards' image size.")] = 192,
+    width: Annotated[int, typer.Option(min=64, help="Input width; the shards' image size.")] = 640,
+    lr: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
+    device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
+    workers: Annotated[int, typer.Option(min=0, help="DataLoader worker processes.")] = 0,
+    out: Annotated[Path | None, typer.Option(
+        help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
+    seed: Annotated[int, typer.Option(min=0)] = 0,
+    workdir: WorkdirOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Train the self-supervised depth network on the shards' train split (validating on
+    val each epoch when there is one).
+
+    Writes the run folder: config.json, steps.jsonl and epochs.jsonl, checkpoints/ (state
+    dicts: last.pt, epoch_NNN.pt), loss_curve.png and qualitative/ (Fig. 3 style). A run
+    resumed with --resume continues exactly where its last checkpoint left it. Images
+    must be stored at --width x --height (`geoprep build-shards --resize 640x192`).
+
+    Examples:
+
+        geoprep train --mode stereo --epochs 10 --out runs/stereo-sigl
+
+        geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
+    """
+    from geoprep.stages.train import run_train
+    from geoprep.train.trainer import TrainConfig
+
+    chosen = _names(categories)
+    flat = _names(horizontal)
+    config = TrainConfig(
+        mode=mode.value, sigl=sigl, horizontal=tuple(c for c in chosen if c in flat),
+        vertical=tuple(c for c in chosen if c not in flat), category_weights=_weights(category_weight),
+        sigl_weight=sigl_weight, min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
+        batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
+    run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
+    summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
+                        progress=not quiet)
+    typer.echo("\n".join(summary.lines()))
+
+
+@app.command()
+@handles_errors
+def evaluate(
+    target: Annotated[Path, typer.Argument(help="A run folder (its checkpoints/last.pt) or a checkpoint file.")],
+    shards: ShardsArg = None,
+    split: Annotated[str, typer.Option(help="Manifest split to evaluate.")] = "test",
+    cap: Annotated[list[float] | None, typer.Option(
+        help="Depth cap (m), repeatable: --cap 80 --cap 50. Default 80.", show_default=False)] = None,
+    crop: Annotated[CropChoice, typer.Option(help="Garg et al.'s crop, Eigen et al.'s, or none.")] = CropChoice.garg,
+    median_scaling: Annotated[bool | None, typer.Option(
+        "--median-scaling/--no-median-scaling",
+        help="Scale each prediction by median(GT) / median(prediction). Default: on for "
+             "mono-trained runs, off for stereo (metric through the baseline).", show_default=False)] = None,
+    out: Annotated[Path | None, typer.Option(help="Where to write eval.json. Default: in the run folder.",
+                                             show_default=False)] = None,
+    batch_size: Annotated[int, typer.Option(min=1)] = 4,
+    pictures: Annotated[int, typer.Option(min=0, help="Qualitative pictures to write.")] = 4,
+    device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
+    workdir: WorkdirOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Evaluate a trained run on a split's LiDAR ground truth, with the metrics of the
+    paper's Table 1 (AbsRel, SqRel, RMSE, RMSE log, log10, delta < 1.25, 1.25^2, 1.25^3),
+    overall and per semantic category; print the table and write eval.json.
+
+    Ground truth is masked to (1e-3, cap) and cropped; predictions are resized to the
+    ground truth's native size, scaled (mono), clipped to [1e-3, cap]; metrics are
+    averaged per image.
+
+    Examples:
+
+        geoprep evaluate runs/stereo-sigl-seed0 --cap 80 --cap 50
+
+        geoprep evaluate runs/mono-seed0/checkpoints/epoch_003.pt --split val --crop none
+    """
+    from geoprep.stages.evaluate import run_evaluate
+
+    summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
+                           crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
+                           pictures=pictures, device=device.value, progress=not quiet)
+    typer.echo("\n".join(summary.lines()))

@@ -1,0 +1,111 @@
+"""Stage ``geoprep evaluate``: a trained run against the shards' LiDAR ground truth, with
+the protocol of :mod:`geoprep.evaluate.protocol`, overall and per semantic category.
+
+Writes ``eval.json`` (beside the checkpoint's run folder unless told otherwise) and
+pictures ``eval/<split>_NNN.png`` (input, predicted inverse depth, ground truth, AbsRel).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import torch
+from tqdm import tqdm
+
+from geoprep.errors import GeoprepError
+from geoprep.evaluate.protocol import EvalOptions, EvalResult, aggregate, evaluate_image
+from geoprep.evaluate.table import format_table
+from geoprep.io.atomic import atomic_write_text
+from geoprep.io.preview import write_png
+from geoprep.segment.categories import category_map
+from geoprep.train.checkpoint import load_checkpoint
+from geoprep.train.figures import qualitative_panel, resample_sparse
+from geoprep.train.inference import predict_depth
+from geoprep.train.model import DepthNet
+from geoprep.train.shard_batches import ShardBatches
+from geoprep.train.trainer import TrainConfig
+
+
+@dataclass(frozen=True)
+class EvaluateSummary:
+    """results: cap -> EvalResult; table: the printed tables; eval_json, pictures: paths."""
+
+    results: dict[float, EvalResult]
+    table: str
+    eval_json: Path
+    pictures: list[Path]
+
+    def lines(self) -> list[str]:
+        return [self.table, f"eval: {self.eval_json}", *(f"picture: {p}" for p in self.pictures)]
+
+
+def checkpoint_of(target: Path) -> Path:
+    """A run folder's ``checkpoints/last.pt``, or ``target`` itself if it is a file."""
+    return target / "checkpoints" / "last.pt" if target.is_dir() else target
+
+
+def load_model(checkpoint: Path, device: torch.device) -> tuple[DepthNet, TrainConfig]:
+    """The trained network (eval mode) and its run's config."""
+    state = load_checkpoint(checkpoint, map_location=device)
+    config = TrainConfig.from_json(state["config"])
+    model = DepthNet(outputs=2 if config.mode == "stereo" else 1, min_disp=config.min_disp, max_disp=config.max_disp)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise GeoprepError(f"checkpoint does not fit the network: {str(exc).splitlines()[0]}", checkpoint) from exc
+    return model.to(device).eval(), config
+
+
+def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[float, ...] = (80.0,),
+                 crop: str = "garg", median_scaling: bool | None = None, out: Path | None = None,
+                 batch_size: int = 4, pictures: int = 4, device: str = "cpu", progress: bool = True,
+                 ) -> EvaluateSummary:
+    """Evaluate the checkpoint of ``target`` (a run folder or a ``.pt``) on ``split``.
+
+    median_scaling None means: on for mono-trained runs, off for stereo (metric) ones.
+
+    Raises:
+        GeoprepError: a bad checkpoint, shards of another schema version, an unknown or
+            empty split, or ground truth with no valid pixel anywhere.
+    """
+    checkpoint = checkpoint_of(Path(target))
+    model, config = load_model(checkpoint, torch.device(device))
+    scaling = config.mode == "mono" if median_scaling is None else median_scaling
+    options = {cap: EvalOptions(cap=cap, crop=crop, median_scaling=scaling) for cap in caps}
+    data = ShardBatches(shards, split, batch_size, shuffle=False, drop_last=False)
+    run_dir = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
+    out = out or run_dir / "eval.json"
+    per_cap: dict[float, list] = {cap: [] for cap in caps}
+    written: list[Path] = []
+    for batch in tqdm(data.batches(0), total=len(data), desc=f"evaluate {split}", disable=not progress):
+        depth = predict_depth(model, batch["image"].to(device), batch["K"].to(device), batch["baseline_m"].to(device))
+        depth = depth[:, 0].cpu().numpy()
+        for i, (pred, gt) in enumerate(zip(depth, batch["depth"].numpy())):
+            labels = cv2.resize(batch["mask"][i].numpy(), gt.shape[::-1], interpolation=cv2.INTER_NEAREST)
+            for cap in caps:
+                per_cap[cap].append(evaluate_image(1.0 / pred, gt, options[cap], labels))
+            if len(written) < pictures:
+                path = out.parent / "eval" / f"{split}_{len(written):03d}.png"
+                image = batch["image"][i].permute(1, 2, 0).numpy()
+                write_png(path, qualitative_panel(image, pred, resample_sparse(gt, pred.shape)))
+                written.append(path)
+    try:
+        results = {cap: aggregate(rows) for cap, rows in per_cap.items()}
+    except ValueError as exc:
+        raise GeoprepError(f"split {split!r}: {exc}", shards) from exc
+    names = category_map(config.category_map).categories
+    name = f"{config.mode}{'+SIGL' if config.sigl else ''}"
+    tables = []
+    for cap, result in results.items():
+        rows = [(name, "/", result.metrics)] + [("", names[c], m) for c, m in result.categories.items()]
+        tables.append(format_table(rows, cap))
+    report = {"checkpoint": str(checkpoint), "split": split, "crop": crop, "median_scaling": scaling,
+              "config": json.loads(config.to_json()),
+              "caps": {f"{cap:g}": {**asdict(r), "categories": {names[c]: m for c, m in r.categories.items()},
+                                    "category_images": {names[c]: n for c, n in r.category_images.items()}}
+                       for cap, r in results.items()}}
+    atomic_write_text(out, json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return EvaluateSummary(results=results, table="\n\n".join(tables), eval_json=out, pictures=written)

@@ -1,0 +1,79 @@
+"""Stage ``geoprep train``: the self-supervised depth trainer over the shards' train split,
+with per-epoch validation on the val split (when the shards have one)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from geoprep.errors import GeoprepError
+from geoprep.train.checkpoint import load_checkpoint
+from geoprep.train.shard_batches import ShardBatches
+from geoprep.train.trainer import TrainConfig, train
+
+VAL_BATCHES = 2
+"""Validation batches per epoch (metrics and the qualitative pictures)."""
+
+
+@dataclass(frozen=True)
+class TrainSummary:
+    """run: the run folder; steps: global steps done; last_loss: mean total loss of the
+    last epoch; seconds: wall time of this call; samples_per_s: training samples per
+    second over this call; validated: whether a val split was found."""
+
+    run: Path
+    steps: int
+    last_loss: float
+    seconds: float
+    samples_per_s: float
+    validated: bool
+
+    def lines(self) -> list[str]:
+        return [f"trained {self.steps} steps, last epoch loss {self.last_loss:.4f}, "
+                f"{self.samples_per_s:.1f} samples/s, {self.seconds:.1f} s",
+                f"run: {self.run} (config.json, steps.jsonl, epochs.jsonl, checkpoints/, "
+                f"loss_curve.png{', qualitative/' if self.validated else ''})"]
+
+
+def validation_batches(root: Path, batch_size: int, split: str = "val") -> list[dict] | None:
+    """The first :data:`VAL_BATCHES` batches of ``split`` in stored order, or None when
+    the shards have no such split."""
+    try:
+        source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False)
+    except GeoprepError as error:
+        if "split" in error.reason:
+            return None
+        raise
+    out = []
+    for batch in source.batches(0):
+        out.append(batch)
+        if len(out) == VAL_BATCHES:
+            break
+    return out
+
+
+def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False, workers: int = 0,
+              progress: bool = True) -> TrainSummary:
+    """Train ``config`` on ``shards`` (a shards root) into run folder ``out``.
+
+    Raises:
+        GeoprepError: shards of another schema version or without the mode's images, a
+            train split without a full batch, or as :func:`geoprep.train.trainer.train`.
+    """
+    started = time.perf_counter()
+    source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers)
+    if source.mode not in (config.mode, "both"):
+        raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "
+                           f"{config.mode} needs --mode {config.mode} or both", shards)
+    val = validation_batches(shards, config.batch_size)
+    before = _steps_done(out) if resume else 0
+    result = train(config, source, out, resume=resume, val_batches=val, progress=progress)
+    seconds = time.perf_counter() - started
+    rate = (result.steps - before) * config.batch_size / seconds if seconds > 0 else 0.0
+    return TrainSummary(run=out, steps=result.steps, last_loss=result.last_loss, seconds=seconds,
+                        samples_per_s=rate, validated=val is not None)
+
+
+def _steps_done(out: Path) -> int:
+    return int(load_checkpoint(out / "checkpoints" / "last.pt")["step"])

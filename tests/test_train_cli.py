@@ -1,0 +1,91 @@
+"""``geoprep train`` and ``geoprep evaluate`` on shards built from a synthetic drive."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from geoprep.cli import app
+from geoprep.stages.shards import ShardOptions, run_build_shards
+from tests.shard_fixtures import synth_workdir
+
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    raw, work = synth_workdir(tmp_path_factory.mktemp("train-cli"), frames=6, size=(160, 64))
+    run_build_shards(raw, work, ShardOptions(resize=(128, 64), val_fraction=0.0, workers=1,
+                                             samples_per_shard=4), progress=False)
+    return work / "shards"
+
+
+def invoke(*args: str):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_train_then_evaluate_writes_the_run_and_the_table(tmp_path, shards):
+    run = tmp_path / "run"
+    result = invoke("train", shards, "--height", 64, "--width", 128, "--batch-size", 2, "--max-steps", 3,
+                    "--epochs", 2, "--out", run, "--quiet", "--min-region-pixels", 32)
+    assert result.exit_code == 0, result.output
+    assert "trained 3 steps" in result.output
+    for name in ("config.json", "steps.jsonl", "checkpoints/last.pt", "loss_curve.png"):
+        assert (run / name).is_file(), name
+    result = invoke("train", shards, "--height", 64, "--width", 128, "--batch-size", 2, "--max-steps", 4,
+                    "--epochs", 2, "--out", run, "--quiet", "--min-region-pixels", 32, "--resume")
+    assert result.exit_code == 0, result.output
+    assert "trained 4 steps" in result.output
+    result = invoke("evaluate", run, shards, "--split", "train", "--cap", 80, "--cap", 50, "--quiet",
+                    "--pictures", 2)
+    assert result.exit_code == 0, result.output
+    assert "Depth: cap 80m" in result.output and "Depth: cap 50m" in result.output
+    assert "| flat" in result.output
+    report = json.loads((run / "eval.json").read_text())
+    assert report["caps"]["80"]["images"] == 8 and 0 < report["caps"]["80"]["metrics"]["abs_rel"]
+    assert "flat" in report["caps"]["80"]["categories"]
+    assert (run / "eval" / "train_001.png").is_file()
+
+
+def test_mono_training_on_the_same_shards(tmp_path, shards):
+    result = invoke("train", shards, "--mode", "mono", "--no-sigl", "--height", 64, "--width", 128,
+                    "--batch-size", 4, "--max-steps", 1, "--out", tmp_path / "mono", "--quiet")
+    assert result.exit_code == 0, result.output
+
+
+def test_bad_inputs_exit_1_with_a_clear_message(tmp_path, shards):
+    result = invoke("train", shards, "--height", 64, "--width", 128, "--batch-size", 64, "--out",
+                    tmp_path / "r", "--quiet")
+    assert result.exit_code == 1 and "not one batch" in result.output
+    result = invoke("train", shards, "--height", 96, "--width", 128, "--batch-size", 2, "--max-steps", 1,
+                    "--out", tmp_path / "s", "--quiet")
+    assert result.exit_code == 1 and "config says" in result.output
+    bad = tmp_path / "bad.pt"
+    torch.save([1, 2], bad)
+    result = invoke("evaluate", bad, shards, "--split", "train", "--quiet")
+    assert result.exit_code == 1 and "not a state dict" in result.output
+    result = invoke("evaluate", bad, shards, "--split", "nope", "--quiet")
+    assert result.exit_code == 1
+    other = tmp_path / "other-shards"
+    shutil.copytree(shards, other)
+    for shard in (other / "train").glob("*.parquet"):  # as a future writer would stamp them
+        table = pq.read_table(shard)
+        meta = {**table.schema.metadata, b"geoprep.schema_version": b"99"}
+        pq.write_table(table.replace_schema_metadata(meta), shard)
+    result = invoke("train", other, "--height", 64, "--width", 128, "--batch-size", 2, "--out",
+                    tmp_path / "t", "--quiet")
+    assert result.exit_code == 1 and "version" in result.output, result.output
