@@ -8,6 +8,7 @@ from __future__ import annotations
 import sys
 
 from geoprep.cli import demo, depth, gravity, segment, shards, synth  # noqa: F401  (registers commands)
+from geoprep.cli import train  # noqa: F401,E402  (registers train, evaluate)
 from geoprep.cli.common import app
 
 __all__ = ["app", "main"]
