@@ -89,14 +89,17 @@ def decode_sample(record: dict[str, Any], codec: Codec, mode: Mode,
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """A batch of B samples: tensors stacked to (B, ...), ``frame`` (B,) int64,
-    ``baseline_m`` (B,) float32; strings and sparse depth stay lists of length B."""
+    ``baseline_m`` (B,) float32; strings and sparse depth stay lists of length B.
+
+    Stacks with numpy (the tensors share its memory): ``torch.stack`` of a few MB took
+    3 ms on one thread and 35 ms on two busy cores against 0.8 ms for ``np.stack``."""
     out: dict[str, Any] = {}
     for key in samples[0]:
         values = [s[key] for s in samples]
         if key in SPARSE_KEYS or isinstance(values[0], str):
             out[key] = values
         elif isinstance(values[0], torch.Tensor):
-            out[key] = torch.stack(values)
+            out[key] = torch.from_numpy(np.stack([v.numpy() for v in values]))
         else:
             out[key] = torch.tensor(values, dtype=torch.float32 if key == "baseline_m"
                                     else torch.int64)
