@@ -74,6 +74,18 @@ def test_roots_files_and_file_uris_read_the_same(shards):
         sorted((r["drive"], r["frame"], r["side"]) for r in by_root)
     h5 = next(iter(resolve_shards(shards, fmt="hdf5")))
     assert resolve_shards(Path(h5.path).as_uri())[0].format == "hdf5"
+    by_h5_uri = list(iter_records(shards.as_uri(), fmt="hdf5"))  # h5py on a pyarrow stream
+    assert all(_equal(a, b) for a, b in zip(by_root, by_h5_uri))
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".h5"])
+def test_a_truncated_shard_is_refused_naming_it(shards, tmp_path, suffix):
+    source = sorted((shards / "train").glob(f"*{suffix}"))[0]
+    bad = tmp_path / f"cut{suffix}"
+    bad.write_bytes(source.read_bytes()[: source.stat().st_size // 2])
+    with pytest.raises(GeoprepError, match="cannot read") as info:
+        list(iter_records(bad))
+    assert str(bad) in str(info.value)
 
 
 def test_bad_sources_name_what_is_wrong(shards, tmp_path):

@@ -127,6 +127,27 @@ def test_drop_last_gives_full_batches(shards):
     assert all(len(b) == 3 for b in batches)
 
 
+def test_hdf5_and_parquet_datasets_give_equal_batches(shards):
+    kwargs = {"batch_size": 5, "num_workers": 0, "seed": 9}
+    parquet = ShardDataset(shards, fmt="parquet", **kwargs).batches(1)
+    hdf5 = ShardDataset(shards, fmt="hdf5", **kwargs).batches(1)
+    for a, b in zip(parquet, hdf5, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert (torch.equal(a[key], b[key]) if isinstance(a[key], torch.Tensor)
+                    else a[key] == b[key]), key
+
+
+def test_rank_and_world_size_default_from_torch_distributed(shards, monkeypatch):
+    dist = torch.distributed
+    monkeypatch.setattr(dist, "is_initialized", lambda: True)
+    monkeypatch.setattr(dist, "get_rank", lambda: 1)
+    monkeypatch.setattr(dist, "get_world_size", lambda: 2)
+    ds = ShardDataset(shards, batch_size=4)
+    assert (ds.rank, ds.world_size) == (1, 2) and ds.worker_samples() == [SAMPLES // 2]
+    assert ShardDataset(shards, batch_size=4, rank=0, world_size=1).worker_samples() == [SAMPLES]
+
+
 def test_batches_are_decoded_tensors(shards):
     ds = ShardDataset(shards, batch_size=4, num_workers=0, depth="sparse")
     batch = next(ds.batches(0))
