@@ -14,16 +14,9 @@ from typer.testing import CliRunner
 from geoprep.cli import app
 from geoprep.stages.shards import ShardOptions, run_build_shards
 from tests.shard_fixtures import synth_workdir
+from tests.train_batches import one_thread  # noqa: F401  (autouse fixture)
 
 runner = CliRunner()
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

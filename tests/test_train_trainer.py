@@ -14,18 +14,9 @@ from geoprep.errors import GeoprepError
 from geoprep.train.checkpoint import load_checkpoint
 from geoprep.train.sources import MemoryBatches
 from geoprep.train.trainer import TrainConfig, train
-from tests.train_batches import samples
+from tests.train_batches import one_thread, samples  # noqa: F401  (one_thread: autouse fixture)
 
 H, W = 64, 128
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: deterministic timing on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

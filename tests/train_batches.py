@@ -4,6 +4,7 @@ scenes (road = flat, walls = construction) seen by a rectified stereo pair movin
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from tests.train_scenes import BASELINE, rotation, textured_planes
@@ -59,3 +60,12 @@ def samples(count: int, height: int = 64, width: int = 128, seed: int = 0) -> di
     rng = np.random.default_rng(seed)
     rows = [sample(rng, height, width) for _ in range(count)]
     return {k: torch.from_numpy(np.stack([r[k] for r in rows])) for k in rows[0]}
+
+
+@pytest.fixture(autouse=True)  # import it into a test module to apply it there
+def one_thread():
+    """One intra-op thread: deterministic timing on a shared 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

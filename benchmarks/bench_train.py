@@ -1,0 +1,108 @@
+"""Training throughput: samples/s with batches streamed from shards (ShardDataset through a
+DataLoader with ``--workers`` workers) against the same batches held in memory, and the
+cost of SIGL per step relative to the baseline losses.
+
+Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth masks),
+shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
+steps (stereo + SIGL flat/vehicle/construction, batch ``--batch-size``) from each source
+after ``--warmup`` untimed steps, and ``--steps`` steps from memory with SIGL off.
+Goal: the shard loader reaches >= 90% of the in-memory rate. Usage:
+  python benchmarks/bench_train.py [--frames 12] [--resize 320x96] [--steps 12] [--workers 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
+from geoprep.train.batch import to_device  # noqa: E402
+from geoprep.train.objective import objective  # noqa: E402
+from geoprep.train.shard_batches import ShardBatches  # noqa: E402
+from geoprep.train.trainer import TrainConfig, build_model  # noqa: E402
+from tests.shard_fixtures import synth_workdir  # noqa: E402
+
+GOAL = 0.9
+
+
+def timed_steps(config: TrainConfig, batches, steps: int, warmup: int) -> float:
+    """Training samples/s over ``steps`` steps after ``warmup``, batch fetching included."""
+    model = build_model(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    source = iter(batches)
+    for i in range(warmup + steps):
+        if i == warmup:
+            start = time.perf_counter()
+        batch = to_device(next(source), torch.device("cpu"))
+        terms = objective(model(batch["image"]), batch, weights, spec)
+        optimizer.zero_grad()
+        terms["total"].backward()
+        optimizer.step()
+    return steps * config.batch_size / (time.perf_counter() - start)
+
+
+def loss_ms(config: TrainConfig, batches: list, repeat: int) -> float:
+    """Best-of-``repeat`` ms of the objective's forward + backward (the model excluded: its
+    disparities are computed once and fed in as leaves)."""
+    model = build_model(config)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    batch = batches[0]
+    with torch.no_grad():
+        disps = model(batch["image"])
+    best = float("inf")
+    for _ in range(repeat):
+        leaves = [d.clone().requires_grad_() for d in disps]
+        tic = time.perf_counter()
+        objective(leaves, batch, weights, spec)["total"].backward()
+        best = min(best, time.perf_counter() - tic)
+    return 1000 * best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--resize", default="320x96")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    width, height = (int(v) for v in args.resize.split("x"))
+    with tempfile.TemporaryDirectory() as tmp:
+        raw, work = synth_workdir(Path(tmp), frames=args.frames, size=(416, 128))
+        run_build_shards(raw, work, ShardOptions(resize=(width, height), val_fraction=0.0, workers=1),
+                         progress=False)
+        shards = ShardBatches(work / "shards", "train", args.batch_size, num_workers=args.workers)
+        total = args.warmup + args.steps
+        epochs = range(total // len(shards) + 1)
+        memory = list(itertools.islice(itertools.chain.from_iterable(shards.batches(e) for e in epochs), total))
+        config = TrainConfig(height=height, width=width, batch_size=args.batch_size, min_region_pixels=64)
+        streamed = itertools.chain.from_iterable(shards.batches(e) for e in itertools.count())
+        rate_shards = timed_steps(config, streamed, args.steps, args.warmup)
+        rate_memory = timed_steps(config, memory, args.steps, args.warmup)
+        loss_sigl = loss_ms(config, memory, 5)
+        loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
+    print(f"input {width}x{height}, batch {args.batch_size}, {args.steps} timed steps, "
+          f"{args.workers} loader worker(s), torch threads {torch.get_num_threads()}")
+    print(f"from memory:  {rate_memory:7.2f} samples/s")
+    print(f"from shards:  {rate_shards:7.2f} samples/s  ({rate_shards / rate_memory:.0%} of memory; "
+          f"goal >= {GOAL:.0%}: {'PASS' if rate_shards >= GOAL * rate_memory else 'FAIL'})")
+    print(f"losses per step (forward + backward, model excluded, best of 5): baseline {loss_plain:.1f} ms, "
+          f"with SIGL {loss_sigl:.1f} ms (SIGL +{loss_sigl - loss_plain:.1f} ms, "
+          f"{(loss_sigl - loss_plain) / loss_plain:+.0%})")
+
+
+if __name__ == "__main__":
+    main()
