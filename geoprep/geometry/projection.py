@@ -16,6 +16,25 @@ from typing import Literal
 import numpy as np
 
 DepthKind = Literal["camera_z", "lidar_x"]
+BLAS_CHUNK = 8192
+"""Points per block of the thin (R, 3) x (3, N) products. OpenBLAS threads a product
+once M N K exceeds 262144; on busy cores the thread hand-off made a whole-scan product
+~10x slower (11 ms vs 1 ms for the frustum test of a 126k-point scan), while blocks of
+this size stay single-threaded and in cache."""
+
+
+def thin_product(A: np.ndarray, points: np.ndarray, dtype: type) -> np.ndarray:
+    """``A @ points[:, :3].T`` in ``dtype``, computed in blocks of :data:`BLAS_CHUNK`
+    points (bit-equal to the whole product: each entry is the same 3-term dot product).
+
+    Shape: (R, 3), (N, >=3) -> (R, N).
+    """
+    A = np.asarray(A).astype(dtype)
+    out = np.empty((A.shape[0], points.shape[0]), dtype=dtype)
+    for start in range(0, points.shape[0], BLAS_CHUNK):
+        block = points[start:start + BLAS_CHUNK, :3].astype(dtype, copy=False)
+        np.matmul(A, block.T, out=out[:, start:start + BLAS_CHUNK])
+    return out
 
 
 def project_to_pixels(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
@@ -24,7 +43,8 @@ def project_to_pixels(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.nda
     """Pixels hit by the points in front of the camera and inside the image.
 
     Computed in the points' float precision (float32 for KITTI scans: ~1e-4 px at
-    u ~ 1000) on (3, N) rows, which numpy handles far faster than (N, 3) broadcasting.
+    u ~ 1000) on (3, N) rows, which numpy handles far faster than (N, 3) broadcasting,
+    the product in blocks (:func:`thin_product`).
 
     Args:
         points_velo: (N, >=3) points in the Velodyne frame (extra columns ignored).
@@ -43,7 +63,7 @@ def project_to_pixels(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.nda
     dtype = np.float32 if points_velo.dtype == np.float32 else np.float64
     M = (np.asarray(K, dtype=np.float64) @ np.asarray(T_cam_velo, dtype=np.float64)[:3])
     M = M.astype(dtype)
-    q = M[:, :3] @ points_velo[:, :3].astype(dtype, copy=False).T
+    q = thin_product(M[:, :3], points_velo, dtype)
     z = q[2] + M[2, 3]
     keep = np.flatnonzero(z >= min_depth)
     z = z[keep]
@@ -76,8 +96,26 @@ def frustum_mask(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
     dtype = np.float32 if points_velo.dtype == np.float32 else np.float64
     planes_velo = (normals @ T[:3, :3]).astype(dtype)  # n.(R p + t) = (R^T n).p + n.t
     thresholds = -(normals @ T[:3, 3]) + np.array([0, 0, 0, 0, min_depth]) - margin
-    signed = planes_velo @ points_velo[:, :3].astype(dtype, copy=False).T
+    signed = thin_product(planes_velo, points_velo, dtype)
     return (signed >= thresholds[:, None].astype(dtype)).all(axis=0)
+
+
+def sparse_depth_points(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
+                        size: tuple[int, int], min_depth: float = 0.1,
+                        kind: DepthKind = "camera_z") -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of :func:`sparse_depth` that hold a point, without the dense map.
+
+    Shape: (N, >=3) Velodyne points -> (P,) int64 flat row-major pixel indices,
+    ascending and distinct, and (P,) float32 depths (metres, ``kind`` as there).
+    """
+    if kind not in ("camera_z", "lidar_x"):
+        raise ValueError(f"kind must be 'camera_z' or 'lidar_x', got {kind!r}")
+    width = size[0]
+    keep, rows, cols, z = project_to_pixels(points_velo, T_cam_velo, K, size, min_depth)
+    pixel = rows * width + cols
+    if kind == "camera_z":
+        return nearest_points(pixel, z)
+    return nearest_points(pixel, z, values=np.asarray(points_velo)[keep, 0])
 
 
 def sparse_depth(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
@@ -91,32 +129,33 @@ def sparse_depth(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
 
     Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
     """
-    if kind not in ("camera_z", "lidar_x"):
-        raise ValueError(f"kind must be 'camera_z' or 'lidar_x', got {kind!r}")
-    width, height = size
-    keep, rows, cols, z = project_to_pixels(points_velo, T_cam_velo, K, size, min_depth)
-    pixel = rows * width + cols
-    if kind == "camera_z":
-        return nearest_per_pixel(pixel, z, (height, width))
-    return nearest_per_pixel(pixel, z, (height, width), values=np.asarray(points_velo)[keep, 0])
+    pixel, depth = sparse_depth_points(points_velo, T_cam_velo, K, size, min_depth, kind)
+    return scatter(pixel, depth, (size[1], size[0]))
 
 
-def nearest_per_pixel(pixel: np.ndarray, depth: np.ndarray, shape: tuple[int, int],
-                      values: np.ndarray | None = None) -> np.ndarray:
-    """Scatter to flat pixel indices, keeping per pixel the point of smallest ``depth``.
+def scatter(pixel: np.ndarray, values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A dense map holding ``values`` at distinct flat ``pixel`` indices, 0 elsewhere.
+
+    Shape: (P,) int, (P,) -> ``shape`` float32.
+    """
+    out = np.zeros(shape[0] * shape[1], dtype=np.float32)
+    out[pixel] = values
+    return out.reshape(shape)
+
+
+def nearest_points(pixel: np.ndarray, depth: np.ndarray, values: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per distinct pixel, the point of smallest ``depth``.
 
     One sort of 64-bit keys ``pixel << 32 | bits(depth)`` (positive float32 bit
     patterns order like the floats), then the first of each pixel's run wins; no
     Python loop and no reliance on the order of repeated fancy assignments.
 
-    Shape: (M,) int pixels, (M,) depths > 0 -> ``shape`` float32 holding the winners'
-    depth, or their ``values`` (M,) if given; 0 = empty.
+    Shape: (M,) int pixels, (M,) depths > 0 -> (P,) int64 ascending distinct pixels and
+    (P,) float32 winners' depth, or their ``values`` (M,) if given.
     """
-    out = np.zeros(shape[0] * shape[1], dtype=np.float32)
-    if pixel.size == 0:
-        return out.reshape(shape)
     bits = np.ascontiguousarray(depth, dtype=np.float32).view(np.uint32)
-    keys = (pixel.astype(np.int64) << 32) | bits.astype(np.int64)
+    keys = (np.asarray(pixel).astype(np.int64) << 32) | bits.astype(np.int64)
     if values is None:
         keys.sort()
         winner_keys = keys
@@ -127,7 +166,18 @@ def nearest_per_pixel(pixel: np.ndarray, depth: np.ndarray, shape: tuple[int, in
     first = np.ones(pix.size, dtype=bool)
     first[1:] = pix[1:] != pix[:-1]
     if values is None:
-        out[pix[first]] = (winner_keys[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
+        won = (winner_keys[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
     else:
-        out[pix[first]] = np.asarray(values, dtype=np.float32)[order[first]]
-    return out.reshape(shape)
+        won = np.asarray(values, dtype=np.float32)[order[first]]
+    return pix[first], won
+
+
+def nearest_per_pixel(pixel: np.ndarray, depth: np.ndarray, shape: tuple[int, int],
+                      values: np.ndarray | None = None) -> np.ndarray:
+    """Scatter to flat pixel indices, keeping per pixel the point of smallest ``depth``
+    (:func:`nearest_points`).
+
+    Shape: (M,) int pixels, (M,) depths > 0 -> ``shape`` float32 holding the winners'
+    depth, or their ``values`` (M,) if given; 0 = empty.
+    """
+    return scatter(*nearest_points(pixel, depth, values), shape)

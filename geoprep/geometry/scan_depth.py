@@ -16,7 +16,12 @@ from geoprep.geometry.deskew import (
     displacement_bound,
     velodyne_twist,
 )
-from geoprep.geometry.projection import DepthKind, frustum_mask, sparse_depth
+from geoprep.geometry.projection import (
+    DepthKind,
+    frustum_mask,
+    scatter,
+    sparse_depth_points,
+)
 from geoprep.kitti.calib import CameraCalib
 
 NOMINAL_SPIN_PERIOD = 0.1
@@ -60,6 +65,25 @@ def compensate(points_velo: np.ndarray, motion: ScanMotion) -> np.ndarray:
     return deskew(points_velo, dt, motion.omega, motion.velocity)
 
 
+def scan_depth_points(points_velo: np.ndarray, camera: CameraCalib,
+                      motion: ScanMotion | None = None, min_depth: float = 0.1,
+                      kind: DepthKind = "camera_z") -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of :func:`scan_depth` that hold a point, without the dense map.
+
+    Shape: (N, >=3) Velodyne points -> (P,) int64 ascending distinct flat row-major
+    pixel indices of the ``S_rect`` image, and (P,) float32 depths (metres).
+    """
+    if motion is not None:
+        margin = displacement_bound(motion.spin_period + 2 * abs(motion.reference_offset),
+                                    motion.omega, motion.velocity)
+        near = frustum_mask(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
+                            min_depth, margin)
+        # np.take: boolean row indexing of (N, 4) is ~5x slower in numpy here
+        points_velo = compensate(np.take(points_velo, np.flatnonzero(near), axis=0), motion)
+    return sparse_depth_points(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
+                               min_depth, kind)
+
+
 def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion | None = None,
                min_depth: float = 0.1, kind: DepthKind = "camera_z") -> np.ndarray:
     """Sparse depth map of ``camera`` at its native ``S_rect`` size from one raw scan.
@@ -71,12 +95,6 @@ def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion 
 
     Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
     """
-    if motion is not None:
-        margin = displacement_bound(motion.spin_period + 2 * abs(motion.reference_offset),
-                                    motion.omega, motion.velocity)
-        near = frustum_mask(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
-                            min_depth, margin)
-        # np.take: boolean row indexing of (N, 4) is ~5x slower in numpy here
-        points_velo = compensate(np.take(points_velo, np.flatnonzero(near), axis=0), motion)
-    return sparse_depth(points_velo, camera.T_cam_velo, camera.K, camera.S_rect, min_depth,
-                        kind)
+    width, height = camera.S_rect
+    return scatter(*scan_depth_points(points_velo, camera, motion, min_depth, kind),
+                   (height, width))

@@ -15,7 +15,8 @@ MAX_DEPTH = 65535 / SCALE
 
 
 def depth_to_uint16(depth: np.ndarray) -> np.ndarray:
-    """(H, W) float metres -> (H, W) uint16 KITTI units (round half up; clipped)."""
+    """Float metres -> uint16 KITTI units of the same shape, e.g. (H, W) or (P,) (round
+    half up; clipped)."""
     scaled = np.floor(np.asarray(depth, dtype=np.float64) * SCALE + 0.5)
     return np.clip(scaled, 0, 65535).astype(np.uint16)
 

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
-from geoprep.geometry.scan_depth import ScanMotion, scan_depth
+from geoprep.geometry.scan_depth import ScanMotion, scan_depth_points
 from geoprep.io.depth_png import depth_to_uint16
 from geoprep.kitti.calib import CameraCalib
 from geoprep.kitti.velodyne import load_velodyne
@@ -94,12 +94,14 @@ def sparse_depth_values(job: SampleJob) -> tuple[np.ndarray, np.ndarray]:
         if units is None or units.dtype != np.uint16 or units.shape != (height, width):
             raise GeoprepError(f"depth PNG unreadable or not uint16 {width}x{height}",
                                job.depth_png)
-    else:
-        depth = scan_depth(load_velodyne(job.scan.path), job.camera, job.motion, job.min_depth)
-        units = depth_to_uint16(depth)
-    flat = units.ravel()
-    index = np.flatnonzero(flat)
-    return index.astype(np.uint32), flat[index]
+        flat = units.ravel()
+        index = np.flatnonzero(flat)
+        return index.astype(np.uint32), flat[index]
+    pixel, depth = scan_depth_points(load_velodyne(job.scan.path), job.camera, job.motion,
+                                     job.min_depth)
+    units = depth_to_uint16(depth)
+    hit = np.flatnonzero(units)  # a depth below 1/512 m rounds to 0 = no measurement
+    return pixel[hit].astype(np.uint32), units[hit]
 
 
 def _image(source: Source | None, job: SampleJob, encoding: Encoding) -> dict | None:
