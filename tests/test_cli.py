@@ -16,13 +16,21 @@ def test_help_lists_working_commands():
 
 def test_demo_runs_the_chain_and_checks_truth(tmp_path):
     workdir = tmp_path / "work"
-    result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "3",
+    result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "2"])
+    assert result.exit_code == 0, result.output
+    assert "truth check" in result.output and "(bound 95%)" in result.output
+    assert pq.read_table(workdir / "gravity.parquet").num_rows == 2
+    assert len(list((workdir / "masks").rglob("image_02/*.png"))) == 2
+    assert read_record(workdir)["raw_root"] == str(workdir / "synthetic")
+    for stage in ("gravity", "segment"):
+        assert len(list((workdir / "previews" / stage).rglob("*.png"))) == 2
+
+
+def test_demo_at_another_size_reports_the_masks_unbounded(tmp_path):
+    result = CliRunner().invoke(app, ["demo", "-w", str(tmp_path), "-q", "--frames", "2",
                                       "--size", "320x96"])
     assert result.exit_code == 0, result.output
-    assert "truth check" in result.output
-    assert pq.read_table(workdir / "gravity.parquet").num_rows == 3
-    assert read_record(workdir)["raw_root"] == str(workdir / "synthetic")
-    assert len(list((workdir / "previews" / "gravity").rglob("*.png"))) == 2
+    assert "not bounded: the demo segmenter was trained at 1242x375" in result.output
 
 
 def test_workdir_from_environment(tmp_path, monkeypatch):

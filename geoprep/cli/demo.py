@@ -21,10 +21,12 @@ def demo(
 ) -> None:
     """The main job on the embedded default: no KITTI download needed.
 
-    Synthesises a drive (rolling LiDAR) into `<workdir>/synthetic`, runs `geoprep gravity`
-    and `geoprep depth` on it (with previews) and checks both against the synthetic
-    truth; exits 1 if gravity is off by more than 1e-6 deg or fewer than 97% of the depth
-    pixels agree with the analytic depth.
+    Synthesises a drive (rolling LiDAR) into `<workdir>/synthetic`, runs `geoprep gravity`,
+    `geoprep depth` and `geoprep segment` (with the committed demo segmenter,
+    `geoprep/models/demo_segmenter.onnx`) on it, with previews, and checks them against
+    the synthetic truth; exits 1 if gravity is off by more than 1e-6 deg, fewer than 97%
+    of the depth pixels agree with the analytic depth, or (at 1242x375, the segmenter's
+    training size) fewer than 95% of the labelled pixels get their true category.
     """
     from geoprep.stages.demo import format_summary, run_demo
     from geoprep.workdir import workdir_path
