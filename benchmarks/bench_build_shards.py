@@ -1,74 +1,169 @@
 """build-shards throughput on synthetic drives against a plain read-then-write bound.
 
-Builds a synthetic workdir (``--frames`` frames of a ``--size`` drive, gravity, truth
-masks), then times, on the same samples:
-  plain         read every input file a record uses (4 images, mask, scan) and write
-                their bytes into one output file (no decoding, no projection)
-  build-shards  ``run_build_shards`` (native PNG copy, mode both, Parquet), --workers
-and prints samples/s and MB/s (output bytes) for each and the ratio (goal >= 0.5).
+Builds a synthetic workdir (``--drives`` drives of ``--frames`` frames at ``--size``,
+gravity, truth masks), and a second workdir where ``geoprep depth`` ran first. For each
+variant it times, alternately and ``--repeat`` times on the same samples (page cache
+warm for both after the first round):
+  plain         read every input file a record reads (4 images, the mask, and the scan
+                or, in the depth variant, the depth PNG), each time a record reads it,
+                and write their bytes into one output file; one process, no decoding,
+                no checks, no fsync
+  build-shards  ``run_build_shards`` end to end (planning, --workers pool, native PNG
+                copy, mode both, Parquet, fsync, sha256, manifest)
+and prints samples/s, input MB/s (the bytes read, equal for both), the build's output
+MB/s, CPU seconds per sample (this process and its pool workers) and the ratio of
+samples/s build/plain (goal >= 0.5). Then, per variant, the build's per-stage ms/sample
+(every shard written inline in this process, each stage timed where the worker calls
+it; see ``build_stages.py``) and the planning time. The machine's load average is
+printed before and after: other jobs on the cores skew both rows, so read best-of.
 Usage:
-  python benchmarks/bench_build_shards.py [--frames 12] [--size 1242x375] [--workers 2]
+  python benchmarks/bench_build_shards.py [--drives 2] [--frames 40] [--size 1242x375]
+      [--workers 2] [--repeat 3] [--samples-per-shard 8] [--keep DIR]
+``--keep DIR`` generates the synthetic workdirs in DIR once and reuses them.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import shutil
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from geoprep.stages.shards import ShardOptions, plan_build, run_build_shards  # noqa: E402
+from build_stages import stage_timings  # noqa: E402  (the script's folder is on sys.path)
+from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
+from geoprep.stages.shards import (  # noqa: E402
+    BuildPlan,
+    ShardOptions,
+    plan_build,
+    run_build_shards,
+)
 from tests.shard_fixtures import synth_workdir  # noqa: E402
 
 GOAL = 0.5
+MB = 1e6
 
 
-def plain_copy(plan, out: Path) -> tuple[int, int]:
-    """Read each record's input files and write them to ``out``; (samples, bytes)."""
-    samples = written = 0
+def input_paths(plan: BuildPlan) -> list[list[str]]:
+    """Per sample, the files its record reads: images, mask, depth PNG or scan."""
+    return [[s.path for s in job.images if s] + [job.mask.path, job.depth_png or job.scan.path]
+            for shard in plan.shards for job in shard.samples]
+
+
+def plain_copy(samples: list[list[str]], out: Path) -> int:
+    """Read each sample's input files and write their bytes to ``out``; bytes written."""
+    written = 0
     with open(out, "wb") as f:
-        for shard in plan.shards:
-            for job in shard.samples:
-                paths = [s.path for s in job.images if s] + [job.mask.path, job.scan.path]
-                for p in paths:
-                    written += f.write(Path(p).read_bytes())
-                samples += 1
-    return samples, written
+        for paths in samples:
+            for path in paths:
+                with open(path, "rb") as src:
+                    written += f.write(src.read())
+    return written
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its waited-for children."""
+    own, children = (resource.getrusage(who) for who in
+                     (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@dataclass
+class Timing:
+    """Best wall time of a timed action over the repeats, and its CPU time."""
+
+    seconds: float = float("inf")
+    cpu: float = 0.0
+
+    def record(self, seconds: float, cpu: float) -> None:
+        if seconds < self.seconds:
+            self.seconds, self.cpu = seconds, cpu
+
+
+def timed(action, timing: Timing):
+    """Run ``action()``, record its wall and CPU time in ``timing``, return its value."""
+    cpu, start = cpu_seconds(), time.perf_counter()
+    value = action()
+    timing.record(time.perf_counter() - start, cpu_seconds() - cpu)
+    return value
+
+
+def workdirs(root: Path, drives: int, frames: int, size: tuple[int, int]
+             ) -> tuple[Path, Path, Path]:
+    """(raw, workdir, workdir with ``geoprep depth`` run) under ``root``, made once."""
+    raw, work, with_depth = root / "raw", root / "work", root / "work_depth"
+    if not (with_depth / "depth").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        synth_workdir(root, frames=frames, drives=tuple(range(1, drives + 1)), size=size)
+        shutil.copytree(work, with_depth)
+        run_depth(raw, with_depth, DepthOptions(cameras=(2, 3)), progress=False)
+    return raw, work, with_depth
+
+
+def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int,
+            scratch: Path) -> None:
+    """Print plain vs build-shards throughput and the build's per-stage ms/sample."""
+    start = time.perf_counter()
+    plan = plan_build(raw, work, options)
+    planning = time.perf_counter() - start
+    samples = input_paths(plan)
+    plain, build = Timing(), Timing()
+    for _ in range(repeat):
+        read = timed(lambda: plain_copy(samples, scratch / "plain.bin"), plain)
+        shutil.rmtree(work / "shards", ignore_errors=True)
+        summary = timed(lambda: run_build_shards(raw, work, options, progress=False,
+                                                 command="bench"), build)
+    n = len(samples)
+    assert summary.samples == n, (summary.samples, n)
+    print(f"{name}: {n} samples, {read / MB / n:.2f} MB read per sample, {plan.depth_source}")
+    for label, t, out in (("plain read+write", plain, read), ("build-shards", build,
+                                                                 summary.bytes)):
+        print(f"  {label:17s}: {n / t.seconds:7.1f} samples/s  in {read / MB / t.seconds:7.1f} "
+              f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample")
+    ratio = plain.seconds / build.seconds
+    verdict = "met" if ratio >= GOAL else "not met"
+    print(f"  ratio build/plain {ratio:.2f} (goal >= {GOAL}: {verdict}); CPU time ratio "
+          f"{plain.cpu / build.cpu:.2f}")
+    stages = stage_timings(plan.shards)
+    wall, cpu = stages.pop("total")
+    print(f"  per stage, inline, ms/sample wall / CPU (planning {1e3 * planning / n:.2f} wall; "
+          f"all inline writes {wall:.2f} / {cpu:.2f}):")
+    for label, (wall, cpu) in stages.items():
+        if wall >= 0.005:
+            print(f"    {label:28s} {wall:6.2f} / {cpu:5.2f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--drives", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--size", default="1242x375")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--samples-per-shard", type=int, default=8)
+    parser.add_argument("--keep", type=Path, help="folder to keep the synthetic data in")
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
+    options = ShardOptions(samples_per_shard=args.samples_per_shard, workers=args.workers,
+                           val_fraction=0.0)
+    print(f"load average {os.getloadavg()} on {os.cpu_count()} cores; {args.drives} drives x "
+          f"{args.frames} frames {args.size}, mode both, native PNG copy, Parquet, "
+          f"{args.samples_per_shard} samples/shard, workers={args.workers} (plain: 1 process), "
+          f"best of {args.repeat}")
     with tempfile.TemporaryDirectory() as tmp:
-        raw, work = synth_workdir(Path(tmp), frames=args.frames, size=size)
-        options = ShardOptions(samples_per_shard=8, workers=args.workers, val_fraction=0.0)
-        plan = plan_build(raw, work, options)
-        best_plain = best_build = float("inf")
-        for _ in range(3):
-            start = time.perf_counter()
-            samples, plain_bytes = plain_copy(plan, Path(tmp) / "plain.bin")
-            best_plain = min(best_plain, time.perf_counter() - start)
-            shutil.rmtree(work / "shards", ignore_errors=True)
-            start = time.perf_counter()
-            summary = run_build_shards(raw, work, options, progress=False, command="bench")
-            best_build = min(best_build, time.perf_counter() - start)
-    mb = 1e6
-    print(f"{samples} samples ({args.frames} frames {args.size}, mode both, native PNG copy), "
-          f"workers={args.workers}, best of 3")
-    print(f"  plain read+write : {samples / best_plain:8.1f} samples/s "
-          f"{plain_bytes / mb / best_plain:8.1f} MB/s")
-    print(f"  build-shards     : {summary.samples / best_build:8.1f} samples/s "
-          f"{summary.bytes / mb / best_build:8.1f} MB/s")
-    ratio = (summary.samples / best_build) / (samples / best_plain)
-    print(f"  ratio {ratio:.2f} (goal >= {GOAL})")
+        root = args.keep or Path(tmp) / "data"
+        raw, work, with_depth = workdirs(root, args.drives, args.frames, size)
+        compare("inline depth", raw, work, options, args.repeat, Path(tmp))
+        compare("depth PNGs of geoprep depth", raw, with_depth, options, args.repeat, Path(tmp))
+        for folder in (work, with_depth):
+            shutil.rmtree(folder / "shards", ignore_errors=True)
+    print(f"load average {os.getloadavg()}")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import SIDES, Sample
+from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.formats import FORMATS, Format
 from geoprep.shards.manifest import MANIFEST, MANIFEST_VERSION, sha256_file, write_manifest
 from geoprep.shards.plan import (
@@ -424,7 +425,12 @@ def _run_dask(address: str, jobs: list[ShardJob], collect: Callable[[ShardResult
 
 
 def execute(jobs: list[ShardJob], options: ShardOptions, progress: bool) -> list[ShardResult]:
-    """Write every shard (inline, process pool or Dask); stop at the first ``fail`` error."""
+    """Write every shard (inline, process pool or Dask); stop at the first ``fail`` error.
+
+    Inline and in the pool's workers, freed memory is kept for reuse
+    (:func:`~geoprep.shards.allocator.reuse_freed_memory`); Dask workers are left as the
+    cluster configured them.
+    """
     results: list[ShardResult] = []
     errors: list[SkippedSample] = []
     bar = tqdm(total=sum(len(j.samples) for j in jobs), disable=not progress,
@@ -442,12 +448,13 @@ def execute(jobs: list[ShardJob], options: ShardOptions, progress: bool) -> list
         if options.scheduler:
             _run_dask(options.scheduler, jobs, collect)
         elif workers <= 1 or len(jobs) <= 1:
+            reuse_freed_memory()
             for job in jobs:
                 collect(write_shard(job))
                 if errors:
                     break
         else:
-            with ProcessPoolExecutor(workers) as pool:
+            with ProcessPoolExecutor(workers, initializer=reuse_freed_memory) as pool:
                 def submit(job: ShardJob) -> Future:
                     if errors:
                         raise _Abort

@@ -1,0 +1,96 @@
+"""Per-stage milliseconds per sample of a build-shards run, measured on the real code path.
+
+:func:`stage_timings` wraps the functions the shard worker calls (names looked up where
+they are used) with a timer, writes every shard of a plan inline in this process, and
+returns the time spent in each per sample. Indented stages run inside the one above.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import pickle
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from geoprep.shards.allocator import reuse_freed_memory
+from geoprep.shards.shard_job import ShardJob, write_shard
+
+STAGES: tuple[tuple[str, str, str], ...] = (
+    ("record (build_record)", "geoprep.shards.shard_job", "build_record"),
+    ("  images: read + check", "geoprep.shards.records", "stored_image"),
+    ("  mask: read + check", "geoprep.shards.records", "stored_mask"),
+    ("    PNG structure + CRC", "geoprep.io.png_check", "check_png"),
+    ("  depth PNG read (cv2)", "cv2", "imread"),
+    ("  scan read", "geoprep.shards.records", "load_velodyne"),
+    ("  scan_depth_points", "geoprep.shards.records", "scan_depth_points"),
+    ("    frustum mask", "geoprep.geometry.scan_depth", "frustum_mask"),
+    ("    motion compensation", "geoprep.geometry.scan_depth", "compensate"),
+    ("    projection + nearest", "geoprep.geometry.scan_depth", "sparse_depth_points"),
+    ("Arrow table", "geoprep.shards.shard_job", "records_table"),
+    ("Parquet write", "geoprep.shards.formats", "ParquetShard.write"),
+    ("Parquet close", "geoprep.shards.formats", "ParquetShard.close"),
+    ("fsync (shard + .done)", "os", "fsync"),
+    ("sha256", "geoprep.shards.shard_job", "sha256_file"),
+)
+"""(label, module, attribute) of each timed stage; ``Class.method`` for methods."""
+
+
+def _clock() -> np.ndarray:
+    """(wall, CPU of this thread) seconds."""
+    return np.array([time.perf_counter(), time.thread_time()])
+
+
+def _timed(fn: Callable, totals: dict[str, np.ndarray], label: str) -> Callable:
+    def wrapper(*args, **kwargs):
+        start = _clock()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            totals[label] += _clock() - start
+    return wrapper
+
+
+@contextlib.contextmanager
+def _instrumented(totals: dict[str, np.ndarray]) -> Iterator[None]:
+    """Replace every stage's function by its timed wrapper; restore them on exit."""
+    restore = []
+    for label, module, attr in STAGES:
+        owner = importlib.import_module(module)
+        *path, name = attr.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        original = getattr(owner, name)
+        restore.append((owner, name, original))
+        setattr(owner, name, _timed(original, totals, label))
+    try:
+        yield
+    finally:
+        for owner, name, original in reversed(restore):
+            setattr(owner, name, original)
+
+
+def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
+    """(wall, CPU) ms per sample of each stage, plus ``total`` (all of the inline writes)
+    and ``pool: pickle job + result`` (what a process pool adds per sample), for writing
+    ``shards`` afresh (their folder is emptied first)."""
+    for folder in {Path(job.folder) for job in shards}:
+        shutil.rmtree(folder, ignore_errors=True)
+    reuse_freed_memory()  # as the build does inline and in its pool workers
+    totals = {label: np.zeros(2) for label, _, _ in STAGES}
+    samples = sum(len(job.samples) for job in shards)
+    with _instrumented(totals):
+        start = _clock()
+        results = [write_shard(job) for job in shards]
+        totals["total"] = _clock() - start
+    start = _clock()
+    for job, result in zip(shards, results):
+        pickle.loads(pickle.dumps(job))
+        pickle.loads(pickle.dumps(result))
+    totals["pool: pickle job + result"] = _clock() - start
+    return {label: 1e3 * seconds / samples for label, seconds in totals.items()}
+
