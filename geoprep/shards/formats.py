@@ -113,6 +113,12 @@ def _hdf5_values(column: pa.ChunkedArray | pa.Array, kind: pa.DataType) -> np.nd
     return array.to_numpy(zero_copy_only=False)
 
 
+def _equal_sized_arrays(values: np.ndarray) -> bool:
+    """Whether an object array holds numpy arrays all of one size (vlen rows that h5py
+    would read as one (n, size) array and fail to broadcast)."""
+    return all(isinstance(v, np.ndarray) for v in values) and len({v.size for v in values}) == 1
+
+
 class Hdf5Shard:
     """Append record batches to one HDF5 file in the layout of ``schemas/shard_record.json``."""
 
@@ -146,8 +152,9 @@ class Hdf5Shard:
                 values = _hdf5_values(column, kind)
             dataset = self._file[path]
             dataset.resize(self._rows + n, axis=0)
-            if values.dtype == object and n == 1:  # h5py broadcasts a lone vlen row wrongly
-                dataset[self._rows] = values[0]
+            if values.dtype == object and (n == 1 or _equal_sized_arrays(values)):
+                for i, row in enumerate(values):  # h5py takes these for one 2-D array
+                    dataset[self._rows + i] = row
             else:
                 dataset[self._rows:self._rows + n] = values
         self._rows += n
