@@ -83,27 +83,31 @@ def deskew(points: np.ndarray, dt: np.ndarray, omega: np.ndarray, velocity: np.n
     ``t_ref`` is ``exp(dt xi)``, so ``p' = exp(dt xi) p``, evaluated as the series
     ``p + sum_n dt^n / n! xi^n p`` to 4th order by Horner's rule (error below
     (|omega| dt)^5 / 120 |p|: 3e-7 m at 80 m and 1 rad/s over half a spin). Runs on
-    (4, chunk) blocks so that numpy's temporaries stay small and in cache.
+    (4, chunk) blocks so that numpy's temporaries stay small and in cache, into a
+    (3, N) array returned transposed (rows of it are contiguous for the projection).
 
     Shape: (N, >=3) points, (N,) dt (s), (3,) omega (rad/s), (3,) v (m/s) -> (N, 3)
-    float64, same frame convention as the input.
+    float64 (a column-major view), same frame convention as the input.
     """
     points = np.asarray(points)
     dt = np.asarray(dt, dtype=np.float64)
     powers = twist_powers(omega, velocity)
-    out = np.empty((points.shape[0], 3))
-    for start in range(0, points.shape[0], chunk):
-        block = np.ones((4, min(chunk, points.shape[0] - start)))
-        block[:3] = points[start:start + chunk, :3].T
-        step = dt[start:start + chunk]
-        acc = powers[-1] @ block
-        for n in range(len(powers) - 1, 0, -1):
-            acc *= step / (n + 1)
-            acc += powers[n - 1] @ block
+    n = points.shape[0]
+    out = np.empty((3, n))
+    block = np.ones((4, min(chunk, n)))
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        rows = block[:, :stop - start]
+        rows[:3] = points[start:stop, :3].T
+        step = dt[start:stop]
+        acc = powers[-1] @ rows
+        for k in range(len(powers) - 1, 0, -1):
+            acc *= step / (k + 1)
+            acc += powers[k - 1] @ rows
         acc *= step
-        acc += block[:3]
-        out[start:start + chunk] = acc.T
-    return out
+        acc += rows[:3]
+        out[:, start:stop] = acc
+    return out.T
 
 
 MAX_RANGE = 130.0
