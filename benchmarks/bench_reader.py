@@ -152,7 +152,7 @@ def main() -> None:
 
         def shards(root: Path) -> Callable[[], Iterable[dict]]:
             dataset = ShardDataset(root, batch_size=args.batch_size, num_workers=args.workers)
-            return lambda: dataset.batches(0)
+            return lambda: dataset.batches(0, start=0)
 
         rates = {
             "native": {"folder-of-PNG": samples_per_s(folder(items, None), args.repeat),

@@ -175,6 +175,10 @@ def test_resume_mid_epoch_gives_the_remaining_order(shards, workers, stop):
     resumed.load_state_dict(state)
     rest = _keys(resumed.loader())
     assert seen + rest == full
+    restored = ShardDataset(shards, "train", **kwargs)
+    restored.load_state_dict(state)
+    assert _keys(restored.batches(2)) == rest  # start None: from the restored position
+    assert _keys(restored.batches(2)) == []  # the epoch is consumed
     again = ShardDataset(shards, "train", **kwargs)
     assert _keys(again.batches(2, start=stop)) == full[stop:]
     assert again.state_dict()["position"] == SAMPLES

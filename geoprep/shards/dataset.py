@@ -211,13 +211,17 @@ class ShardDataset(IterableDataset):
         return DataLoader(self, batch_size=None, num_workers=self.num_workers,
                           persistent_workers=False, **kwargs)
 
-    def batches(self, epoch: int, start: int = 0, **kwargs: Any) -> Iterator[dict[str, Any]]:
-        """The batches of ``epoch`` from batch index ``start`` on, counting each one
-        into the position as it is handed out (so :meth:`state_dict` is always current).
-        ``kwargs`` go to :meth:`loader`."""
+    def batches(self, epoch: int, start: int | None = None, **kwargs: Any
+                ) -> Iterator[dict[str, Any]]:
+        """The batches of ``epoch``, from batch index ``start`` on (None: from the
+        current position, i.e. where :meth:`load_state_dict` put it, if ``epoch`` is the
+        current epoch, else from its start), counting each batch into the position as it
+        is handed out (so :meth:`state_dict` is always current). ``kwargs`` go to
+        :meth:`loader`."""
         self.set_epoch(epoch)
-        sizes = round_robin(self.worker_samples(), self.batch_size, self.drop_last)
-        self.position = sum(size for _, size in itertools.islice(sizes, start))
+        if start is not None:
+            sizes = round_robin(self.worker_samples(), self.batch_size, self.drop_last)
+            self.position = sum(size for _, size in itertools.islice(sizes, start))
         for batch in self.loader(**kwargs):
             self.advance(len(batch["frame"]))
             yield batch
