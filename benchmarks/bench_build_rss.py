@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.shard_fixtures import synth_workdir  # noqa: E402
+from geoprep.stages.oracle import synth_workdir  # noqa: E402
 
 GOAL = 0.10
 

@@ -41,7 +41,7 @@ from geoprep.shards.dataset import ShardDataset  # noqa: E402
 from geoprep.shards.reader import iter_records  # noqa: E402
 from geoprep.stages.depth import DepthOptions, depth_png_path, run_depth  # noqa: E402
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
-from tests.shard_fixtures import synth_workdir  # noqa: E402
+from geoprep.stages.oracle import synth_workdir  # noqa: E402
 
 GOAL = 5.0
 IMAGES = ("image", "image_stereo", "image_prev", "image_next")

@@ -29,7 +29,7 @@ from geoprep.train.batch import to_device  # noqa: E402
 from geoprep.train.objective import objective  # noqa: E402
 from geoprep.train.shard_batches import ShardBatches  # noqa: E402
 from geoprep.train.trainer import TrainConfig, build_model  # noqa: E402
-from tests.shard_fixtures import synth_workdir  # noqa: E402
+from geoprep.stages.oracle import synth_workdir  # noqa: E402
 
 GOAL = 0.9
 

@@ -32,7 +32,7 @@ from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.stages.synth import run_synth  # noqa: E402
 from geoprep.stages.train import run_train  # noqa: E402
 from geoprep.train.trainer import TrainConfig  # noqa: E402
-from tests.shard_fixtures import truth_masks  # noqa: E402
+from geoprep.stages.oracle import write_truth_masks  # noqa: E402
 
 VFC = ("flat", "vehicle", "construction")
 
@@ -48,7 +48,7 @@ def build(out: Path, drives: int, frames: int, size: tuple[int, int], resize: tu
     names = []
     for number in range(1, drives + 1):
         summary = run_synth(raw, frames=frames, size=size, seed=100 + number, drive=number, progress=False)
-        truth_masks(raw, work, summary.drive_dir.name, frames)
+        write_truth_masks(raw, work, summary.drive_dir.name, frames)
         names.append(f"{summary.drive_dir.parent.name}/{summary.drive_dir.name}")
     run_gravity(raw, work, progress=False)
     lines = {split: [f"{d} {f:010d} {s}" for d in chosen for f in range(frames) for s in "lr"]

@@ -1,5 +1,8 @@
 """The command line: command list, the demo chain, usage errors."""
 
+import json
+from pathlib import Path
+
 import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
@@ -16,19 +19,29 @@ def test_help_lists_working_commands():
 
 def test_demo_runs_the_chain_and_checks_truth(tmp_path):
     workdir = tmp_path / "work"
-    result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "2"])
+    result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "2",
+                                      "--steps", "2"])
     assert result.exit_code == 0, result.output
     assert "truth check" in result.output and "(bound 95%)" in result.output
-    assert pq.read_table(workdir / "gravity.parquet").num_rows == 2
-    assert len(list((workdir / "masks").rglob("image_02/*.png"))) == 2
+    assert result.output.rstrip().endswith("PASS")
+    assert pq.read_table(workdir / "gravity.parquet").num_rows == 4  # 2 drives x 2 frames
     assert read_record(workdir)["raw_root"] == str(workdir / "synthetic")
+    assert len(list((workdir / "masks").rglob("image_0[23]/*.png"))) == 8
     for stage in ("gravity", "segment"):
-        assert len(list((workdir / "previews" / stage).rglob("*.png"))) == 2
+        assert len(list((workdir / "previews" / stage).rglob("*.png"))) >= 2
+    manifest = json.loads((workdir / "shards" / "manifest.json").read_text())
+    assert {s: v["samples"] for s, v in manifest["splits"].items()} == {"train": 4, "test": 2}
+    report = json.loads((workdir / "runs" / "demo" / "eval.json").read_text())
+    assert report["split"] == "test" and "abs_rel" in report["caps"]["80"]["metrics"]
+    pictures = [line.split(": ", 1)[1] for line in result.output.splitlines()
+                if line.startswith("picture: ")]
+    assert len(pictures) == 2 and all(Path(p).is_file() for p in pictures)
+    assert "AbsRel" in result.output
 
 
 def test_demo_at_another_size_reports_the_masks_unbounded(tmp_path):
     result = CliRunner().invoke(app, ["demo", "-w", str(tmp_path), "-q", "--frames", "2",
-                                      "--size", "320x96"])
+                                      "--size", "320x96", "--steps", "1"])
     assert result.exit_code == 0, result.output
     assert "not bounded: the demo segmenter was trained at 1242x375" in result.output
 

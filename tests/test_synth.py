@@ -548,6 +548,25 @@ def test_summary_and_other_drive_names(tmp_path):
     assert len(pykitti.raw(str(tmp_path), "2012_03_04", "0017")) == 1
 
 
+def test_drives_of_one_date_share_its_calibration(tmp_path):
+    """One rig per day, as in KITTI: a second drive (another seed) of the date keeps the
+    calibration files, so the first drive's truth stays right; another image size under
+    the same date is refused, naming the file, before anything of it is written."""
+    first = run_synth(tmp_path, frames=1, size=(64, 32), seed=1, drive=1, progress=False)
+    calib = {p.name: p.read_bytes() for p in first.date_dir.glob("calib_*.txt")}
+    run_synth(tmp_path, frames=1, size=(64, 32), seed=2, drive=2, progress=False)
+    assert {p.name: p.read_bytes() for p in first.date_dir.glob("calib_*.txt")} == calib
+    other = run_synth(tmp_path, frames=1, size=(64, 32), seed=1, date="2011_01_02",
+                      drive=1, progress=False)
+    assert (other.date_dir / "calib_velo_to_cam.txt").read_bytes() \
+        != calib["calib_velo_to_cam.txt"]
+    with pytest.raises(GeoprepError, match="calibration is another one") as error:
+        run_synth(tmp_path, frames=1, size=(96, 32), seed=3, drive=3, progress=False)
+    assert error.value.path.parent == first.date_dir
+    assert not (first.date_dir / "2011_01_01_drive_0003_sync").exists()
+    assert {p.name: p.read_bytes() for p in first.date_dir.glob("calib_*.txt")} == calib
+
+
 def test_culling_keeps_every_ray_that_hits():
     """Per-object culling (pixel rectangles, LiDAR cones) gives the brute-force result."""
     drive = plan_drive(SynthConfig(frames=1, size=SIZE))

@@ -13,26 +13,42 @@ from geoprep.errors import GeoprepError
 @app.command()
 @handles_errors
 def demo(
-    frames: Annotated[int, typer.Option(min=1, help="Frames of the synthetic drive.")] = 10,
-    size: Annotated[str, typer.Option(help="Image size WIDTHxHEIGHT.")] = "1242x375",
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the synthetic drive.")] = 0,
+    frames: Annotated[int, typer.Option(min=2, help="Frames of each synthetic drive.")] = 10,
+    size: Annotated[str, typer.Option(help="Synthetic image size WIDTHxHEIGHT.")] = "1242x375",
+    seed: Annotated[int, typer.Option(
+        min=0, help="Seed of the training drive; the test drive's is SEED+100.")] = 0,
+    resize: Annotated[str, typer.Option(
+        help="Training image size WIDTHxHEIGHT (multiples of 32), passed to "
+             "`build-shards --resize`.")] = "320x96",
+    steps: Annotated[int, typer.Option(min=1, help="Training steps (the budget).")] = 150,
+    batch_size: Annotated[int, typer.Option(min=1, help="Training batch size.")] = 4,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
-    """The main job on the embedded default: no KITTI download needed.
+    """The whole chain on the embedded default: no KITTI download needed.
 
-    Synthesises a drive (rolling LiDAR) into `<workdir>/synthetic`, runs `geoprep gravity`,
-    `geoprep depth` and `geoprep segment` (with the committed demo segmenter,
-    `geoprep/models/demo_segmenter.onnx`) on it, with previews, and checks them against
-    the synthetic truth; exits 1 if gravity is off by more than 1e-6 deg, fewer than 97%
-    of the depth pixels agree with the analytic depth, or (at 1242x375, the segmenter's
-    training size) fewer than 95% of the labelled pixels get their true category.
+    Synthesises two drives (rolling LiDAR) into `<workdir>/synthetic`: drive 1 to train on
+    (its last frame for validation) and drive 2 held out for the test. Then runs
+    `geoprep gravity`, `geoprep depth`, `geoprep segment` (with the committed demo
+    segmenter, `geoprep/models/demo_segmenter.onnx`, both cameras), `geoprep build-shards`
+    (stereo, `--resize`, split files in `<workdir>/splits/demo/`), `geoprep train`
+    (stereo + SIGL on flat, vehicle and construction, `--steps` steps, into
+    `<workdir>/runs/demo`) and `geoprep evaluate` on the test drive. It prints every
+    stage's summary, the metrics table (Garg crop, cap 80 m) and the paths of the
+    pictures. A re-run resumes the training run.
+
+    Checks against the synthetic truth; exits 1 if gravity is off by more than 1e-6 deg,
+    fewer than 97% of the depth pixels agree with the analytic depth, or (at 1242x375, the
+    segmenter's training size) fewer than 95% of the labelled pixels get their true
+    category. The depth metrics are printed, not bounded: the default budget (a couple of
+    CPU minutes) is far too short for them to mean much.
     """
-    from geoprep.stages.demo import format_summary, run_demo
+    from geoprep.stages.demo import DemoOptions, format_summary, run_demo
     from geoprep.workdir import workdir_path
 
-    summary = run_demo(workdir_path(workdir), frames=frames, size=parse_size(size), seed=seed,
-                       progress=not quiet)
+    options = DemoOptions(frames=frames, size=parse_size(size), seed=seed,
+                          resize=parse_size(resize), steps=steps, batch_size=batch_size)
+    summary = run_demo(workdir_path(workdir), options, progress=not quiet)
     typer.echo(format_summary(summary))
     if not summary.passed:
         raise GeoprepError("the outputs do not match the synthetic truth (see above)")

@@ -1,8 +1,12 @@
-"""Stage ``demo``: the main job on the embedded default, checked against known truth.
+"""Stage ``demo``: the whole chain on the embedded default, checked against known truth.
 
-Synthesises a KITTI raw drive (rolling LiDAR) into ``<workdir>/synthetic``, runs the
-gravity, depth and segment (with the committed demo segmenter) stages on it, and
-compares their outputs with the synthetic truth. Later stages extend this chain.
+Synthesises two KITTI raw drives (rolling LiDAR) into ``<workdir>/synthetic``: drive 1
+for training (and one validation frame), drive 2 held out as the test drive. Then
+gravity, depth, segment (with the committed demo segmenter), build-shards (stereo,
+resized), a short stereo + SIGL training run and the Eigen-protocol evaluation on the
+test drive. Gravity, depth and masks are compared with the synthetic truth and bounded;
+the training budget is far too short for the depth metrics to mean much, so they are
+printed, not bounded.
 """
 
 from __future__ import annotations
@@ -10,21 +14,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
-import pyarrow.parquet as pq
-from scipy.ndimage import maximum_filter, minimum_filter
 
-from geoprep.geometry.rotations import angle_between_deg
-from geoprep.io.depth_png import read_depth_png
+from geoprep.io.atomic import atomic_write_text
 from geoprep.models import DEMO_SEGMENTER
-from geoprep.segment.categories import VOID, category_map
-from geoprep.stages.depth import DepthOptions, DepthSummary, depth_png_path, run_depth
-from geoprep.stages.gravity import GravityOptions, GravitySummary, run_gravity
-from geoprep.stages.segment import SegmentOptions, SegmentSummary, mask_path, run_segment
-from geoprep.stages.synth import SynthSummary, run_synth
+from geoprep.stages import depth, evaluate, gravity, segment, shards, synth, train
+from geoprep.stages.truth_checks import depth_check, gravity_errors_deg, mask_counts
+from geoprep.train.trainer import TrainConfig
 
 SYNTH_DIR = "synthetic"
+SPLITS_DIR = "splits/demo"
+RUN_DIR = "runs/demo"
+TEST_SEED_OFFSET = 100
+"""The test drive's synth seed is the demo seed plus this (never a segmenter training
+seed, 1-16, for the default seed 0)."""
 GRAVITY_TOLERANCE_DEG = 1e-6
 DEPTH_AGREEMENT = 0.97
 MASK_AGREEMENT = 0.95
@@ -33,13 +36,30 @@ SEGMENTER_SIZE = (1242, 375)
 
 
 @dataclass(frozen=True)
+class DemoOptions:
+    """frames: per drive; size: (W, H) of the synthetic frames; resize: (W, H) of the
+    training images (multiples of 32); steps, batch_size, lr: the training budget."""
+
+    frames: int = 10
+    size: tuple[int, int] = (1242, 375)
+    seed: int = 0
+    resize: tuple[int, int] = (320, 96)
+    steps: int = 150
+    batch_size: int = 4
+    lr: float = 1e-3
+
+
+@dataclass(frozen=True)
 class DemoSummary:
     """The stages' summaries and the truth checks."""
 
-    synth: SynthSummary
-    gravity: GravitySummary
-    depth: DepthSummary
-    segment: SegmentSummary
+    drives: tuple[synth.SynthSummary, synth.SynthSummary]
+    gravity: gravity.GravitySummary
+    depth: depth.DepthSummary
+    segment: segment.SegmentSummary
+    shards: shards.BuildSummary
+    train: train.TrainSummary
+    evaluate: evaluate.EvaluateSummary
     max_error_deg: dict[str, float]
     depth_agreement: float
     depth_median_error_m: float
@@ -48,7 +68,7 @@ class DemoSummary:
     @property
     def mask_bounded(self) -> bool:
         """Whether the mask bound applies: frames of the segmenter's training size."""
-        return self.synth.size == SEGMENTER_SIZE
+        return self.drives[0].size == SEGMENTER_SIZE
 
     @property
     def passed(self) -> bool:
@@ -57,83 +77,83 @@ class DemoSummary:
                 and (not self.mask_bounded or self.mask_agreement >= MASK_AGREEMENT))
 
 
-def gravity_errors_deg(gravity_file: Path, truth_dir: Path) -> dict[str, float]:
-    """Largest angle (deg) between each stored estimate and the truth, over all packets."""
-    table = pq.read_table(gravity_file).sort_by("frame")
-    truth = np.load(truth_dir / "gravity_cam_oxts.npy", allow_pickle=False)
-    frames = table.column("frame").to_numpy()
-    errors = {}
-    for method, column in (("attitude", "gravity_cam_attitude"), ("accel", "gravity_cam_accel")):
-        ours = np.asarray(table.column(column).to_pylist(), dtype=np.float64)
-        errors[method] = float(angle_between_deg(ours, truth[frames]).max())
-    return errors
+def write_splits(folder: Path, train_drive: synth.SynthSummary,
+                 test_drive: synth.SynthSummary) -> tuple[str, ...]:
+    """Split files of the demo: both sides of the train drive's frames in train (its last
+    frame in val, from 5 frames on), the left side of the test drive in test."""
+    def lines(drive: synth.SynthSummary, frames: range, sides: str) -> str:
+        name = f"{drive.drive_dir.parent.name}/{drive.drive_dir.name}"
+        return "".join(f"{name} {f:010d} {s}\n" for f in frames for s in sides)
+
+    val = 1 if train_drive.frames >= 5 else 0
+    files = {"train": lines(train_drive, range(train_drive.frames - val), "lr"),
+             "test": lines(test_drive, range(test_drive.frames), "l")}
+    if val:
+        files["val"] = lines(train_drive, range(train_drive.frames - val, train_drive.frames), "lr")
+    for name, text in files.items():
+        atomic_write_text(folder / f"{name}_files.txt", text)
+    return tuple(str(folder / f"{name}_files.txt") for name in sorted(files))
 
 
-def depth_agreement(depth: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per valid inner pixel: is the LiDAR depth within the dense truth's 3x3 range
-    (+-0.2%; a point lands within half a pixel of the centre), and its error (m).
-
-    Shape: (H, W) sparse depth, (H, W) dense truth -> (M,) bool, (M,) float.
-    """
-    rows, cols = np.nonzero(depth[1:-1, 1:-1])
-    rows, cols = rows + 1, cols + 1
-    z = depth[rows, cols]
-    lo = minimum_filter(truth, size=3)[rows, cols]
-    hi = maximum_filter(truth, size=3)[rows, cols]
-    tol = 2e-3 * hi + 1e-3
-    return (z >= lo - tol) & (z <= hi + tol), np.abs(z - truth[rows, cols])
-
-
-def mask_agreement(workdir: Path, drive: str, truth_dir: Path, frames: int) -> float:
-    """Share of the labelled camera-2 pixels whose mask category is the truth's."""
-    categories = category_map("cityscapes19")
-    right = labelled = 0
-    for frame in range(frames):
-        name = f"{frame:010d}.png"
-        ours = cv2.imread(str(mask_path(workdir, drive, 2, frame)), cv2.IMREAD_UNCHANGED)
-        truth = categories.to_categories(
-            cv2.imread(str(truth_dir / "labels_02" / name), cv2.IMREAD_UNCHANGED))
-        valid = truth != VOID
-        right += int(np.count_nonzero(ours[valid] == truth[valid]))
-        labelled += int(np.count_nonzero(valid))
-    return right / labelled
-
-
-def run_demo(workdir: Path, frames: int = 10, size: tuple[int, int] = (1242, 375),
-             seed: int = 0, progress: bool = True) -> DemoSummary:
-    """Synthesise a drive in the workdir, run gravity, depth and segment, compare with
-    the truth."""
-    synth = run_synth(workdir / SYNTH_DIR, frames=frames, size=size, seed=seed,
-                      progress=progress)
-    gravity = run_gravity(synth.root, workdir, GravityOptions(preview=2), progress=progress)
-    depth = run_depth(synth.root, workdir, DepthOptions(preview=2, force=True),
-                      progress=progress)
-    segment = run_segment(synth.root, workdir,
-                          SegmentOptions(model=DEMO_SEGMENTER, preview=2, force=True),
+def run_demo(workdir: Path, options: DemoOptions = DemoOptions(), progress: bool = True
+             ) -> DemoSummary:
+    """Run the whole chain in ``workdir`` and compare its outputs with the truth."""
+    root = workdir / SYNTH_DIR
+    drives = tuple(synth.run_synth(root, frames=options.frames, size=options.size,
+                                   seed=options.seed + offset, drive=number, progress=progress)
+                   for number, offset in ((1, 0), (2, TEST_SEED_OFFSET)))
+    grav = gravity.run_gravity(root, workdir, gravity.GravityOptions(preview=2),
+                               progress=progress)
+    dep = depth.run_depth(root, workdir, depth.DepthOptions(preview=2, force=True),
                           progress=progress)
-    within, errors = [], []
-    for frame in range(frames):
-        ours = read_depth_png(depth_png_path(workdir, synth.drive_dir.name, 2, frame))
-        truth = np.load(synth.truth_dir / "depth_02" / f"{frame:010d}.npy", allow_pickle=False)
-        ok, error = depth_agreement(ours, truth)
+    seg = segment.run_segment(root, workdir, segment.SegmentOptions(
+        model=DEMO_SEGMENTER, cameras=(2, 3), preview=2, force=True), progress=progress)
+    built = shards.run_build_shards(root, workdir, shards.ShardOptions(
+        splits=write_splits(workdir / SPLITS_DIR, *drives), mode="stereo",
+        resize=options.resize, workers=1), progress=progress, command="geoprep demo")
+    width, height = options.resize
+    config = TrainConfig(mode="stereo", sigl=True, epochs=10 ** 6, max_steps=options.steps,
+                         batch_size=options.batch_size, height=height, width=width,
+                         lr=options.lr, seed=options.seed)
+    run = workdir / RUN_DIR
+    trained = train.run_train(built.folder, config, run,
+                              resume=evaluate.checkpoint_of(run).is_file(), progress=progress)
+    evaluated = evaluate.run_evaluate(run, built.folder, split="test", caps=(80.0,),
+                                      pictures=2, progress=progress)
+
+    errors: dict[str, float] = {}
+    within, depth_errors, right, labelled = [], [], 0, 0
+    for drive in drives:
+        name = drive.drive_dir.name
+        for method, error in gravity_errors_deg(grav.output, name, drive.truth_dir).items():
+            errors[method] = max(errors.get(method, 0.0), error)
+        ok, err = depth_check(workdir, name, drive.truth_dir, drive.frames)
         within.append(ok)
-        errors.append(error[ok])
-    return DemoSummary(synth=synth, gravity=gravity, depth=depth, segment=segment,
-                       max_error_deg=gravity_errors_deg(gravity.output, synth.truth_dir),
+        depth_errors.append(err)
+        counts = mask_counts(workdir, name, drive.truth_dir, drive.frames)
+        right, labelled = right + counts[0], labelled + counts[1]
+    return DemoSummary(drives=drives, gravity=grav, depth=dep, segment=seg, shards=built,
+                       train=trained, evaluate=evaluated, max_error_deg=errors,
                        depth_agreement=float(np.concatenate(within).mean()),
-                       depth_median_error_m=float(np.median(np.concatenate(errors))),
-                       mask_agreement=mask_agreement(workdir, synth.drive_dir.name,
-                                                     synth.truth_dir, frames))
+                       depth_median_error_m=float(np.median(np.concatenate(depth_errors))),
+                       mask_agreement=right / labelled)
 
 
 def format_summary(summary: DemoSummary) -> str:
-    """The stage summaries and the truth checks."""
-    from geoprep.stages import depth, gravity, segment, synth
-
+    """The stage summaries, the truth checks, the metrics table and the pictures."""
     errors = ", ".join(f"{m} {e:.2e} deg" for m, e in summary.max_error_deg.items())
+    if summary.mask_bounded:
+        mask_bound = f"(bound {100 * MASK_AGREEMENT:.0f}%)"
+    else:
+        mask_bound = (f"(not bounded: the demo segmenter was trained at "
+                      f"{SEGMENTER_SIZE[0]}x{SEGMENTER_SIZE[1]})")
     return "\n".join([
-        synth.format_summary(summary.synth), gravity.format_summary(summary.gravity),
-        depth.format_summary(summary.depth), segment.format_summary(summary.segment),
+        *(synth.format_summary(d) for d in summary.drives),
+        gravity.format_summary(summary.gravity), depth.format_summary(summary.depth),
+        segment.format_summary(summary.segment), shards.format_summary(summary.shards),
+        *summary.train.lines(),
+        "evaluation on the held-out test drive (LiDAR ground truth; a short training "
+        "budget, so not bounded):", *summary.evaluate.lines(),
         "truth check:",
         f"  gravity: largest error vs the synthetic truth: {errors} "
         f"(bound {GRAVITY_TOLERANCE_DEG:g} deg)",
@@ -141,7 +161,5 @@ def format_summary(summary: DemoSummary) -> str:
         f"depth's 3x3 range (bound {100 * DEPTH_AGREEMENT:.0f}%; the rest are points the "
         f"camera cannot see), median error {1000 * summary.depth_median_error_m:.1f} mm",
         f"  masks: {100 * summary.mask_agreement:.2f}% of labelled image_02 pixels in the "
-        f"true category " + (f"(bound {100 * MASK_AGREEMENT:.0f}%)" if summary.mask_bounded
-                             else "(not bounded: the demo segmenter was trained at "
-                                  f"{SEGMENTER_SIZE[0]}x{SEGMENTER_SIZE[1]})"),
+        f"true category {mask_bound}",
         f"  {'PASS' if summary.passed else 'FAIL'}"])

@@ -142,14 +142,15 @@ def _raw_cameras(rng: np.random.Generator, size: tuple[int, int],
     return rounded, offsets
 
 
-def make_calib(seed: int, size: tuple[int, int], date: str) -> SynthCalib:
-    """Realistic calibration for image ``size`` (width, height), perturbed by ``seed``.
+def make_calib(size: tuple[int, int], date: str) -> SynthCalib:
+    """Realistic calibration for image ``size`` (width, height), perturbed by the ``date``
+    (``YYYY_MM_DD``): one rig per day, as in KITTI, so drives of one date share it.
 
     Rectified intrinsics scale with the width (``fx = fy = 721.5377 W / 1242``,
     ``cx = 0.4908 W``, ``cy = 0.4609 H``); ``R_rect_00`` is a 0.5 deg rotation about a
     seeded axis; velo->cam and imu->velo are the real ones perturbed by ~0.1 deg, ~5 mm.
     """
-    rng = rng_for(seed, "calib")
+    rng = rng_for(int(date.replace("_", "")), "calib")
     sx, sy = size[0] / REFERENCE_SIZE[0], size[1] / REFERENCE_SIZE[1]
     K = kitti_round([[_FX * sx, 0.0, _CX * sx], [0.0, _FX * sx, _CY * sy], [0.0, 0.0, 1.0]])
     axis = rng.standard_normal(3)

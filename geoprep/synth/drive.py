@@ -169,7 +169,7 @@ class FrameData:
 
 def plan_drive(config: SynthConfig) -> SynthDrive:
     """Fix calibration, timestamps, motion, scene and poses of ``config``'s drive."""
-    calib = make_calib(config.seed, config.size, config.date)
+    calib = make_calib(config.size, config.date)
     profile = profile_from_seed(config.seed)
     times = sensor_times_ns(config.seed, config.frames, config.date)
     origin = int(times["oxts"][0])

@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.schemas import load_schema
 from geoprep.synth.calib import cam_to_cam_text, imu_to_velo_text, velo_to_cam_text
@@ -102,11 +103,21 @@ def remove_stale_frames(paths: DrivePaths, frames: int) -> None:
 
 
 def write_drive_files(paths: DrivePaths, drive: SynthDrive) -> None:
-    """Calibration, timestamps, dataformat, OXTS packets and the per-drive truth."""
+    """Calibration, timestamps, dataformat, OXTS packets and the per-drive truth.
+
+    Raises:
+        GeoprepError: the date folder holds another calibration (drives of one date share
+            it; one of another image size needs another date).
+    """
     for name, text in (("calib_cam_to_cam.txt", cam_to_cam_text(drive.calib)),
                        ("calib_velo_to_cam.txt", velo_to_cam_text(drive.calib)),
                        ("calib_imu_to_velo.txt", imu_to_velo_text(drive.calib))):
-        atomic_write_text(paths.date_dir / name, text)
+        path = paths.date_dir / name
+        if path.is_file() and path.read_text(encoding="utf-8") != text:
+            raise GeoprepError("this date folder's calibration is another one (drives of a "
+                               "date share it: a drive of another image size needs another "
+                               "--date or output folder)", path)
+        atomic_write_text(path, text)
     for sensor, rel in TIMESTAMP_FILES.items():
         atomic_write_text(paths.drive_dir / rel, timestamps_text(drive.times_ns[sensor]))
     atomic_write_text(paths.drive_dir / "oxts" / "dataformat.txt", dataformat_text())
