@@ -11,7 +11,7 @@ import typer
 from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors
 
 ShardsArg = Annotated[Path | None, typer.Argument(
-    help="Shards root (holding manifest.json). Default: <workdir>/shards.", show_default=False)]
+    help="Shards root (holding manifest.json). Default: `<workdir>/shards`.", show_default=False)]
 
 
 class TrainMode(str, Enum):
