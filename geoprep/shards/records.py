@@ -104,21 +104,31 @@ def sparse_depth_values(job: SampleJob) -> tuple[np.ndarray, np.ndarray]:
     return pixel[hit].astype(np.uint32), units[hit]
 
 
-def _image(source: Source | None, job: SampleJob, encoding: Encoding) -> dict | None:
+def _image(source: Source | None, job: SampleJob, encoding: Encoding,
+           stored: dict[str, bytes]) -> dict | None:
     if source is None:
         return None
-    return {"bytes": stored_image(source.path, job.depth_size, encoding.resize,
-                                  encoding.codec), "path": source.rel}
+    if source.path not in stored:
+        stored[source.path] = stored_image(source.path, job.depth_size, encoding.resize,
+                                           encoding.codec)
+    return {"bytes": stored[source.path], "path": source.rel}
 
 
-def build_record(job: SampleJob, encoding: Encoding) -> dict[str, Any]:
+def build_record(job: SampleJob, encoding: Encoding, stored: dict[str, bytes] | None = None
+                 ) -> dict[str, Any]:
     """The record of ``job`` as a dict keyed by schema field.
+
+    ``stored``: image bytes already stored by source path, shared by the records of one
+    batch and filled here (in mode ``both`` a frame is the target, stereo, previous or
+    next image of up to four samples; read and checked once, the records share the
+    bytes object).
 
     Raises:
         GeoprepError: any source missing or corrupt (names the file).
     """
+    stored = {} if stored is None else stored
     index, value = sparse_depth_values(job)
-    image, stereo, prev, next_ = (_image(s, job, encoding) for s in job.images)
+    image, stereo, prev, next_ = (_image(s, job, encoding, stored) for s in job.images)
     return {
         "date": job.date, "drive": job.drive, "frame": job.frame, "side": job.side,
         "split": job.split, "image": image, "image_stereo": stereo, "image_prev": prev,

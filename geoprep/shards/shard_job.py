@@ -126,9 +126,10 @@ def write_shard(job: ShardJob) -> ShardResult:
             writers = [WRITERS[fmt](stack.enter_context(atomic_path(job.file(fmt))), schema)
                        for fmt in job.formats]
             batch: list[dict] = []
+            stored: dict[str, bytes] = {}  # image bytes of the batch, by source path
             for i, sample in enumerate(job.samples):
                 try:
-                    batch.append(build_record(sample, job.encoding))
+                    batch.append(build_record(sample, job.encoding, stored))
                 except GeoprepError as error:
                     if job.on_error == "fail":
                         raise _Stop(_skipped(sample, error)) from None
@@ -138,7 +139,7 @@ def write_shard(job: ShardJob) -> ShardResult:
                     for writer in writers:
                         writer.write(table)
                     count += len(batch)
-                    batch = []
+                    batch, stored = [], {}
             for writer in writers:
                 writer.close()
     except _Stop as stop:
