@@ -7,12 +7,14 @@ warm for both after the first round):
   plain         read every input file a record reads (4 images, the mask, and the scan
                 or, in the depth variant, the depth PNG), each time a record reads it,
                 and write their bytes into one output file; one process, no decoding,
-                no checks, no fsync
+                no checks, no fsync; and once more with a sha256 of the output and an
+                fsync (what the build's checksums and atomic files add, for reference)
   build-shards  ``run_build_shards`` end to end (planning, --workers pool, native PNG
                 copy, mode both, Parquet, fsync, sha256, manifest)
-and prints samples/s, input MB/s (the bytes read, equal for both), the build's output
-MB/s, CPU seconds per sample (this process and its pool workers) and the ratio of
-samples/s build/plain (goal >= 0.5). Then, per variant, the build's per-stage ms/sample
+and prints samples/s, input MB/s (the records' input bytes per second; the build reads
+an image once per batch, plain once per use), the build's output MB/s, CPU ms per
+sample (this process and its pool workers) and the ratio of samples/s build/plain
+(goal >= 0.5). Then, per variant, the build's per-stage ms/sample
 (every shard written inline in this process, each stage timed where the worker calls
 it; see ``build_stages.py``) and the planning time. The machine's load average is
 printed before and after: other jobs on the cores skew both rows, so read best-of.
@@ -25,6 +27,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import resource
 import shutil
@@ -56,14 +59,21 @@ def input_paths(plan: BuildPlan) -> list[list[str]]:
             for shard in plan.shards for job in shard.samples]
 
 
-def plain_copy(samples: list[list[str]], out: Path) -> int:
-    """Read each sample's input files and write their bytes to ``out``; bytes written."""
-    written = 0
+def plain_copy(samples: list[list[str]], out: Path, durable: bool = False) -> int:
+    """Read each sample's input files and write their bytes to ``out``; bytes written.
+    ``durable``: also sha256 what is written and fsync ``out`` at the end."""
+    written, digest = 0, hashlib.sha256()
     with open(out, "wb") as f:
         for paths in samples:
             for path in paths:
                 with open(path, "rb") as src:
-                    written += f.write(src.read())
+                    data = src.read()
+                written += f.write(data)
+                if durable:
+                    digest.update(data)
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
     return written
 
 
@@ -113,30 +123,33 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
     plan = plan_build(raw, work, options)
     planning = time.perf_counter() - start
     samples = input_paths(plan)
-    plain, build = Timing(), Timing()
+    plain, durable, build = Timing(), Timing(), Timing()
     for _ in range(repeat):
         read = timed(lambda: plain_copy(samples, scratch / "plain.bin"), plain)
+        timed(lambda: plain_copy(samples, scratch / "plain.bin", durable=True), durable)
         shutil.rmtree(work / "shards", ignore_errors=True)
         summary = timed(lambda: run_build_shards(raw, work, options, progress=False,
                                                  command="bench"), build)
     n = len(samples)
     assert summary.samples == n, (summary.samples, n)
     print(f"{name}: {n} samples, {read / MB / n:.2f} MB read per sample, {plan.depth_source}")
-    for label, t, out in (("plain read+write", plain, read), ("build-shards", build,
-                                                                 summary.bytes)):
+    rows = (("plain read+write", plain, read), ("  + sha256, fsync", durable, read),
+            ("build-shards", build, summary.bytes))
+    for label, t, out in rows:
         print(f"  {label:17s}: {n / t.seconds:7.1f} samples/s  in {read / MB / t.seconds:7.1f} "
               f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample")
     ratio = plain.seconds / build.seconds
     verdict = "met" if ratio >= GOAL else "not met"
     print(f"  ratio build/plain {ratio:.2f} (goal >= {GOAL}: {verdict}); CPU time ratio "
-          f"{plain.cpu / build.cpu:.2f}")
+          f"{plain.cpu / build.cpu:.2f}; build/(plain + sha256, fsync) "
+          f"{durable.seconds / build.seconds:.2f}")
     stages = stage_timings(plan.shards)
     wall, cpu = stages.pop("total")
     print(f"  per stage, inline, ms/sample wall / CPU (planning {1e3 * planning / n:.2f} wall; "
           f"all inline writes {wall:.2f} / {cpu:.2f}):")
     for label, (wall, cpu) in stages.items():
         if wall >= 0.005:
-            print(f"    {label:28s} {wall:6.2f} / {cpu:5.2f}")
+            print(f"    {label:30s} {wall:6.2f} / {cpu:5.2f}")
 
 
 def main() -> None:

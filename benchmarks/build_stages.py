@@ -35,7 +35,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("Parquet write", "geoprep.shards.formats", "ParquetShard.write"),
     ("Parquet close", "geoprep.shards.formats", "ParquetShard.close"),
     ("fsync (shard + .done)", "os", "fsync"),
-    ("sha256", "geoprep.shards.shard_job", "sha256_file"),
+    ("sha256 (thread, during fsync)", "geoprep.shards.shard_job", "sha256_stream"),
 )
 """(label, module, attribute) of each timed stage; ``Class.method`` for methods."""
 
@@ -84,9 +84,9 @@ def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
     totals = {label: np.zeros(2) for label, _, _ in STAGES}
     samples = sum(len(job.samples) for job in shards)
     with _instrumented(totals):
-        start = _clock()
+        start = np.array([time.perf_counter(), time.process_time()])  # CPU of all threads
         results = [write_shard(job) for job in shards]
-        totals["total"] = _clock() - start
+        totals["total"] = np.array([time.perf_counter(), time.process_time()]) - start
     start = _clock()
     for job, result in zip(shards, results):
         pickle.loads(pickle.dumps(job))

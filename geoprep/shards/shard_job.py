@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import contextlib
 import json
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from geoprep.errors import GeoprepError, OnError
 from geoprep.io.atomic import atomic_path, atomic_write_text
 from geoprep.shards.formats import SUFFIX, Format, Hdf5Shard, ParquetShard
-from geoprep.shards.manifest import sha256_file
+from geoprep.shards.manifest import sha256_stream
 from geoprep.shards.records import Encoding, SampleJob, build_record
 from geoprep.shards.schema import Mode, record_schema
 from geoprep.shards.table import records_table
@@ -113,6 +115,11 @@ def finished(job: ShardJob) -> ShardResult | None:
                        skipped=tuple(SkippedSample(**s) for s in done["skipped"]), reused=True)
 
 
+def _sha256_closing(f: BinaryIO) -> str:
+    with f:
+        return sha256_stream(f)
+
+
 def write_shard(job: ShardJob) -> ShardResult:
     """Write one shard (worker entry): reuse a finished one, else build it atomically."""
     previous = finished(job)
@@ -122,9 +129,9 @@ def write_shard(job: ShardJob) -> ShardResult:
     skipped: list[SkippedSample] = []
     count = 0
     try:
-        with contextlib.ExitStack() as stack:
-            writers = [WRITERS[fmt](stack.enter_context(atomic_path(job.file(fmt))), schema)
-                       for fmt in job.formats]
+        with ThreadPoolExecutor(1) as hasher, contextlib.ExitStack() as stack:
+            paths = [stack.enter_context(atomic_path(job.file(fmt))) for fmt in job.formats]
+            writers = [WRITERS[fmt](path, schema) for fmt, path in zip(job.formats, paths)]
             batch: list[dict] = []
             stored: dict[str, bytes] = {}  # image bytes of the batch, by source path
             for i, sample in enumerate(job.samples):
@@ -142,12 +149,14 @@ def write_shard(job: ShardJob) -> ShardResult:
                     batch, stored = [], {}
             for writer in writers:
                 writer.close()
+            # hashed by a thread while leaving the stack fsyncs and renames the files
+            digests = [hasher.submit(_sha256_closing, open(path, "rb")) for path in paths]
     except _Stop as stop:
         return ShardResult(split=job.split, name=job.name, error=stop.skipped)
     folder = Path(job.folder)
     files = tuple({"file": job.file(fmt).relative_to(folder).as_posix(), "format": fmt,
                    "samples": count, "bytes": job.file(fmt).stat().st_size,
-                   "sha256": sha256_file(job.file(fmt))} for fmt in job.formats)
+                   "sha256": digest.result()} for fmt, digest in zip(job.formats, digests))
     result = ShardResult(split=job.split, name=job.name, files=files, samples=count,
                          skipped=tuple(skipped))
     atomic_write_text(job.done_path, json.dumps({**result.to_json(),
