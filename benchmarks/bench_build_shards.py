@@ -47,7 +47,7 @@ from geoprep.stages.shards import (  # noqa: E402
     plan_build,
     run_build_shards,
 )
-from tests.shard_fixtures import synth_workdir  # noqa: E402
+from geoprep.stages.oracle import synth_workdir  # noqa: E402
 
 GOAL = 0.5
 MB = 1e6

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from geoprep.stages.shards import ShardOptions, run_build_shards
-from tests.shard_fixtures import synth_workdir
+from geoprep.stages.oracle import synth_workdir
 
 FRAMES = 6
 SAMPLES = 2 * (FRAMES - 2) * 2

@@ -25,7 +25,7 @@ from geoprep.shards.plan import interleave, pack_shards
 from geoprep.stages.depth import DepthOptions, depth_png_path, run_depth
 from geoprep.stages.segment import mask_path
 from geoprep.stages.shards import ShardOptions, run_build_shards
-from tests.shard_fixtures import synth_workdir
+from geoprep.stages.oracle import synth_workdir
 
 FRAMES = 5
 OPTIONS = ShardOptions(formats=("parquet", "hdf5"), samples_per_shard=4, workers=1,

@@ -7,7 +7,7 @@ from dataclasses import replace
 import pytest
 
 from geoprep.stages.shards import ShardOptions, run_build_shards
-from tests.shard_fixtures import synth_workdir
+from geoprep.stages.oracle import synth_workdir
 
 distributed = pytest.importorskip(
     "distributed", reason="Dask distributed not installed (pip install 'geoprep[dask]')")

@@ -21,7 +21,7 @@ from geoprep.stages.gravity import GRAVITY_FILE
 from geoprep.stages.segment import mask_path
 from geoprep.stages.shards import ShardOptions, run_build_shards
 from geoprep.stages.verify import run_verify
-from tests.shard_fixtures import synth_workdir
+from geoprep.stages.oracle import synth_workdir
 
 FRAMES = 6
 OPTIONS = ShardOptions(formats=("parquet", "hdf5"), samples_per_shard=1, workers=1,

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from geoprep.cli import app
 from geoprep.stages.shards import ShardOptions, run_build_shards
-from tests.shard_fixtures import synth_workdir
+from geoprep.stages.oracle import synth_workdir
 from tests.train_batches import one_thread  # noqa: F401  (autouse fixture)
 
 runner = CliRunner()
