@@ -18,7 +18,6 @@ import torch
 from geoprep.errors import GeoprepError
 from geoprep.shards.decode import collate, decode_sample, dense_depth
 from geoprep.shards.reader import ShardReader, iter_records, shard_layout
-from geoprep.shards.schema import record_schema
 from geoprep.shards.source import resolve_shards
 from tests.reader_fixtures import SAMPLES, built_shards
 
@@ -220,25 +219,25 @@ def test_parquet_shards_load_with_hugging_face_datasets(shards, tmp_path, monkey
     ds = datasets.load_dataset("parquet", data_files=files, split="train",
                                cache_dir=str(tmp_path / "hf"))
     assert len(ds) == SAMPLES
+    written = json.loads(pq.read_schema(files[0]).metadata[b"huggingface"])["info"]["features"]
+    # every column, lists ("Sequence") included, loads as the feature the shard declares
+    assert ds.features == datasets.Features.from_dict(written)
+    for name in ("image", "image_stereo", "mask"):
+        assert isinstance(ds.features[name], datasets.Image), name
+    assert ds.features["K"] == datasets.List(datasets.Value("float64"), length=9)
+    assert ds.features["depth_index"] == datasets.List(datasets.Value("uint32"))
     record = next(iter_records(files[0]))
     row = ds[0]
     assert (row["drive"], row["frame"], row["side"]) == \
         (record["drive"], record["frame"], record["side"])
     assert np.asarray(row["K"]).reshape(3, 3).tolist() == record["K"].tolist()
-    sample = decode_sample(record, "png", "both")
-    # nullable image columns take their Image feature from the schema metadata
-    assert isinstance(ds.features["image_stereo"], datasets.Image)
-    np.testing.assert_array_equal(np.asarray(row["image_stereo"].convert("RGB")),
-                                  sample["image_stereo"].permute(1, 2, 0).numpy())
-    if not record_schema().field("image").nullable:
-        # datasets uses a metadata feature only where its Arrow field equals the file's,
-        # nullability included; non-nullable image/mask fields fall back to structs
-        pytest.xfail("non-nullable Arrow fields image/mask load as struct, not Image")
-    assert isinstance(ds.features["image"], datasets.Image)
-    assert isinstance(ds.features["mask"], datasets.Image)
-    np.testing.assert_array_equal(np.asarray(row["image"].convert("RGB")),
-                                  sample["image"].permute(1, 2, 0).numpy())
-    np.testing.assert_array_equal(np.asarray(row["mask"]), sample["mask"].numpy())
+    assert row["depth_index"] == record["depth_index"].tolist()
+    assert row["depth_value"] == record["depth_value"].tolist()
+    for name in ("image", "image_stereo"):
+        bgr = cv2.imdecode(np.frombuffer(record[name]["bytes"], np.uint8), cv2.IMREAD_COLOR)
+        np.testing.assert_array_equal(np.asarray(row[name].convert("RGB")), bgr[..., ::-1])
+    mask = cv2.imdecode(np.frombuffer(record["mask"]["bytes"], np.uint8), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(np.asarray(row["mask"]), mask)
 
 
 def test_reader_closes_and_reports_its_layout(shards):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import h5py
+import numpy as np
 import pyarrow as pa
 import pytest
 
@@ -13,12 +14,14 @@ from geoprep.errors import GeoprepError
 from geoprep.shards.schema import (
     SCHEMA_VERSION,
     check_metadata,
+    NULL_FREE,
     hdf5_datasets,
     record_document,
     record_schema,
     validate_hdf5,
     validate_table,
 )
+from geoprep.shards.table import records_table
 
 
 def test_schema_json_is_versioned_and_documents_every_field():
@@ -31,7 +34,11 @@ def test_schema_json_is_versioned_and_documents_every_field():
     assert schema.field("image").type == pa.struct([("bytes", pa.binary()), ("path", pa.string())])
     assert schema.field("depth_value").type == pa.list_(pa.uint16())
     assert schema.field("K").type == pa.list_(pa.float64(), 9)
-    assert not schema.field("image").nullable and schema.field("T_prev_cur").nullable
+    assert not schema.field("frame").nullable and schema.field("T_prev_cur").nullable
+    # nullable in Arrow (for Hugging Face Image features) but never null in a record
+    assert schema.field("image").nullable and schema.field("mask").nullable
+    assert {"image", "mask", "frame"} <= NULL_FREE and "T_prev_cur" not in NULL_FREE
+    assert "valid/image" not in hdf5_datasets()["image"]
 
 
 def test_huggingface_metadata_declares_images_only_for_decodable_codecs():
@@ -65,6 +72,21 @@ def test_table_with_a_wrong_type_missing_field_or_null_is_rejected():
         validate_table(bad_type, "s.parquet")
     with pytest.raises(GeoprepError, match="missing \\['scan_path'\\]"):
         validate_table(schema.remove(schema.get_field_index("scan_path")), "s.parquet")
+
+
+@pytest.mark.parametrize("field", ["image", "mask", "image_stereo"])
+def test_a_record_without_its_image_or_mask_never_reaches_a_writer(field):
+    schema = record_schema("png", "stereo")
+    image = {"bytes": b"png", "path": "x.png"}
+    row = dict(date="d", drive="v", frame=1, side="l", split="train", image=image,
+               image_stereo=image, image_prev=None, image_next=None, image_size=[2, 1],
+               depth_size=[2, 1], K=[0.0] * 9, baseline_m=0.5, gravity_cam=[0.0, 1.0, 0.0],
+               T_prev_cur=None, T_next_cur=None, mask=image,
+               depth_index=np.zeros(0, np.uint32), depth_value=np.zeros(0, np.uint16),
+               scan_path="s.bin")
+    assert records_table([row], schema, "s.parquet").num_rows == 1
+    with pytest.raises(GeoprepError, match=f"s.parquet: field '{field}' has nulls"):
+        records_table([{**row, field: None}], schema, "s.parquet")
 
 
 def test_hdf5_layout_check(tmp_path):

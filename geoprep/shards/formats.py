@@ -16,7 +16,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from geoprep.shards.schema import KEY_RECORD_SCHEMA, record_document, record_schema, validate_hdf5
+from geoprep.shards.schema import (
+    KEY_RECORD_SCHEMA,
+    NULL_FREE,
+    record_document,
+    record_schema,
+    validate_hdf5,
+)
 
 Format = Literal["parquet", "hdf5"]
 FORMATS: tuple[str, ...] = ("parquet", "hdf5")
@@ -77,7 +83,7 @@ def _leaf_types(schema: pa.Schema) -> dict[str, pa.DataType]:
             out.update({f"{field.name}/{m.name}": m.type for m in field.type})
         else:
             out[field.name] = field.type
-        if field.nullable:
+        if field.name not in NULL_FREE:
             out[f"valid/{field.name}"] = pa.bool_()
     return out
 
@@ -174,7 +180,7 @@ def read_hdf5_table(path: str | Path) -> pa.Table:
         schema = record_schema(codec, mode)
         columns = []
         for field in schema:
-            valid = f[f"valid/{field.name}"][:] if field.nullable else None
+            valid = None if field.name in NULL_FREE else f[f"valid/{field.name}"][:]
             mask = None if valid is None else pa.array(~valid)
             if pa.types.is_struct(field.type):
                 members = [_arrow_leaf(f[f"{field.name}/{m.name}"], m.type) for m in field.type]

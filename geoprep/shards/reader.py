@@ -27,7 +27,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.schema import Codec, Mode, record_schema, validate_hdf5, validate_table
+from geoprep.shards.schema import (
+    NULL_FREE,
+    Codec,
+    Mode,
+    record_schema,
+    validate_hdf5,
+    validate_table,
+)
 from geoprep.shards.source import Location, ShardFile, resolve_shards
 
 FIXED_SHAPES: dict[str, tuple[int, ...]] = {"K": (3, 3), "T_prev_cur": (4, 4),
@@ -89,8 +96,8 @@ def _hdf5_columns(file: h5py.File, schema: pa.Schema, start: int, stop: int) -> 
     rows = slice(start, stop)
     for field in schema:
         name = field.name
-        valid = (file[f"valid/{name}"][rows] if field.nullable
-                 else np.ones(stop - start, dtype=bool))
+        valid = (np.ones(stop - start, dtype=bool) if name in NULL_FREE
+                 else file[f"valid/{name}"][rows])
         kind = _kind(field.type)
         if kind == "struct":
             data = [v.tobytes() for v in file[f"{name}/bytes"][rows]]

@@ -37,6 +37,14 @@ KEY_SCHEMA, KEY_VERSION, KEY_CODEC, KEY_MODE = (
 KEY_RECORD_SCHEMA = "geoprep.record_schema"
 """HDF5 root attribute holding the JSON of ``schemas/shard_record.json``."""
 
+NULL_FREE: frozenset[str] = frozenset(
+    c["name"] for c in load_schema(SCHEMA_NAME)["columns"]
+    if not c["nullable"] or c.get("required", False))
+"""Fields no record may leave null: the non-nullable ones and the nullable ones marked
+``required`` (image and mask: nullable in Arrow only because Hugging Face ``datasets``
+applies their ``Image`` feature to a field equal to its own, nullable, one). Only the
+other fields have a ``/valid/<name>`` dataset in HDF5."""
+
 
 def record_document() -> dict[str, Any]:
     """The parsed ``schemas/shard_record.json``."""
@@ -126,23 +134,23 @@ def validate_table(table: pa.Table | pa.Schema, path: str | Path) -> tuple[Codec
             raise GeoprepError(f"field {field.name!r} has type {got.type}, schema says "
                                f"{field.type}", path)
     if isinstance(table, pa.Table):
-        required = fields_required_by(mode)
+        required = NULL_FREE | fields_required_by(mode)
         for field in expected:
-            if (not field.nullable or field.name in required) and \
-                    table.column(field.name).null_count:
+            if field.name in required and table.column(field.name).null_count:
                 raise GeoprepError(f"field {field.name!r} has nulls (mode {mode})", path)
     return codec, mode
 
 
 def hdf5_datasets() -> dict[str, list[str]]:
-    """Field name -> the HDF5 dataset paths it maps to (``/valid/<f>`` for nullable)."""
+    """Field name -> the HDF5 dataset paths it maps to (``/valid/<f>`` for the fields
+    that may hold nulls: not in :data:`NULL_FREE`)."""
     out: dict[str, list[str]] = {}
     for field in arrow_schema(SCHEMA_NAME):
         if pa.types.is_struct(field.type):
             paths = [f"{field.name}/{m.name}" for m in field.type]
         else:
             paths = [field.name]
-        if field.nullable:
+        if field.name not in NULL_FREE:
             paths.append(f"valid/{field.name}")
         out[field.name] = paths
     return out

@@ -142,7 +142,7 @@ def write_shard(job: ShardJob) -> ShardResult:
                         raise _Stop(_skipped(sample, error)) from None
                     skipped.append(_skipped(sample, error))
                 if batch and (len(batch) == job.batch_rows or i == len(job.samples) - 1):
-                    table = records_table(batch, schema)
+                    table = records_table(batch, schema, job.file(job.formats[0]))
                     for writer in writers:
                         writer.write(table)
                     count += len(batch)

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+
+from geoprep.shards.schema import validate_table
 
 LIST_FIELDS = ("depth_index", "depth_value")
 
@@ -20,8 +23,15 @@ def _list_column(arrays: Sequence[np.ndarray], kind: pa.DataType) -> pa.Array:
                                     pa.array(values, kind.value_type))
 
 
-def records_table(records: Sequence[dict[str, Any]], schema: pa.Schema) -> pa.Table:
-    """An Arrow table of ``schema`` with one row per record (in order)."""
+def records_table(records: Sequence[dict[str, Any]], schema: pa.Schema,
+                  where: str | Path) -> pa.Table:
+    """An Arrow table of ``schema`` with one row per record (in order), checked by
+    :func:`~geoprep.shards.schema.validate_table` so that no writer gets a null where a
+    record must have a value.
+
+    Raises:
+        GeoprepError: naming ``where`` (the shard), a field with nulls it may not hold.
+    """
     columns = []
     for field in schema:
         values = [r[field.name] for r in records]
@@ -29,4 +39,6 @@ def records_table(records: Sequence[dict[str, Any]], schema: pa.Schema) -> pa.Ta
             columns.append(_list_column(values, field.type))
         else:
             columns.append(pa.array(values, field.type))
-    return pa.Table.from_arrays(columns, schema=schema)
+    table = pa.Table.from_arrays(columns, schema=schema)
+    validate_table(table, where)
+    return table
