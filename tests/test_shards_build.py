@@ -22,6 +22,7 @@ from geoprep.shards.codec import decode_image, decode_mask
 from geoprep.shards.formats import read_hdf5_table
 from geoprep.shards.manifest import read_manifest
 from geoprep.shards.plan import interleave, pack_shards
+from geoprep.shards.schema import ENCODED_FIELDS
 from geoprep.stages.depth import DepthOptions, depth_png_path, run_depth
 from geoprep.stages.segment import mask_path
 from geoprep.stages.shards import ShardOptions, run_build_shards
@@ -51,6 +52,27 @@ def _tables(work: Path, suffix: str):
 
 def _records(work: Path) -> list[dict]:
     return [r for t in _tables(work, ".parquet") for r in t.to_pylist()]
+
+
+def _column_chunks(path: Path) -> dict[str, tuple[str, tuple[str, ...]]]:
+    """Parquet leaf path -> (compression, encodings) of the first row group's chunks."""
+    group = pq.ParquetFile(path).metadata.row_group(0)
+    return {group.column(i).path_in_schema: (group.column(i).compression,
+                                             group.column(i).encodings)
+            for i in range(group.num_columns)}
+
+
+def test_parquet_compresses_every_column_but_the_encoded_bytes(built):
+    _, work, _ = built
+    files = sorted((work / "shards").glob("*/*.parquet"))
+    assert files
+    for path in files:
+        chunks = _column_chunks(path)
+        stored = {p for p, (codec, _) in chunks.items() if codec == "UNCOMPRESSED"}
+        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS}, path
+        assert {codec for p, (codec, _) in chunks.items() if p not in stored} == {"ZSTD"}
+        assert "depth_value.list.element" in chunks and "K.list.element" in chunks
+        assert "DELTA_BINARY_PACKED" in chunks["depth_index.list.element"][1]
 
 
 def test_every_field_equals_its_source(built):
@@ -150,6 +172,8 @@ def test_resized_records_match_a_resize_of_the_sources(built, tmp_path):
                                              formats=("parquet",), mode="stereo"),
                          progress=False, command="test")
         r = _records(other)[0]
+        chunks = _column_chunks(next((other / "shards").glob("*/*.parquet")))
+        assert chunks["image.bytes"][0] == "UNCOMPRESSED"  # raw too: zstd reads ~5x slower
         camera = 2 if r["side"] == "l" else 3
         src = raw / r["image"]["path"]
         want = cv2.resize(cv2.imread(str(src)), size, interpolation=cv2.INTER_AREA)[..., ::-1]

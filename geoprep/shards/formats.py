@@ -31,18 +31,31 @@ IDENTITY = ("date", "drive", "frame", "side", "split")
 HDF5_CHUNK_ROWS = 16
 
 
+def _parquet_paths(name: str, kind: pa.DataType) -> list[str]:
+    """Parquet column paths (``path_in_schema``) of an Arrow field ``name`` of type
+    ``kind``: struct members as ``name.member``, list and fixed-size list values as
+    ``name.list.element`` (pyarrow's default compliant nested types). Per-column writer
+    options take these paths; a bare list field name matches no column."""
+    if pa.types.is_struct(kind):
+        return [p for m in kind for p in _parquet_paths(f"{name}.{m.name}", m.type)]
+    if pa.types.is_list(kind) or pa.types.is_fixed_size_list(kind):
+        return _parquet_paths(f"{name}.list.element", kind.value_type)
+    return [name]
+
+
 def _parquet_options(schema: pa.Schema) -> dict:
-    """Fixed writer options: images stored uncompressed when already compressed (png,
-    jpeg), zstd level 1 elsewhere; statistics and dictionaries only on identity columns."""
-    codec = schema.metadata[b"geoprep.image_codec"].decode()
-    compression = {}
-    for field in schema:
-        paths = ([f"{field.name}.{m.name}" for m in field.type]
-                 if pa.types.is_struct(field.type) else [field.name])
-        for path in paths:
-            encoded = path.endswith(".bytes") and (path.startswith("mask") or codec != "raw")
-            compression[path] = "none" if encoded else "zstd"
-    return {"compression": compression, "compression_level": None,
+    """Fixed writer options (pyarrow.parquet.ParquetWriter keywords).
+
+    Compression, per leaf column: none for image and mask bytes (PNG and JPEG are
+    compressed already; raw uint8 RGB would be ~10% smaller with zstd but read ~5x
+    slower: 1.7 against 0.35 ms for a record's four 640x192 images, from page cache),
+    zstd at Arrow's default level 1 elsewhere. ``depth_index`` (ascending) is also
+    delta-encoded: 11.6 kB a KITTI sample, against 58 kB with zstd alone and 82 kB
+    plain. Statistics and dictionaries only on identity columns."""
+    compression = {path: "none" if path.endswith(".bytes") else "zstd"
+                   for field in schema for path in _parquet_paths(field.name, field.type)}
+    return {"compression": compression,
+            "column_encoding": {"depth_index.list.element": "DELTA_BINARY_PACKED"},
             "use_dictionary": ["date", "drive", "side", "split"],
             "write_statistics": list(IDENTITY), "version": "2.6",
             "data_page_size": 1 << 20, "store_schema": True}
@@ -52,9 +65,7 @@ class ParquetShard:
     """Append record batches to one Parquet file (one row group per batch)."""
 
     def __init__(self, path: Path, schema: pa.Schema):
-        options = _parquet_options(schema)
-        options.pop("compression_level")
-        self._writer = pq.ParquetWriter(path, schema, **options)
+        self._writer = pq.ParquetWriter(path, schema, **_parquet_options(schema))
 
     def write(self, table: pa.Table) -> None:
         self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
