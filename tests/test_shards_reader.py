@@ -17,6 +17,7 @@ import torch
 
 from geoprep.errors import GeoprepError
 from geoprep.shards.decode import collate, decode_sample, dense_depth
+from geoprep.shards.manifest import MANIFEST, parse_manifest, read_manifest
 from geoprep.shards.reader import ShardReader, iter_records, shard_layout
 from geoprep.shards.source import resolve_shards
 from tests.reader_fixtures import SAMPLES, built_shards
@@ -85,6 +86,21 @@ def test_a_truncated_shard_is_refused_naming_it(shards, tmp_path, suffix):
     with pytest.raises(GeoprepError, match="cannot read") as info:
         list(iter_records(bad))
     assert str(bad) in str(info.value)
+
+
+def test_a_bad_manifest_reads_alike_from_a_path_and_a_uri(tmp_path):
+    root = tmp_path / "shards"
+    root.mkdir()
+    (root / MANIFEST).write_text('{"formats": ["parquet"],\n}')
+    with pytest.raises(GeoprepError) as local:
+        read_manifest(root)
+    with pytest.raises(GeoprepError) as remote:
+        resolve_shards(root.as_uri())
+    assert local.value.reason == remote.value.reason
+    assert local.value.reason.startswith("invalid JSON") and local.value.line == remote.value.line == 2
+    assert local.value.path == root / MANIFEST
+    with pytest.raises(GeoprepError, match="m.json: manifest does not match .*/schema: missing"):
+        parse_manifest('{"formats": ["parquet"]}', "m.json")
 
 
 def test_bad_sources_name_what_is_wrong(shards, tmp_path):

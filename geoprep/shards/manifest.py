@@ -87,6 +87,26 @@ def write_manifest(folder: Path, doc: dict) -> Path:
     return path
 
 
+def no_manifest(where: str | Path) -> GeoprepError:
+    """The error for a shards root without ``manifest.json`` (``where``: the missing file)."""
+    return GeoprepError("no manifest: run `geoprep build-shards` (the manifest is written "
+                        "last, so an unfinished build has none)", where)
+
+
+def parse_manifest(text: str, where: str | Path) -> dict:
+    """Parse and validate the text of a ``manifest.json``; ``where`` (a path or URI)
+    names it in errors.
+
+    Raises:
+        GeoprepError: invalid JSON (with its line) or a schema mismatch.
+    """
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise GeoprepError(f"invalid JSON: {exc.msg}", where, exc.lineno) from None
+    return validate_manifest(doc, where)
+
+
 def read_manifest(folder: Path) -> dict:
     """Parse and validate ``folder/manifest.json``.
 
@@ -95,10 +115,7 @@ def read_manifest(folder: Path) -> dict:
     """
     path = folder / MANIFEST
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise GeoprepError("no manifest: run `geoprep build-shards` (the manifest is written "
-                           "last, so an unfinished build has none)", path) from None
-    except json.JSONDecodeError as exc:
-        raise GeoprepError(f"invalid JSON: {exc.msg}", path, exc.lineno) from None
-    return validate_manifest(doc, path)
+        raise no_manifest(path) from None
+    return parse_manifest(text, path)

@@ -7,7 +7,6 @@ and remote shards take the same code path.
 
 from __future__ import annotations
 
-import json
 import os
 import posixpath
 from collections.abc import Sequence
@@ -19,7 +18,7 @@ import pyarrow.fs as pafs
 
 from geoprep.errors import GeoprepError
 from geoprep.shards.formats import SUFFIX, Format
-from geoprep.shards.manifest import MANIFEST, validate_manifest
+from geoprep.shards.manifest import MANIFEST, no_manifest, parse_manifest
 
 Location = str | os.PathLike[str]
 FORMAT_OF_SUFFIX: dict[str, Format] = {**{s: f for f, s in SUFFIX.items()}, ".hdf5": "hdf5"}
@@ -87,13 +86,10 @@ def read_manifest_at(fs: pafs.FileSystem, root: str, name: str) -> dict[str, Any
     where = posixpath.join(name, MANIFEST) if "://" in name else os.path.join(name, MANIFEST)
     try:
         with fs.open_input_stream(posixpath.join(root, MANIFEST)) as stream:
-            doc = json.loads(stream.read().decode("utf-8"))
+            text = stream.read().decode("utf-8")
     except FileNotFoundError:
-        raise GeoprepError("no manifest: run `geoprep build-shards` (the manifest is written "
-                           "last, so an unfinished build has none)", where) from None
-    except json.JSONDecodeError as exc:
-        raise GeoprepError(f"invalid JSON: {exc.msg}", where, exc.lineno) from None
-    return validate_manifest(doc, where)
+        raise no_manifest(where) from None
+    return parse_manifest(text, where)
 
 
 def _wanted(names: Sequence[str], split: str | Sequence[str] | None, where: str) -> list[str]:
