@@ -15,13 +15,16 @@ class GeoprepError(Exception):
 
     Args:
         reason: what is wrong, in words a user can act on.
-        path: the file or folder concerned, if any.
+        path: the file or folder concerned, if any: a local path (kept as a ``Path``) or
+            a URI (a ``str`` holding ``://``, e.g. ``s3://bucket/shards``, kept as given:
+            ``Path`` would fold it to ``s3:/bucket/shards``).
         line: the 1-based line number in ``path``, if any.
     """
 
     def __init__(self, reason: str, path: str | Path | None = None, line: int | None = None):
         self.reason = reason
-        self.path = Path(path) if path is not None else None
+        self.path: str | Path | None = (
+            path if path is None or (isinstance(path, str) and "://" in path) else Path(path))
         self.line = line
         super().__init__(str(self))
 

@@ -99,6 +99,7 @@ def test_a_bad_manifest_reads_alike_from_a_path_and_a_uri(tmp_path):
     assert local.value.reason == remote.value.reason
     assert local.value.reason.startswith("invalid JSON") and local.value.line == remote.value.line == 2
     assert local.value.path == root / MANIFEST
+    assert str(remote.value).startswith(f"{root.as_uri()}/{MANIFEST}:2: invalid JSON")
     with pytest.raises(GeoprepError, match="m.json: manifest does not match .*/schema: missing"):
         parse_manifest('{"formats": ["parquet"]}', "m.json")
 
