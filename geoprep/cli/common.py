@@ -30,6 +30,9 @@ WorkdirOpt = Annotated[Path | None, typer.Option(
     "--workdir", "-w", envvar="GEOPREP_WORKDIR", show_default="./geoprep-work",
     help="Folder holding every stage's outputs (gravity.parquet, depth/, masks/, shards/) "
          "and geoprep.json, which records the raw root for later stages.")]
+RawArg = Annotated[Path | None, typer.Argument(
+    help="KITTI raw root: a folder of date folders (2011_09_26/), one date folder, or one "
+         "drive folder. Default: the root recorded in the workdir.", show_default=False)]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 
 

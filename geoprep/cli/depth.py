@@ -7,15 +7,14 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, WorkdirOpt, app, cameras_of,
+from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
+                            cameras_of,
                             handles_errors)
 
 @app.command()
 @handles_errors
 def depth(
-    raw: Annotated[Path | None, typer.Argument(
-        help="KITTI raw root (as for `geoprep gravity`). Default: the root recorded in the "
-             "workdir.", show_default=False)] = None,
+    raw: RawArg = None,
     camera: Annotated[CameraChoice, typer.Option(
         help="Rectified camera(s) to project into: 2 (left colour, image_02), 3 (right, "
              "image_03) or both.")] = CameraChoice.left,

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from enum import Enum
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import OnErrorChoice, QuietOpt, WorkdirOpt, app, handles_errors
+from geoprep.cli.common import OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors
 
 class MethodChoice(str, Enum):
     attitude = "attitude"
@@ -21,10 +20,7 @@ class MethodChoice(str, Enum):
 @app.command()
 @handles_errors
 def gravity(
-    raw: Annotated[Path | None, typer.Argument(
-        help="KITTI raw root: a folder of date folders (2011_09_26/), one date folder, or "
-             "one drive folder. Default: the root recorded in the workdir.",
-        show_default=False)] = None,
+    raw: RawArg = None,
     method: Annotated[MethodChoice, typer.Option(
         help="Which estimate is stored as gravity_cam. attitude: OXTS roll/pitch. accel: the "
              "zero-yaw rotation between body (ax,ay,az) and level (af,al,au) acceleration "

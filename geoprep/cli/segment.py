@@ -9,7 +9,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, WorkdirOpt, app, cameras_of,
+from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
+                            cameras_of,
                             handles_errors)
 
 class FixedModeChoice(str, Enum):
@@ -39,9 +40,7 @@ def parse_triple(text: str | None, name: str) -> tuple[float, float, float] | No
 @app.command()
 @handles_errors
 def segment(
-    raw: Annotated[Path | None, typer.Argument(
-        help="KITTI raw root (as for `geoprep gravity`). Default: the root recorded in the "
-             "workdir.", show_default=False)] = None,
+    raw: RawArg = None,
     model: Annotated[Path, typer.Option(
         help="Segmentation model, ONNX: one float32 input (N, 3, H, W) with fixed or "
              "dynamic H, W; output (N, C, h, w) logits or probabilities, h <= H, w <= W. "

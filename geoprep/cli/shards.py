@@ -8,7 +8,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import OnErrorChoice, QuietOpt, WorkdirOpt, app, handles_errors, parse_size
+from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors,
+                            parse_size)
 
 
 class FormatChoice(str, Enum):
@@ -32,9 +33,7 @@ class CodecChoice(str, Enum):
 @app.command("build-shards")
 @handles_errors
 def build_shards(
-    raw: Annotated[Path | None, typer.Argument(
-        help="KITTI raw root (as for `geoprep gravity`). Default: the root recorded in the "
-             "workdir.", show_default=False)] = None,
+    raw: RawArg = None,
     splits: Annotated[list[str] | None, typer.Option(
         "--splits", metavar="DIR|FILE|NAME=FILE",
         help="Split files, repeatable: a folder (every `*_files.txt` in it, e.g. "

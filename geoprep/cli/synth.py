@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors, parse_size
+from geoprep.cli.common import QuietOpt, app, handles_errors, parse_size
 
 class LidarChoice(str, Enum):
     rolling = "rolling"
