@@ -11,7 +11,7 @@ from geoprep.train.model import SCALES, DepthNet
 @pytest.mark.parametrize("outputs", [1, 2])
 def test_four_scales_in_the_disparity_range(outputs):
     torch.manual_seed(0)
-    net = DepthNet(outputs=outputs, min_disp=0.01, max_disp=0.2)
+    net = DepthNet(outputs=outputs, min_disp=0.01, max_disp=0.2, init_disp=0.05)
     disps = net(torch.rand(2, 3, 64, 96))
     assert len(disps) == SCALES
     for s, d in enumerate(disps):

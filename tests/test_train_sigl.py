@@ -4,6 +4,7 @@ paper's matrix form, with its 8-direction bound, gradients and empty regions."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -176,3 +177,19 @@ def test_bad_inputs_raise_clear_errors():
         region_variances(points, torch.zeros(1, 10, dtype=torch.uint8), gravity(torch.float32), [0, 0], 1)
     with pytest.raises(ValueError, match="both"):
         SiglSpec(horizontal=(0,), vertical=(0,), weights={}, min_pixels=1)
+
+
+def test_scale_invariant_sigl_is_unchanged_by_scaling_the_scene_and_zero_on_planes():
+    torch.manual_seed(0)
+    gravity = torch.tensor([[0.0, 1.0, 0.0]])
+    points = torch.rand(1, 3, 400) * torch.tensor([[[10.0], [2.0], [40.0]]]) + torch.tensor([[[0.0], [0.0], [2.0]]])
+    labels = torch.zeros(1, 400, dtype=torch.long)
+    spec = SiglSpec(horizontal=(0,), vertical=(), weights={}, min_pixels=10, scale_invariant=True)
+    base = sigl_terms(points, labels, gravity, spec)[0]
+    assert base > 0
+    torch.testing.assert_close(sigl_terms(points * 7.0, labels, gravity, spec)[0], base)
+    m2 = sigl_terms(points, labels, gravity, replace(spec, scale_invariant=False))[0]
+    torch.testing.assert_close(base, m2 / (points[0, 2] ** 2).mean())
+    level = points.clone()
+    level[:, 1] = 1.6
+    assert sigl_terms(level, labels, gravity, spec)[0].abs() < 1e-10

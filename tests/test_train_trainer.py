@@ -37,9 +37,9 @@ def test_short_stereo_sigl_run_lowers_the_loss_and_writes_every_artefact(tmp_pat
     epochs = [json.loads(line) for line in (out / "epochs.jsonl").read_text().splitlines()]
     steps = [json.loads(line) for line in (out / "steps.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in epochs] == [0, 1, 2] and [s["step"] for s in steps] == list(range(1, 13))
-    # the data term falls; SIGL (m^2) first grows as depths leave the initial 2 m guess
-    assert epochs[-1]["photometric"] < 0.85 * epochs[0]["photometric"]
-    assert {"photometric", "lr", "smoothness", "sigl", "sigl/0", "sigl/3", "samples_per_s"} <= set(steps[0])
+    # the data term falls (from the untrained init_disp guess, 31 m here: 12 steps take ~9 %)
+    assert epochs[-1]["photometric"] < 0.95 * epochs[0]["photometric"]
+    assert {"photometric", "lr_consistency", "smoothness", "sigl", "sigl/0", "sigl/3", "samples_per_s"} <= set(steps[0])
     assert 0 < epochs[-1]["val/abs_rel"] and "val/a1" in epochs[-1]
     assert TrainConfig.from_json((out / "config.json").read_text()) == config(epochs=3)
     for name in ("last.pt", "epoch_001.pt", "epoch_003.pt"):

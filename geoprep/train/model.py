@@ -6,9 +6,18 @@ feature of the same size, and a sigmoid disparity head at 1/1, 1/2, 1/4 and 1/8.
 only. Outputs are disparity as a fraction of the image width (see
 :mod:`geoprep.train.camera`), ``min_disp + (max_disp - min_disp) * sigmoid``; in stereo
 mode channel 0 is the left (input) view's map and channel 1 the right view's.
+
+The heads' biases start at the logit of ``init_disp``, so the untrained network predicts a
+small disparity (default 0.01 of the width: about 30 m on KITTI) rather than the middle of
+the range (0.15: 2 m, a 48-pixel shift at width 320). View synthesis only has a useful
+gradient within a pixel or two of the true disparity; from mid-range the photometric
+error of textured images is flat, and the disparity drifts to ``min_disp``, where the
+sigmoid saturates and the network stops learning (the demo's collapse to 300 m).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn as nn
@@ -37,14 +46,18 @@ class DepthNet(nn.Module):
         outputs: 2 for stereo (left and right maps), 1 for mono.
         min_disp, max_disp: the output range, fractions of the image width (default
             0.001 to 0.3: about 300 m to 1 m on KITTI, f_x b / w = 0.31 m).
+        init_disp: the disparity the untrained heads predict (their bias), inside the range.
     """
 
-    def __init__(self, outputs: int = 2, min_disp: float = 0.001, max_disp: float = 0.3):
+    def __init__(self, outputs: int = 2, min_disp: float = 0.001, max_disp: float = 0.3,
+                 init_disp: float = 0.01):
         super().__init__()
         if outputs not in (1, 2):
             raise ValueError(f"outputs must be 1 (mono) or 2 (stereo), got {outputs}")
         if not 0 < min_disp < max_disp:
             raise ValueError(f"need 0 < min_disp < max_disp, got {min_disp}, {max_disp}")
+        if not min_disp < init_disp < max_disp:
+            raise ValueError(f"init_disp must lie in ({min_disp}, {max_disp}), got {init_disp}")
         self.outputs, self.min_disp, self.max_disp = outputs, min_disp, max_disp
         widths_in = (3,) + ENCODER_WIDTHS[:-1]
         self.encoder = nn.ModuleList(nn.Sequential(_conv(c_in, c, 2), _conv(c, c))
@@ -59,6 +72,9 @@ class DepthNet(nn.Module):
             below = DECODER_WIDTHS[i]
         self.heads = nn.ModuleList(nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(DECODER_WIDTHS[s], outputs, 3))
                                    for s in range(SCALES))
+        share = (init_disp - min_disp) / (max_disp - min_disp)
+        for head in self.heads:
+            nn.init.constant_(head[1].bias, math.log(share / (1 - share)))
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         """Disparity maps, finest first.

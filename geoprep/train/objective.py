@@ -9,16 +9,18 @@ Per scale s (disparity (B, O, H/2^s, W/2^s)):
 - smoothness: edge-aware, on mean-normalised disparity at the scale's size, weight / 2^s.
 - SIGL: points back-projected at the scale's size with K scaled to it (Eq. 1), the mask
   downsampled nearest; regions below ``min_pixels / 4^s`` pixels (at least 3) are skipped.
-  Depth is clamped at ``sigl_max_depth`` (80 m, the evaluation cap) for SIGL only: the
-  terms are variances in m^2, so a disparity collapsing towards ``min_disp`` early in
-  training (300 m) would otherwise blow them up by orders of magnitude.
+  Depth is clamped at ``sigl_max_depth`` (80 m, the evaluation cap) for SIGL only: in
+  the paper's form the terms are variances in m^2, so a disparity collapsing towards
+  ``min_disp`` early in training (300 m) would otherwise blow them up by orders of
+  magnitude. ``SiglSpec.scale_invariant`` (the trainer's default) divides each region's
+  term by its mean squared depth instead (see :mod:`geoprep.train.sigl`).
 Every term is averaged over the 4 scales; ``total = photometric + w_lr lr + w_s smoothness
 + w_sigl sum_c w_c SIGL_c``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -34,7 +36,7 @@ from geoprep.train.warp import from_other_view, reproject
 class LossWeights:
     """lr: left-right consistency (Godard et al.: 1); smoothness: edge-aware smoothness of
     mean-normalised disparity (monodepth2: 1e-3); sigl: SIGL's overall weight (its terms
-    are in m^2; per-category weights are in :class:`SiglSpec`); sigl_max_depth: depth clamp
+    are dimensionless when scale-invariant, else m^2; per-category weights are in :class:`SiglSpec`); sigl_max_depth: depth clamp
     (m) of the points SIGL sees."""
 
     lr: float = 1.0
@@ -68,7 +70,7 @@ def sigl_at_scale(disparity: torch.Tensor, batch: dict[str, torch.Tensor], spec:
     points = backproject(depth, K)
     labels = _downsample_labels(batch["mask"], size)
     min_pixels = max(3, round(spec.min_pixels / 4**scale))
-    scaled = SiglSpec(spec.horizontal, spec.vertical, spec.weights, min_pixels)
+    scaled = replace(spec, min_pixels=min_pixels)
     return sigl_terms(points, labels, batch["gravity_cam"], scaled)
 
 
@@ -87,7 +89,7 @@ def _view_synthesis(disparity: torch.Tensor, batch: dict[str, torch.Tensor], mon
     here, there = up[:, :1], up[:, 1:]
     photometric = (appearance_error(from_other_view(other, here, side), image).mean()
                    + appearance_error(from_other_view(image, there, -side), other).mean())
-    return {"photometric": photometric, "lr": left_right_consistency(here, there, side)}
+    return {"photometric": photometric, "lr_consistency": left_right_consistency(here, there, side)}
 
 
 def objective(disparities: list[torch.Tensor], batch: dict[str, torch.Tensor], weights: LossWeights,
@@ -102,7 +104,7 @@ def objective(disparities: list[torch.Tensor], batch: dict[str, torch.Tensor], w
         spec: SIGL categories and weights, or None for no SIGL.
 
     Returns:
-        {"total", "photometric", "smoothness", ["lr"], ["automask"], ["sigl", "sigl/<id>"...]}
+        {"total", "photometric", "smoothness", ["lr_consistency"], ["automask"], ["sigl", "sigl/<id>"...]}
         scalars; only ``total`` is meant for backward.
     """
     mono = disparities[0].shape[1] == 1
@@ -122,7 +124,7 @@ def objective(disparities: list[torch.Tensor], batch: dict[str, torch.Tensor], w
             sums[k] = sums.get(k, 0.0) + v / len(disparities)
     total = sums["photometric"] + weights.smoothness * sums["smoothness"]
     if not mono:
-        total = total + weights.lr * sums["lr"]
+        total = total + weights.lr * sums["lr_consistency"]
     if spec is not None:
         total = total + weights.sigl * sums["sigl"]
     return {"total": total, **sums}

@@ -8,6 +8,14 @@ with X_i the back-projected points (Eq. 1) and mu their mean over Omega:
 - L_VP(Omega) = min_k 1/|Omega| sum_i ((X_i - mu)^T u_k)^2 over 8 unit directions u_k every
   45 degrees in the null space of gamma (Eq. 4, the paper's sampled approximation).
 
+With ``SiglSpec.scale_invariant`` each region's term is divided by the region's mean
+squared depth, 1/|Omega| sum_i Z_i^2: a dimensionless variance, unchanged when the
+region's points are scaled about the camera. Planes perpendicular to gamma (L_HP) or in
+N(gamma) (L_VP) still give 0. In m^2 (the paper's literal form) a pixel's gradient with
+respect to its disparity d grows like Z^2 (dZ/dd = -Z/d), so far road pixels dominate
+the photometric error's gradient long before the depth is right, and shrinking the scene
+lowers the loss; the relative form has neither effect.
+
 Both are quadratic forms of the region's (biased) 3x3 covariance S = 1/|Omega| sum_i
 (X_i - mu)(X_i - mu)^T: the variance along a unit n is n^T S n, exactly Eq. 3/4's
 expression. So one centred pass per image gives every category at once: masks are
@@ -56,12 +64,14 @@ class RegionVariances:
 
     Attributes:
         hp: (B, C) L_HP of each region (m^2). vp: (B, C) L_VP of each region (m^2).
+        depth_sq: (B, C) mean squared camera-z depth of each region (m^2; 0 if empty).
         counts: (B, C) pixels |Omega| in each region. valid: (B, C) bool, regions with at
         least ``min_pixels`` pixels; hp and vp are 0 where not valid.
     """
 
     hp: torch.Tensor
     vp: torch.Tensor
+    depth_sq: torch.Tensor
     counts: torch.Tensor
     valid: torch.Tensor
 
@@ -141,10 +151,12 @@ def region_variances(points: torch.Tensor, labels: torch.Tensor, gravity: torch.
     per_direction = torch.einsum("kp,bcpq,kq->bck", cs, second, cs)  # (B, C, 8) u_k^T S u_k
     vp = per_direction.min(dim=2).values
 
+    depth_sq = torch.einsum("bnc,bn->bc", weight, points[:, 2] * points[:, 2]) / denom
+
     valid = counts >= min_pixels
     zero = hp.new_zeros(())
     return RegionVariances(hp=torch.where(valid, hp, zero), vp=torch.where(valid, vp, zero),
-                           counts=counts, valid=valid)
+                           depth_sq=depth_sq, counts=counts, valid=valid)
 
 
 @dataclass(frozen=True)
@@ -156,12 +168,15 @@ class SiglSpec:
         vertical: category ids regularised by L_VP (e.g. vehicle = 2, construction = 3).
         weights: per category id, the weight of its term (missing ids weigh 1).
         min_pixels: smallest region (pixels at the map's resolution) that is used.
+        scale_invariant: divide each region's term by its mean squared depth (see the
+            module docstring); False keeps the paper's m^2.
     """
 
     horizontal: tuple[int, ...]
     vertical: tuple[int, ...]
     weights: dict[int, float]
     min_pixels: int
+    scale_invariant: bool = False
 
     def __post_init__(self) -> None:
         both = set(self.horizontal) & set(self.vertical)
@@ -180,14 +195,18 @@ def sigl_terms(points: torch.Tensor, labels: torch.Tensor, gravity: torch.Tensor
     """Each category's SIGL term, averaged over the batch (skipped regions count 0).
 
     A horizontal category's term is mean_b L_HP, a vertical one's mean_b L_VP, unweighted
-    (weights apply in :func:`weighted_sigl`), so each can be logged on its own.
+    (weights apply in :func:`weighted_sigl`), so each can be logged on its own; divided by
+    the region's mean squared depth where ``spec.scale_invariant``.
 
     Shape:
-        points: (B, 3, N); labels: (B, N); gravity: (B, 3) -> {category id: () m^2}.
+        points: (B, 3, N); labels: (B, N); gravity: (B, 3) -> {category id: () m^2, or
+        dimensionless when scale-invariant}.
     """
     var = region_variances(points, labels, gravity, spec.categories, spec.min_pixels)
     n_h = len(spec.horizontal)
     per_region = torch.cat([var.hp[:, :n_h], var.vp[:, n_h:]], dim=1)  # (B, C)
+    if spec.scale_invariant:
+        per_region = per_region / var.depth_sq.clamp(min=1e-6)
     means = per_region.mean(0)
     return {c: means[i] for i, c in enumerate(spec.categories)}
 

@@ -47,8 +47,12 @@ class TrainConfig:
 
     mode: ``stereo`` or ``mono``. sigl: SIGL on/off. horizontal / vertical: category names
     (of ``category_map``) regularised by L_HP / L_VP. category_weights: name -> weight
-    (default 1). sigl_weight: SIGL's overall weight; sigl_max_depth: SIGL's depth clamp (m). min_region_pixels: smallest region at
-    the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
+    (default 1). min_disp, max_disp, init_disp: the network's disparity range and its
+    untrained output (fractions of width, see :class:`DepthNet`). sigl_weight: SIGL's
+    overall weight; sigl_max_depth: SIGL's depth clamp (m); sigl_scale_invariant: each
+    region's term divided by its mean squared depth (False: the paper's m^2, see
+    :mod:`geoprep.train.sigl`). min_region_pixels: smallest
+    region at the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
     regularisers. height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). checkpoint_every: steps.
     """
@@ -61,11 +65,13 @@ class TrainConfig:
     category_map: str = "cityscapes19"
     sigl_weight: float = 0.01
     sigl_max_depth: float = 80.0
+    sigl_scale_invariant: bool = True
     min_region_pixels: int = 256
     lr_weight: float = 1.0
     smoothness_weight: float = 1e-3
     min_disp: float = 0.001
     max_disp: float = 0.3
+    init_disp: float = 0.01
     epochs: int = 1
     batch_size: int = 4
     height: int = 192
@@ -103,7 +109,7 @@ class TrainConfig:
             return SiglSpec(horizontal=tuple(names.index(n) for n in self.horizontal),
                             vertical=tuple(names.index(n) for n in self.vertical),
                             weights={names.index(n): float(w) for n, w in self.category_weights.items()},
-                            min_pixels=self.min_region_pixels)
+                            min_pixels=self.min_region_pixels, scale_invariant=self.sigl_scale_invariant)
         except ValueError as exc:
             raise GeoprepError(str(exc)) from exc
 
@@ -125,7 +131,8 @@ class TrainResult:
 def build_model(config: TrainConfig) -> DepthNet:
     """The run's network, initialised from ``config.seed``."""
     torch.manual_seed(config.seed)
-    return DepthNet(outputs=2 if config.mode == "stereo" else 1, min_disp=config.min_disp, max_disp=config.max_disp)
+    return DepthNet(outputs=2 if config.mode == "stereo" else 1, min_disp=config.min_disp, max_disp=config.max_disp,
+                    init_disp=config.init_disp)
 
 
 def _check_resumable(saved: TrainConfig, config: TrainConfig, path: Path) -> None:
@@ -170,7 +177,7 @@ def write_qualitative(path: Path, model: DepthNet, batch: dict[str, torch.Tensor
 
 
 def _plot(out: Path, steps: list[dict[str, Any]]) -> None:
-    keys = [k for k in ("total", "photometric", "lr", "smoothness", "sigl") if any(k in r for r in steps)]
+    keys = [k for k in ("total", "photometric", "lr_consistency", "smoothness", "sigl") if any(k in r for r in steps)]
     img = loss_curve([r["step"] for r in steps], {k: [r.get(k, float("nan")) for r in steps] for k in keys})
     write_png(out / "loss_curve.png", img)
 
