@@ -5,8 +5,11 @@ each evaluated on a held-out synthetic drive.
 Chain: ``geoprep synth`` drives (planes dominate: road, buildings, walls, car boxes) ->
 gravity -> masks from the synthetic truth labels (so segmentation errors do not enter)
 -> ``build-shards`` (stereo, resized) with drives 1..N-1 as train and drive N as test
--> ``train`` per variant -> ``evaluate`` (Garg crop, cap 80 m, the shards' LiDAR ground
-truth, exact on synthetic drives). Writes ``OUT/ablation.md`` and ``OUT/ablation.json``.
+-> ``train`` per variant -> evaluation on the test drive's left frames against the
+synthetic DENSE depth truth (``raw/truth/<drive>/depth_02``; Garg crop, cap 80 m, the
+protocol of :mod:`geoprep.evaluate.protocol`); the shards' LiDAR-based evaluation
+(``geoprep evaluate``) is kept in ``ablation.json`` as ``lidar``. Trained runs are reused
+when the script is run again. Writes ``OUT/ablation.md`` and ``OUT/ablation.json``.
 Usage:
   python pipelines/ablate.py OUT [--drives 3] [--frames 20] [--steps 60] [--size 416x128]
       [--resize 256x64] [--variants none,flat,vehicle,construction,V+C+F]
@@ -20,17 +23,21 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from geoprep.evaluate.protocol import EvalOptions, EvalResult, aggregate, evaluate_image  # noqa: E402
 from geoprep.evaluate.table import format_table  # noqa: E402
 from geoprep.io.atomic import atomic_write_text  # noqa: E402
-from geoprep.stages.evaluate import run_evaluate  # noqa: E402
+from geoprep.stages.evaluate import checkpoint_of, load_model, run_evaluate  # noqa: E402
 from geoprep.stages.gravity import run_gravity  # noqa: E402
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.stages.synth import run_synth  # noqa: E402
 from geoprep.stages.train import run_train  # noqa: E402
+from geoprep.train.inference import predict_depth  # noqa: E402
+from geoprep.train.shard_batches import ShardBatches, training_batch  # noqa: E402
 from geoprep.train.trainer import TrainConfig  # noqa: E402
 from geoprep.stages.oracle import write_truth_masks  # noqa: E402
 
@@ -58,6 +65,26 @@ def build(out: Path, drives: int, frames: int, size: tuple[int, int], resize: tu
     run_build_shards(raw, work, ShardOptions(splits=(str(out / "train_files.txt"), str(out / "test_files.txt")),
                                              mode="stereo", resize=resize, workers=1), progress=False)
     return work / "shards"
+
+
+def dense_truth_result(run: Path | None, shards: Path, truth: Path, split: str = "test") -> EvalResult:
+    """The run's checkpoint on ``split`` against the synthetic dense depth truth
+    (``truth/<drive>/depth_0X/<frame>.npy``, camera z in m at native size, 0 = sky), Garg
+    crop, cap 80 m, no median scaling (stereo is metric). ``run`` None: the reference of a
+    constant depth per image, the median of its valid truth (an oracle scale)."""
+    model = None if run is None else load_model(checkpoint_of(run), torch.device("cpu"))[0]
+    options = EvalOptions(cap=80.0, crop="garg")
+    rows = []
+    for raw in ShardBatches(shards, split, 4, shuffle=False, drop_last=False).dataset.batches(0):
+        batch = training_batch(raw)
+        depth = (predict_depth(model, batch["image"], batch["K"], batch["baseline_m"])[:, 0].numpy()
+                 if model is not None else [None] * len(raw["frame"]))
+        for pred, drive, frame, side in zip(depth, raw["drive"], raw["frame"], raw["side"]):
+            gt = np.load(truth / drive / f"depth_0{2 if side == 'l' else 3}" / f"{int(frame):010d}.npy")
+            if pred is None:
+                pred = np.full((1, 1), np.median(gt[(gt > options.min_depth) & (gt < options.cap)]))
+            rows.append(evaluate_image(1.0 / pred, gt, options))
+    return aggregate(rows)
 
 
 def main() -> None:
@@ -94,15 +121,21 @@ def main() -> None:
         if not (run / "checkpoints" / "last.pt").is_file():
             run_train(shards, config, run, progress=False)
         trained = time.perf_counter() - tic
-        result = run_evaluate(run, shards, split="test", caps=(80.0,), pictures=2, progress=False).results[80.0]
+        lidar = run_evaluate(run, shards, split="test", caps=(80.0,), pictures=2, progress=False).results[80.0]
+        result = dense_truth_result(run, shards, args.out / "raw" / "truth")
         rows.append(("Godard-style stereo" if not cats else "+SIGL", variant if cats else "/", result.metrics))
-        report[variant] = {"metrics": result.metrics, "images": result.images, "train_s": trained}
+        report[variant] = {"metrics": result.metrics, "images": result.images, "lidar": lidar.metrics,
+                           "train_s": trained}
         print(f"{variant}: abs_rel {result.metrics['abs_rel']:.4f} ({trained:.0f} s)", flush=True)
+    constant = dense_truth_result(None, shards, args.out / "raw" / "truth")
+    rows.append(("constant depth", "median Z*", constant.metrics))
+    report["constant"] = {"metrics": constant.metrics, "images": constant.images}
     minutes = (time.perf_counter() - started) / 60
     table = format_table(rows, 80.0)
     note = (f"{args.drives - 1} training drives x {args.frames} frames x 2 sides, test drive {args.drives}; "
             f"{args.steps} steps of batch {args.batch_size} at {width}x{height}, seed {args.seed}, "
-            f"SIGL weight {args.sigl_weight}; {minutes:.1f} CPU-wall minutes, {args.threads} thread(s)")
+            f"SIGL weight {args.sigl_weight}; dense synthetic depth truth, Garg crop, cap 80 m; "
+            f"{minutes:.1f} CPU-wall minutes this call, {args.threads} thread(s)")
     atomic_write_text(args.out / "ablation.md", f"{table}\n\n{note}\n")
     atomic_write_text(args.out / "ablation.json", json.dumps({"note": note, "variants": report}, indent=2) + "\n")
     print(table)
