@@ -54,6 +54,16 @@ def test_train_then_evaluate_writes_the_run_and_the_table(tmp_path, shards):
     assert (run / "eval" / "train_001.png").is_file()
 
 
+@pytest.mark.parametrize("flag, invariant", [("--sigl-scale-invariant", True),
+                                            ("--sigl-metres", False)])
+def test_sigl_units_flag_reaches_the_run_config(tmp_path, shards, flag, invariant):
+    run = tmp_path / "run"
+    result = invoke("train", shards, "--height", 64, "--width", 128, "--batch-size", 2,
+                    "--max-steps", 1, "--out", run, "--quiet", flag)
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "config.json").read_text())["sigl_scale_invariant"] is invariant
+
+
 def test_mono_training_on_the_same_shards(tmp_path, shards):
     result = invoke("train", shards, "--mode", "mono", "--no-sigl", "--height", 64, "--width", 128,
                     "--batch-size", 4, "--max-steps", 1, "--out", tmp_path / "mono", "--quiet")

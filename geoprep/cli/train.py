@@ -70,7 +70,12 @@ def train(
     category_weight: Annotated[list[str] | None, typer.Option(
         "--category-weight", metavar="NAME=W", help="Per-category SIGL weight (default 1), repeatable.",
         show_default=False)] = None,
-    sigl_weight: Annotated[float, typer.Option(min=0.0, help="SIGL's overall weight (terms are in m^2).")] = 0.01,
+    sigl_weight: Annotated[float, typer.Option(min=0.0, help="SIGL's overall weight.")] = 0.01,
+    scale_invariant: Annotated[bool, typer.Option(
+        "--sigl-scale-invariant/--sigl-metres",
+        help="Divide each region's SIGL term by its mean squared depth (dimensionless; planes "
+             "still give 0), or keep the paper's literal m^2 (whose gradients grow like "
+             "depth^2 and held training back in our runs; see README).")] = True,
     min_region_pixels: Annotated[int, typer.Option(
         min=1, help="Smallest category region SIGL uses, in input pixels (1/4 per scale).")] = 256,
     epochs: Annotated[int, typer.Option(min=1)] = 1,
@@ -111,7 +116,8 @@ def train(
     config = TrainConfig(
         mode=mode.value, sigl=sigl, horizontal=tuple(c for c in chosen if c in flat),
         vertical=tuple(c for c in chosen if c not in flat), category_weights=_weights(category_weight),
-        sigl_weight=sigl_weight, min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
+        sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
+        min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
     summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
