@@ -11,7 +11,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import resource
 import subprocess
 import sys
 import tempfile

@@ -8,20 +8,23 @@ import typer
 
 from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors, parse_size
 from geoprep.errors import GeoprepError
+from geoprep.stages.demo_options import DemoOptions
+
+DEFAULTS = DemoOptions()
 
 
 @app.command()
 @handles_errors
 def demo(
-    frames: Annotated[int, typer.Option(min=2, help="Frames of each synthetic drive.")] = 10,
-    size: Annotated[str, typer.Option(help="Synthetic image size WIDTHxHEIGHT.")] = "1242x375",
+    frames: Annotated[int, typer.Option(min=2, help="Frames of each synthetic drive.")] = DEFAULTS.frames,
+    size: Annotated[str, typer.Option(help="Synthetic image size WIDTHxHEIGHT.")] = "{}x{}".format(*DEFAULTS.size),
     seed: Annotated[int, typer.Option(
-        min=0, help="Seed of the training drive; the test drive's is SEED+100.")] = 0,
+        min=0, help="Seed of the training drive; the test drive's is SEED+100.")] = DEFAULTS.seed,
     resize: Annotated[str, typer.Option(
         help="Training image size WIDTHxHEIGHT (multiples of 32), passed to "
-             "`build-shards --resize`.")] = "320x96",
-    steps: Annotated[int, typer.Option(min=1, help="Training steps (the budget).")] = 150,
-    batch_size: Annotated[int, typer.Option(min=1, help="Training batch size.")] = 4,
+             "`build-shards --resize`.")] = "{}x{}".format(*DEFAULTS.resize),
+    steps: Annotated[int, typer.Option(min=1, help="Training steps (the budget).")] = DEFAULTS.steps,
+    batch_size: Annotated[int, typer.Option(min=1, help="Training batch size.")] = DEFAULTS.batch_size,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -40,14 +43,15 @@ def demo(
     Checks against the synthetic truth; exits 1 if gravity is off by more than 1e-6 deg,
     fewer than 97% of the depth pixels agree with the analytic depth, or (at 1242x375, the
     segmenter's training size) fewer than 95% of the labelled pixels get their true
-    category. The depth metrics are printed, not bounded: the default budget (a couple of
-    CPU minutes) is far too short for them to mean much.
+    category. The depth metrics are printed, not bounded: they depend on the budget (with
+    the defaults, about 1.5 CPU minutes of training, AbsRel is about 0.3).
     """
-    from geoprep.stages.demo import DemoOptions, format_summary, run_demo
+    from geoprep.stages.demo import format_summary, run_demo
     from geoprep.workdir import workdir_path
 
     options = DemoOptions(frames=frames, size=parse_size(size), seed=seed,
-                          resize=parse_size(resize), steps=steps, batch_size=batch_size)
+                          resize=parse_size(resize), steps=steps, batch_size=batch_size,
+                          lr=DEFAULTS.lr)
     summary = run_demo(workdir_path(workdir), options, progress=not quiet)
     typer.echo(format_summary(summary))
     if not summary.passed:

@@ -5,8 +5,7 @@ for training (and one validation frame), drive 2 held out as the test drive. The
 gravity, depth, segment (with the committed demo segmenter), build-shards (stereo,
 resized), a short stereo + SIGL training run and the Eigen-protocol evaluation on the
 test drive. Gravity, depth and masks are compared with the synthetic truth and bounded;
-the training budget is far too short for the depth metrics to mean much, so they are
-printed, not bounded.
+the depth metrics depend on the training budget, so they are printed, not bounded.
 """
 
 from __future__ import annotations
@@ -19,6 +18,7 @@ import numpy as np
 from geoprep.io.atomic import atomic_write_text
 from geoprep.models import DEMO_SEGMENTER
 from geoprep.stages import depth, evaluate, gravity, segment, shards, synth, train
+from geoprep.stages.demo_options import DemoOptions
 from geoprep.stages.truth_checks import depth_check, gravity_errors_deg, mask_counts
 from geoprep.train.trainer import TrainConfig
 
@@ -33,20 +33,6 @@ DEPTH_AGREEMENT = 0.97
 MASK_AGREEMENT = 0.95
 SEGMENTER_SIZE = (1242, 375)
 """The frame size the demo segmenter was trained at; the mask bound applies at it only."""
-
-
-@dataclass(frozen=True)
-class DemoOptions:
-    """frames: per drive; size: (W, H) of the synthetic frames; resize: (W, H) of the
-    training images (multiples of 32); steps, batch_size, lr: the training budget."""
-
-    frames: int = 10
-    size: tuple[int, int] = (1242, 375)
-    seed: int = 0
-    resize: tuple[int, int] = (320, 96)
-    steps: int = 150
-    batch_size: int = 4
-    lr: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -152,8 +138,8 @@ def format_summary(summary: DemoSummary) -> str:
         gravity.format_summary(summary.gravity), depth.format_summary(summary.depth),
         segment.format_summary(summary.segment), shards.format_summary(summary.shards),
         *summary.train.lines(),
-        "evaluation on the held-out test drive (LiDAR ground truth; a short training "
-        "budget, so not bounded):", *summary.evaluate.lines(),
+        "evaluation on the held-out test drive (LiDAR ground truth; not bounded: the "
+        "metrics depend on the training budget):", *summary.evaluate.lines(),
         "truth check:",
         f"  gravity: largest error vs the synthetic truth: {errors} "
         f"(bound {GRAVITY_TOLERANCE_DEG:g} deg)",
