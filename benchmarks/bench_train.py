@@ -6,8 +6,11 @@ Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth mas
 shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
 steps (stereo + SIGL flat/vehicle/construction, batch ``--batch-size``) from each source
 after ``--warmup`` untimed steps, and ``--steps`` steps from memory with SIGL off.
-Goal: the shard loader reaches >= 90% of the in-memory rate. Usage:
-  python benchmarks/bench_train.py [--frames 12] [--resize 320x96] [--steps 12] [--workers 1]
+Goal: the shard loader reaches >= 90% of the in-memory rate. Epochs must be long enough
+that the DataLoader's start-up per epoch (worker processes are not persistent, so that
+they see each epoch's order) is not what is measured: with --frames 12 (6 batches an
+epoch) it costs ~20%; the default 40 frames give ~19 batches an epoch. Usage:
+  python benchmarks/bench_train.py [--frames 40] [--resize 320x96] [--steps 36] [--workers 1]
 """
 
 from __future__ import annotations
@@ -70,10 +73,10 @@ def loss_ms(config: TrainConfig, batches: list, repeat: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--resize", default="320x96")
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--steps", type=int, default=36)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
