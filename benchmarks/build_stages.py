@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import pickle
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -75,9 +74,8 @@ def _instrumented(totals: dict[str, np.ndarray]) -> Iterator[None]:
 
 
 def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
-    """(wall, CPU) ms per sample of each stage, plus ``total`` (all of the inline writes)
-    and ``pool: pickle job + result`` (what a process pool adds per sample), for writing
-    ``shards`` afresh (their folder is emptied first)."""
+    """(wall, CPU) ms per sample of each stage, plus ``total`` (all of the inline writes),
+    for writing ``shards`` afresh (their folder is emptied first)."""
     for folder in {Path(job.folder) for job in shards}:
         shutil.rmtree(folder, ignore_errors=True)
     reuse_freed_memory()  # as the build does inline and in its pool workers
@@ -85,12 +83,8 @@ def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
     samples = sum(len(job.samples) for job in shards)
     with _instrumented(totals):
         start = np.array([time.perf_counter(), time.process_time()])  # CPU of all threads
-        results = [write_shard(job) for job in shards]
+        for job in shards:
+            write_shard(job)
         totals["total"] = np.array([time.perf_counter(), time.process_time()]) - start
-    start = _clock()
-    for job, result in zip(shards, results):
-        pickle.loads(pickle.dumps(job))
-        pickle.loads(pickle.dumps(result))
-    totals["pool: pickle job + result"] = _clock() - start
     return {label: 1e3 * seconds / samples for label, seconds in totals.items()}
 

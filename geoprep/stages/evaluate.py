@@ -21,7 +21,7 @@ from geoprep.evaluate.table import format_table
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
-from geoprep.train.checkpoint import load_checkpoint
+from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_checkpoint
 from geoprep.train.figures import qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
@@ -44,7 +44,7 @@ class EvaluateSummary:
 
 def checkpoint_of(target: Path) -> Path:
     """A run folder's ``checkpoints/last.pt``, or ``target`` itself if it is a file."""
-    return target / "checkpoints" / "last.pt" if target.is_dir() else target
+    return last_checkpoint(target) if target.is_dir() else target
 
 
 def load_model(checkpoint: Path, device: torch.device) -> tuple[DepthNet, TrainConfig]:
@@ -76,7 +76,7 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
     scaling = config.mode == "mono" if median_scaling is None else median_scaling
     options = {cap: EvalOptions(cap=cap, crop=crop, median_scaling=scaling) for cap in caps}
     data = ShardBatches(shards, split, batch_size, shuffle=False, drop_last=False)
-    run_dir = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
+    run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINT_DIR else checkpoint.parent
     out = out or run_dir / "eval.json"
     per_cap: dict[float, list] = {cap: [] for cap in caps}
     written: list[Path] = []

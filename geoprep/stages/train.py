@@ -8,7 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geoprep.errors import GeoprepError
-from geoprep.train.checkpoint import load_checkpoint
+from geoprep.shards.source import filesystem, read_manifest_at
+from geoprep.train.checkpoint import last_checkpoint, load_checkpoint
 from geoprep.train.shard_batches import ShardBatches
 from geoprep.train.trainer import TrainConfig, train
 
@@ -39,12 +40,9 @@ class TrainSummary:
 def validation_batches(root: Path, batch_size: int, split: str = "val") -> list[dict] | None:
     """The first :data:`VAL_BATCHES` batches of ``split`` in stored order, or None when
     the shards have no such split."""
-    try:
-        source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False)
-    except GeoprepError as error:
-        if "split" in error.reason:
-            return None
-        raise
+    if split not in read_manifest_at(*filesystem(root))["splits"]:
+        return None
+    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False)
     out = []
     for batch in source.batches(0):
         out.append(batch)
@@ -76,4 +74,4 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
 
 
 def _steps_done(out: Path) -> int:
-    return int(load_checkpoint(out / "checkpoints" / "last.pt")["step"])
+    return int(load_checkpoint(last_checkpoint(out))["step"])

@@ -18,6 +18,14 @@ REQUIRED = ("format", "model", "optimizer", "rng", "epoch", "batch", "step", "co
 batch to train on) and the global step; the run's config as a JSON string."""
 
 
+CHECKPOINT_DIR = "checkpoints"
+
+
+def last_checkpoint(run: Path) -> Path:
+    """``<run>/checkpoints/last.pt``, the checkpoint a resume and an evaluation read."""
+    return Path(run) / CHECKPOINT_DIR / "last.pt"
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """Write ``state`` (the REQUIRED keys, format set here) atomically."""
     state = {**state, "format": FORMAT}

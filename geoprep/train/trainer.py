@@ -27,7 +27,7 @@ from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
-from geoprep.train.checkpoint import load_checkpoint, save_checkpoint
+from geoprep.train.checkpoint import last_checkpoint, load_checkpoint, save_checkpoint
 from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
@@ -197,8 +197,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             ``resume``; a source with no batches.
     """
     out = Path(out)
-    ckpt_dir = out / "checkpoints"
-    last = ckpt_dir / "last.pt"
+    last = last_checkpoint(out)
+    ckpt_dir = last.parent
     if len(source) == 0:
         raise GeoprepError("the training source has no batches (fewer samples than --batch-size?)")
     device = _device(config.device)
