@@ -1,7 +1,8 @@
 """build-shards throughput on synthetic drives against a plain read-then-write bound.
 
 Builds a synthetic workdir (``--drives`` drives of ``--frames`` frames at ``--size``,
-gravity, truth masks), and a second workdir where ``geoprep depth`` ran first. For each
+gravity, truth masks), and a second workdir where ``geoprep depth`` ran first, built
+from a copy of the raw tree without its scans (the maps then stand in for them). For each
 variant it times, alternately and ``--repeat`` times on the same samples (page cache
 warm for both after the first round):
   plain         read every input file a record reads (4 images, the mask, and the scan
@@ -105,15 +106,19 @@ def timed(action, timing: Timing):
 
 
 def workdirs(root: Path, drives: int, frames: int, size: tuple[int, int]
-             ) -> tuple[Path, Path, Path]:
-    """(raw, workdir, workdir with ``geoprep depth`` run) under ``root``, made once."""
+             ) -> tuple[Path, Path, Path, Path]:
+    """(raw, workdir, raw without scans, workdir with ``geoprep depth`` run) under
+    ``root``, made once."""
     raw, work, with_depth = root / "raw", root / "work", root / "work_depth"
-    if not (with_depth / "depth").exists():
+    no_scans = root / "raw_no_scans"
+    if not (with_depth / "depth").exists() or not no_scans.exists():
         shutil.rmtree(root, ignore_errors=True)
         synth_workdir(root, frames=frames, drives=tuple(range(1, drives + 1)), size=size)
         shutil.copytree(work, with_depth)
         run_depth(raw, with_depth, DepthOptions(cameras=(2, 3)), progress=False)
-    return raw, work, with_depth
+        shutil.copytree(raw, no_scans, ignore=shutil.ignore_patterns("*.bin"),
+                        copy_function=os.link)
+    return raw, work, no_scans, with_depth
 
 
 def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int,
@@ -171,9 +176,10 @@ def main() -> None:
           f"best of {args.repeat}")
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp) / "data"
-        raw, work, with_depth = workdirs(root, args.drives, args.frames, size)
+        raw, work, no_scans, with_depth = workdirs(root, args.drives, args.frames, size)
         compare("inline depth", raw, work, options, args.repeat, Path(tmp))
-        compare("depth PNGs of geoprep depth", raw, with_depth, options, args.repeat, Path(tmp))
+        compare("depth maps of geoprep depth, scans absent", no_scans, with_depth, options,
+                args.repeat, Path(tmp))
         for folder in (work, with_depth):
             shutil.rmtree(folder / "shards", ignore_errors=True)
     print(f"load average {os.getloadavg()}")

@@ -20,21 +20,22 @@ from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.shard_job import ShardJob, write_shard
 
 STAGES: tuple[tuple[str, str, str], ...] = (
+    ("depth (window_depths)", "geoprep.shards.shard_job", "window_depths"),
+    ("  depth PNG read (cv2)", "cv2", "imread"),
+    ("  scan read", "geoprep.shards.records", "load_velodyne"),
+    ("  scan_depths_points", "geoprep.shards.records", "scan_depths_points"),
+    ("    frustum mask", "geoprep.geometry.scan_depth", "frustum_mask"),
+    ("    motion compensation", "geoprep.geometry.scan_depth", "compensate"),
+    ("    projection + nearest", "geoprep.geometry.scan_depth", "sparse_depth_points"),
     ("record (build_record)", "geoprep.shards.shard_job", "build_record"),
     ("  images: read + check", "geoprep.shards.records", "stored_image"),
     ("  mask: read + check", "geoprep.shards.records", "stored_mask"),
     ("    PNG structure + CRC", "geoprep.io.png_check", "check_png"),
-    ("  depth PNG read (cv2)", "cv2", "imread"),
-    ("  scan read", "geoprep.shards.records", "load_velodyne"),
-    ("  scan_depth_points", "geoprep.shards.records", "scan_depth_points"),
-    ("    frustum mask", "geoprep.geometry.scan_depth", "frustum_mask"),
-    ("    motion compensation", "geoprep.geometry.scan_depth", "compensate"),
-    ("    projection + nearest", "geoprep.geometry.scan_depth", "sparse_depth_points"),
     ("Arrow table", "geoprep.shards.shard_job", "records_table"),
     ("Parquet write", "geoprep.shards.formats", "ParquetShard.write"),
     ("Parquet close", "geoprep.shards.formats", "ParquetShard.close"),
+    ("  file: sha256 + write(2)", "geoprep.shards.formats", "_HashingFile.write"),
     ("fsync (shard + .done)", "os", "fsync"),
-    ("sha256 (thread, during fsync)", "geoprep.shards.shard_job", "sha256_stream"),
 )
 """(label, module, attribute) of each timed stage; ``Class.method`` for methods."""
 

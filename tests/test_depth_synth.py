@@ -6,7 +6,9 @@ import pytest
 from scipy.ndimage import maximum_filter, minimum_filter
 
 from geoprep.geometry.projection import project_to_pixels, sparse_depth
-from geoprep.geometry.scan_depth import compensate, scan_depth
+from geoprep.geometry.projection import border_planes, frustum_mask
+from geoprep.geometry.scan_depth import compensate, near_views, scan_depth, scan_depths_points
+from geoprep.geometry.deskew import displacement_bound
 from geoprep.kitti.calib import load_calibration
 from geoprep.kitti.discovery import find_drives
 from geoprep.kitti.scan_motion import drive_motion
@@ -163,3 +165,26 @@ def test_deskew_recovers_the_rolling_truth(rolling):
         assert nearer_than_visible(ours) < 1e-3
         assert nearer_than_visible(scan_depth(scan, cam, None)) > 3 * max(
             nearer_than_visible(ours), 1e-3)
+
+
+def test_a_stereo_pair_compensated_once_gets_each_cameras_own_depth(rolling):
+    """``scan_depths_points`` of both cameras (what build-shards and geoprep depth run
+    per scan) equals each camera projected alone, bit for bit, and its one-pass union
+    of the two view pyramids holds both cameras' points and not many more."""
+    _, drive, calib = rolling
+    motions = drive_motion(drive, True)
+    cameras = (calib.camera(2), calib.camera(3))
+    for frame in range(FRAMES):
+        scan = load_velodyne(drive.sensor_file("velodyne_points", frame))
+        motion = motions.motion(frame, calib)
+        pair = scan_depths_points(scan, cameras, motion)
+        for camera, (pixel, depth) in zip(cameras, pair):
+            alone_pixel, alone_depth = scan_depths_points(scan, (camera,), motion)[0]
+            np.testing.assert_array_equal(pixel, alone_pixel)
+            np.testing.assert_array_equal(depth, alone_depth)
+        margin = displacement_bound(motion.spin_period, motion.omega, motion.velocity)
+        each = [frustum_mask(scan, border_planes(c.T_cam_velo, c.K, c.S_rect), margin)
+                for c in cameras]
+        union = near_views(scan, cameras, margin)
+        assert not ((each[0] | each[1]) & ~union).any()
+        assert union.sum() < 1.1 * (each[0] | each[1]).sum()

@@ -4,13 +4,19 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from geoprep.geometry.deskew import capture_offsets, deskew, displacement_bound
-from geoprep.geometry.projection import frustum_mask, nearest_per_pixel, sparse_depth
+from geoprep.geometry.deskew import capture_offsets, deskew, displacement_bound, series_order
+from geoprep.geometry.projection import (
+    border_planes,
+    frustum_mask,
+    nearest_per_pixel,
+    sparse_depth,
+)
 from geoprep.io.depth_png import depth_to_uint16, encode_depth_png, read_depth_png
 
 K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
 T_CAM_VELO = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
 SIZE = (64, 48)
+PLANES = border_planes(T_CAM_VELO, K, SIZE)
 
 
 def _velo(cam_points):
@@ -88,6 +94,30 @@ def test_deskew_is_the_se3_exponential():
         points, axis=1).max())
 
 
+@pytest.mark.parametrize("rate", [0.0, 0.05, 0.3, 1.0])
+def test_deskew_picks_the_order_its_tolerance_needs(rate):
+    """Fewer series terms for slower turns (1 for a pure translation), each within
+    1e-7 m of the SE(3) exponential at 130 m; and a point moves the same in any subset
+    of a scan (build-shards compensates a frame's scan once for both cameras)."""
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(9000, 3))
+    points *= 130 / np.linalg.norm(points, axis=1, keepdims=True)
+    dt = rng.uniform(-0.052, 0.052, len(points))
+    omega, v = rate * np.array([0.1, -0.2, 0.97]) / np.linalg.norm([0.1, -0.2, 0.97]), \
+        np.array([25.0, 0.4, -0.2])
+    xi = np.zeros((4, 4))
+    xi[:3, :3] = [[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]], [-omega[1], omega[0], 0]]
+    xi[:3, 3] = v
+    expected = np.array([(expm(xi * t) @ np.r_[p, 1])[:3] for p, t in zip(points[:300], dt)])
+    moved = deskew(points, dt, omega, v)
+    np.testing.assert_allclose(moved[:300], expected, atol=1e-7 + 1e-13)
+    orders = [series_order(0.052, omega * s, v) for s in (0.0, 0.5, 1.0)]
+    assert orders[0] == 1 and orders == sorted(orders)
+    subset = np.sort(rng.choice(len(points), 3001, replace=False))
+    np.testing.assert_array_equal(deskew(points[subset], dt[subset], omega, v, chunk=1000),
+                                  moved[subset])
+
+
 def test_capture_offsets_follow_the_clockwise_convention():
     T = 0.1
     points = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [-1.0, 1e-9, 0],
@@ -100,8 +130,14 @@ def test_frustum_mask_keeps_exactly_what_can_reach_the_image():
     rng = np.random.default_rng(2)
     points = rng.uniform([-20, -40, -5], [60, 40, 5], (20000, 3)).astype(np.float32)
     exact = sparse_depth(points, T_CAM_VELO, K, SIZE) > 0
-    inside = frustum_mask(points, T_CAM_VELO, K, SIZE, 0.1, 0.0)
+    inside = frustum_mask(points, PLANES, 0.0)
     kept = sparse_depth(points[inside], T_CAM_VELO, K, SIZE) > 0
     np.testing.assert_array_equal(kept, exact)
     assert inside.sum() < 0.2 * len(points)
-    assert frustum_mask(points, T_CAM_VELO, K, SIZE, 0.1, 2.0).sum() > inside.sum()
+    wider = frustum_mask(points, PLANES, 2.0)
+    assert wider.sum() > inside.sum() and not (inside & ~wider).any()
+    # a scan's (N, 4) rows with reflectance, and float64 points, select the same points
+    scan = np.c_[points, rng.uniform(size=len(points))].astype(np.float32)
+    np.testing.assert_array_equal(frustum_mask(scan, PLANES, 2.0), wider)
+    np.testing.assert_array_equal(
+        frustum_mask(points.astype(np.float64), PLANES, 2.0), wider)

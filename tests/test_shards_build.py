@@ -62,14 +62,15 @@ def _column_chunks(path: Path) -> dict[str, tuple[str, tuple[str, ...]]]:
             for i in range(group.num_columns)}
 
 
-def test_parquet_compresses_every_column_but_the_encoded_bytes(built):
+def test_parquet_compresses_every_column_but_the_encoded_bytes_and_depth_values(built):
     _, work, _ = built
     files = sorted((work / "shards").glob("*/*.parquet"))
     assert files
     for path in files:
         chunks = _column_chunks(path)
         stored = {p for p, (codec, _) in chunks.items() if codec == "UNCOMPRESSED"}
-        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS}, path
+        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS} | {
+            "depth_value.list.element"}, path
         assert {codec for p, (codec, _) in chunks.items() if p not in stored} == {"ZSTD"}
         assert "depth_value.list.element" in chunks and "K.list.element" in chunks
         assert "DELTA_BINARY_PACKED" in chunks["depth_index.list.element"][1]
@@ -132,17 +133,32 @@ def test_manifest_lists_every_shard_and_drives_are_interleaved(built):
             assert len(set(first.column("drive").to_pylist())) > 1, split
 
 
-def test_reused_depth_maps_give_identical_shards(built, tmp_path):
+def test_depth_maps_stand_in_for_absent_scans_with_identical_shards(built, tmp_path):
+    """Where geoprep depth ran, scans are still projected (faster than reading the maps);
+    a raw tree without its scans builds from the maps, byte-identical."""
     raw, work, depth_work = built
     other = tmp_path / "work"
     shutil.copytree(work, other, ignore=shutil.ignore_patterns("shards"))
     shutil.copytree(depth_work / "depth", other / "depth")
-    summary = run_build_shards(raw, other, OPTIONS, progress=False, command="test")
-    assert "read from" in read_manifest(other / "shards")["provenance"]["depth"]
-    assert summary.samples > 0
-    for a in sorted((work / "shards").glob("*/*.*")):
+    no_scans = tmp_path / "raw"
+    shutil.copytree(raw, no_scans, ignore=shutil.ignore_patterns("*.bin"))
+    summary = run_build_shards(no_scans, other, OPTIONS, progress=False, command="test")
+    assert "where the scan is absent" in read_manifest(other / "shards")["provenance"]["depth"]
+    assert summary.samples == len(_records(work)) and not summary.skipped
+    shards = sorted(p for p in (work / "shards").glob("*/*") if p.suffix in (".parquet", ".h5"))
+    assert len(shards) > 2  # (the .done records differ: they name the raw root)
+    for a in shards:
         b = other / "shards" / a.relative_to(work / "shards")
         assert a.read_bytes() == b.read_bytes(), a.name
+    bare = tmp_path / "bare"  # neither scans nor maps: a named sample cannot be built
+    shutil.copytree(work, bare, ignore=shutil.ignore_patterns("shards"))
+    record = _records(work)[0]
+    split = tmp_path / "train_files.txt"
+    split.write_text(f"{record['date']}/{record['drive']} {record['frame']:010d} l\n")
+    from dataclasses import replace
+    with pytest.raises(GeoprepError, match="no Velodyne scan for frame"):
+        run_build_shards(no_scans, bare, replace(OPTIONS, splits=(str(split),)),
+                         progress=False, command="test")
 
 
 def test_pool_build_is_byte_identical(built, tmp_path):

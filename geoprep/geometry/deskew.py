@@ -75,43 +75,65 @@ def twist_powers(omega: np.ndarray, velocity: np.ndarray, order: int = 4) -> np.
     return np.stack(out)
 
 
+MAX_RANGE = 130.0
+"""Metres: beyond the HDL-64's range (120 m), so a safe radius for every point."""
+SERIES_TOLERANCE = 1e-7
+"""Metres: the truncation error :func:`series_order` allows (a float32 scan coordinate
+is stored to ~4e-6 m at 80 m)."""
+MAX_ORDER = 8
+
+
+def series_order(dt_max: float, omega: np.ndarray, velocity: np.ndarray,
+                 tolerance: float = SERIES_TOLERANCE, max_range: float = MAX_RANGE) -> int:
+    """The fewest terms n of the series of ``exp(dt xi) p`` whose truncation error,
+    ``dt^(n+1) / (n+1)! |omega|^n (|omega| r + |v|)`` (as |xi^(n+1) p| <= |omega|^n
+    (|omega| |p| + |v|)), is within ``tolerance`` for every |dt| <= ``dt_max`` and
+    |p| <= ``max_range``: 1 for a pure translation, 2-3 in usual driving, 5 at 1 rad/s
+    (at most :data:`MAX_ORDER`)."""
+    w, v = float(np.linalg.norm(omega)), float(np.linalg.norm(velocity))
+    term = abs(dt_max) * (w * max_range + v)  # n = 0: the whole motion, dt (|w| r + |v|)
+    for n in range(1, MAX_ORDER):
+        term *= abs(dt_max) * w / (n + 1)
+        if term <= tolerance:
+            return n
+    return MAX_ORDER
+
+
 def deskew(points: np.ndarray, dt: np.ndarray, omega: np.ndarray, velocity: np.ndarray,
            chunk: int = 8192) -> np.ndarray:
     """Move points captured at ``t_ref + dt`` into the sensor frame at ``t_ref``.
 
     Constant body twist xi = (omega, v): the sensor pose at ``t_ref + dt`` relative to
     ``t_ref`` is ``exp(dt xi)``, so ``p' = exp(dt xi) p``, evaluated as the series
-    ``p + sum_n dt^n / n! xi^n p`` to 4th order by Horner's rule (error below
-    (|omega| dt)^5 / 120 |p|: 3e-7 m at 80 m and 1 rad/s over half a spin). Runs on
-    (4, chunk) blocks so that numpy's temporaries stay small and in cache, into a
-    (3, N) array returned transposed (rows of it are contiguous for the projection).
+    ``p + sum_n dt^n / n! xi^n p`` by Horner's rule to the order :func:`series_order`
+    picks (truncation error within 1e-7 m up to 130 m). Runs on (4, chunk) blocks so
+    that numpy's temporaries stay small and in cache, into a (3, N) array returned
+    transposed (rows of it are contiguous for the projection).
 
     Shape: (N, >=3) points, (N,) dt (s), (3,) omega (rad/s), (3,) v (m/s) -> (N, 3)
     float64 (a column-major view), same frame convention as the input.
     """
     points = np.asarray(points)
     dt = np.asarray(dt, dtype=np.float64)
-    powers = twist_powers(omega, velocity)
     n = points.shape[0]
+    order = series_order(float(np.abs(dt).max()) if n else 0.0, omega, velocity)
+    powers = twist_powers(omega, velocity, order)
     out = np.empty((3, n))
     block = np.ones((4, min(chunk, n)))
+    scaled = np.empty(min(chunk, n))
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         rows = block[:, :stop - start]
         rows[:3] = points[start:stop, :3].T
         step = dt[start:stop]
         acc = powers[-1] @ rows
-        for k in range(len(powers) - 1, 0, -1):
-            acc *= step / (k + 1)
+        for k in range(order - 1, 0, -1):
+            acc *= np.multiply(step, 1.0 / (k + 1), out=scaled[:stop - start])
             acc += powers[k - 1] @ rows
         acc *= step
         acc += rows[:3]
         out[:, start:stop] = acc
     return out.T
-
-
-MAX_RANGE = 130.0
-"""Metres: beyond the HDL-64's range (120 m), so a safe radius for every point."""
 
 
 def displacement_bound(spin_period: float, omega: np.ndarray, velocity: np.ndarray,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import cv2
 import numpy as np
 
 DepthKind = Literal["camera_z", "lidar_x"]
@@ -64,40 +65,64 @@ def project_to_pixels(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.nda
     M = (np.asarray(K, dtype=np.float64) @ np.asarray(T_cam_velo, dtype=np.float64)[:3])
     M = M.astype(dtype)
     q = thin_product(M[:, :3], points_velo, dtype)
-    z = q[2] + M[2, 3]
-    keep = np.flatnonzero(z >= min_depth)
-    z = z[keep]
-    cols = np.floor((q[0][keep] + M[0, 3]) / z + 0.5).astype(np.int64)
-    rows = np.floor((q[1][keep] + M[1, 3]) / z + 0.5).astype(np.int64)
-    inside = np.flatnonzero((cols >= 0) & (cols < width) & (rows >= 0) & (rows < height))
-    return keep[inside], rows[inside], cols[inside], z[inside]
+    q += M[:, 3:]
+    z = q[2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # z <= 0: dropped below
+        u = q[0] / z
+        v = q[1] / z
+    u += 0.5  # pixel = floor(u + 0.5), in [0, width) iff u + 0.5 in [0, width)
+    v += 0.5
+    keep = np.flatnonzero((z >= min_depth) & (u >= 0) & (u < width) & (v >= 0) & (v < height))
+    return (keep, np.floor(v[keep]).astype(np.int64), np.floor(u[keep]).astype(np.int64),
+            z[keep])
 
 
-def frustum_mask(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
-                 size: tuple[int, int], min_depth: float, margin: float) -> np.ndarray:
-    """Which points lie within ``margin`` (m) of the camera's view frustum.
+def border_planes(T_cam_velo: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The four planes through the camera centre and the image borders (pixel centres
+    0..W-1 round from [-0.5, W - 0.5)), in the Velodyne frame.
 
-    The frustum is bounded by the plane z = ``min_depth`` and the four planes through
-    the camera centre and the image borders (pixel centres 0..W-1 round from
-    [-0.5, W - 0.5)). A point moved by at most ``margin`` can only land in the image
-    if this is true, so it selects the points worth motion-compensating. Computed in
-    the points' precision (float32 for scans) on a (5, N) distance block.
+    Their pyramid lies in front of the camera (opposite border planes sum to a positive
+    multiple of z); the projection applies ``min_depth`` after it.
 
-    Shape: (N, >=3) Velodyne points -> (N,) bool.
+    Shape: (4, 4) rows (n, d), unit normal n: a point p is inside where n.p + d >= 0.
     """
     width, height = size
     K = np.asarray(K, dtype=np.float64)
     e3 = np.array([0.0, 0.0, 1.0])
     normals = np.stack([K[0] + 0.5 * e3, (width - 0.5) * e3 - K[0],
-                        K[1] + 0.5 * e3, (height - 0.5) * e3 - K[1], e3])
+                        K[1] + 0.5 * e3, (height - 0.5) * e3 - K[1]])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     T = np.asarray(T_cam_velo, dtype=np.float64)
+    # n.(R p + t) = (R^T n).p + n.t
+    return np.concatenate([normals @ T[:3, :3], (normals @ T[:3, 3])[:, None]], axis=1)
+
+
+def frustum_mask(points_velo: np.ndarray, planes: np.ndarray, margin: float) -> np.ndarray:
+    """Which points lie within ``margin`` (m) of a view pyramid (:func:`border_planes`).
+
+    A point moved by at most ``margin`` can only land in the image if this is true, so
+    it selects the points worth motion-compensating. One ``cv2.transform`` of the points
+    by the (4, C + 1) matrix of signed distances (SIMD for four output channels: ~2x a
+    blocked numpy product at 126k points; a fifth, near plane made it 5x slower), its
+    four signs read as one uint32 per point.
+
+    Shape: (N, >=3) Velodyne points, (4, 4) planes -> (N,) bool.
+    """
     points_velo = np.asarray(points_velo)
-    dtype = np.float32 if points_velo.dtype == np.float32 else np.float64
-    planes_velo = (normals @ T[:3, :3]).astype(dtype)  # n.(R p + t) = (R^T n).p + n.t
-    thresholds = -(normals @ T[:3, 3]) + np.array([0, 0, 0, 0, min_depth]) - margin
-    signed = thin_product(planes_velo, points_velo, dtype)
-    return (signed >= thresholds[:, None].astype(dtype)).all(axis=0)
+    if points_velo.ndim != 2 or points_velo.shape[1] < 3:
+        raise ValueError(f"points must have shape (N, >=3), got {points_velo.shape}")
+    if points_velo.dtype not in (np.float32, np.float64) or points_velo.shape[1] > 4:
+        points_velo = points_velo[:, :3].astype(np.float64)
+    channels = points_velo.shape[1]
+    M = np.zeros((4, channels + 1))  # a scan's reflectance channel weighs 0
+    M[:, :3] = planes[:, :3]
+    M[:, channels] = planes[:, 3] + margin
+    signed = cv2.transform(np.ascontiguousarray(points_velo).reshape(-1, 1, channels), M)
+    return (signed >= 0).reshape(-1, 4).view(np.uint32).ravel() == ALL_FOUR
+
+
+ALL_FOUR = np.frombuffer(np.ones(4, dtype=np.uint8).tobytes(), dtype=np.uint32)[0]
+"""Four true bytes read as one uint32."""
 
 
 def sparse_depth_points(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,

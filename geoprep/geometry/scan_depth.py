@@ -6,6 +6,7 @@ the scan, the camera calibration and (for compensation) the scan's motion.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from geoprep.geometry.deskew import (
 )
 from geoprep.geometry.projection import (
     DepthKind,
+    border_planes,
     frustum_mask,
     scatter,
     sparse_depth_points,
@@ -65,36 +67,66 @@ def compensate(points_velo: np.ndarray, motion: ScanMotion) -> np.ndarray:
     return deskew(points_velo, dt, motion.omega, motion.velocity)
 
 
-def scan_depth_points(points_velo: np.ndarray, camera: CameraCalib,
-                      motion: ScanMotion | None = None, min_depth: float = 0.1,
-                      kind: DepthKind = "camera_z") -> tuple[np.ndarray, np.ndarray]:
-    """The pixels of :func:`scan_depth` that hold a point, without the dense map.
+def near_views(points_velo: np.ndarray, cameras: Sequence[CameraCalib], margin: float
+               ) -> np.ndarray:
+    """Which points lie within ``margin`` (m) of the view pyramid of any of ``cameras``.
 
-    Shape: (N, >=3) Velodyne points -> (P,) int64 ascending distinct flat row-major
-    pixel indices of the ``S_rect`` image, and (P,) float32 depths (metres).
+    Cameras whose border planes share their normals (a rectified stereo pair: one
+    rotation, one K) are tested in one pass against each normal's most permissive
+    offset, a pyramid that holds all of theirs; others get a pass each.
+
+    Shape: (N, >=3) Velodyne points -> (N,) bool.
+    """
+    planes = [border_planes(c.T_cam_velo, c.K, c.S_rect) for c in cameras]
+    if all(np.array_equal(p[:, :3], planes[0][:, :3]) for p in planes):
+        union = planes[0].copy()
+        union[:, 3] = np.max([p[:, 3] for p in planes], axis=0)
+        return frustum_mask(points_velo, union, margin)
+    return np.logical_or.reduce([frustum_mask(points_velo, p, margin) for p in planes])
+
+
+def scan_depths_points(points_velo: np.ndarray, cameras: Sequence[CameraCalib],
+                       motion: ScanMotion | None = None, min_depth: float = 0.1,
+                       kind: DepthKind = "camera_z") -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per camera, the pixels of :func:`scan_depth` that hold a point, without the dense
+    map; the scan is compensated once for all of ``cameras``.
+
+    With ``motion``, only the points that can reach an image (within the deskew
+    displacement bound of a view pyramid) are compensated. A camera's result does not
+    depend on the others: the points near only their views stay out of its image, and
+    :func:`~geoprep.geometry.deskew.deskew` moves each point the same in any subset.
+
+    Shape: (N, >=3) Velodyne points -> per camera (P,) int64 ascending distinct flat
+    row-major pixel indices of its ``S_rect`` image, and (P,) float32 depths (metres).
     """
     if motion is not None:
         margin = displacement_bound(motion.spin_period + 2 * abs(motion.reference_offset),
                                     motion.omega, motion.velocity)
-        near = frustum_mask(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
-                            min_depth, margin)
+        near = near_views(points_velo, cameras, margin)
         # np.take: boolean row indexing of (N, 4) is ~5x slower in numpy here
         points_velo = compensate(np.take(points_velo, np.flatnonzero(near), axis=0), motion)
-    return sparse_depth_points(points_velo, camera.T_cam_velo, camera.K, camera.S_rect,
-                               min_depth, kind)
+    return [sparse_depth_points(points_velo, c.T_cam_velo, c.K, c.S_rect, min_depth, kind)
+            for c in cameras]
+
+
+def scan_depths(points_velo: np.ndarray, cameras: Sequence[CameraCalib],
+                motion: ScanMotion | None = None, min_depth: float = 0.1,
+                kind: DepthKind = "camera_z") -> list[np.ndarray]:
+    """Sparse depth map of each of ``cameras`` at its native ``S_rect`` size from one raw
+    scan (:func:`scan_depths_points`). Without ``motion`` the raw points are projected.
+    ``kind`` as in :func:`geoprep.geometry.projection.sparse_depth`.
+
+    Shape: (N, >=3) Velodyne points -> per camera (height, width) float32 metres,
+    0 = no point.
+    """
+    return [scatter(pixel, depth, (c.S_rect[1], c.S_rect[0])) for c, (pixel, depth) in
+            zip(cameras, scan_depths_points(points_velo, cameras, motion, min_depth, kind))]
 
 
 def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion | None = None,
                min_depth: float = 0.1, kind: DepthKind = "camera_z") -> np.ndarray:
-    """Sparse depth map of ``camera`` at its native ``S_rect`` size from one raw scan.
-
-    With ``motion``, only the points that can reach the image (within the deskew
-    displacement bound of the view frustum) are compensated, then projected; without,
-    the raw points are projected. ``kind`` as in
-    :func:`geoprep.geometry.projection.sparse_depth`.
+    """:func:`scan_depths` of one camera.
 
     Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
     """
-    width, height = camera.S_rect
-    return scatter(*scan_depth_points(points_velo, camera, motion, min_depth, kind),
-                   (height, width))
+    return scan_depths(points_velo, (camera,), motion, min_depth, kind)[0]

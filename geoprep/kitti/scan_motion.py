@@ -63,8 +63,9 @@ class DriveMotion:
 
         Attitude, velocity and angular rate are interpolated linearly between the two
         packets nearest the scan's trigger time (extrapolated before the first one;
-        packets come at ~10 Hz, ~15 ms from the trigger); ``at_packet_time`` compensates to the packet's own timestamp instead
-        of the trigger, e.g. to compare with that packet's gravity.
+        packets come at ~10 Hz, ~15 ms from the trigger); ``at_packet_time``
+        compensates to the packet's own timestamp instead of the trigger, e.g. to
+        compare with that packet's gravity.
         """
         if self.oxts is None:
             return None

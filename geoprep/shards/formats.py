@@ -7,6 +7,8 @@ never held in memory whole. Equal inputs give byte-identical files.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 from pathlib import Path
 from typing import Literal
@@ -23,12 +25,15 @@ from geoprep.shards.schema import (
     record_schema,
     validate_hdf5,
 )
+from geoprep.shards.manifest import sha256_file
 
 Format = Literal["parquet", "hdf5"]
 FORMATS: tuple[str, ...] = ("parquet", "hdf5")
 SUFFIX = {"parquet": ".parquet", "hdf5": ".h5"}
 IDENTITY = ("date", "drive", "frame", "side", "split")
 HDF5_CHUNK_ROWS = 16
+UNCOMPRESSED = (".bytes", "depth_value.list.element")
+"""Parquet leaf columns (path suffixes) written without compression."""
 
 
 def _parquet_paths(name: str, kind: pa.DataType) -> list[str]:
@@ -48,11 +53,12 @@ def _parquet_options(schema: pa.Schema) -> dict:
 
     Compression, per leaf column: none for image and mask bytes (PNG and JPEG are
     compressed already; raw uint8 RGB would be ~10% smaller with zstd but read ~5x
-    slower: 1.7 against 0.35 ms for a record's four 640x192 images, from page cache),
-    zstd at Arrow's default level 1 elsewhere. ``depth_index`` (ascending) is also
-    delta-encoded: 11.6 kB a KITTI sample, against 58 kB with zstd alone and 82 kB
-    plain. Statistics and dictionaries only on identity columns."""
-    compression = {path: "none" if path.endswith(".bytes") else "zstd"
+    slower: 1.7 against 0.35 ms for a record's four 640x192 images, from page cache)
+    and for ``depth_value`` (zstd saved 17%, 6 kB of a 1.66 MB native record, for
+    0.3 ms a sample), zstd at Arrow's default level 1 elsewhere. ``depth_index``
+    (ascending) is also delta-encoded: 11.6 kB a KITTI sample, against 58 kB with zstd
+    alone and 82 kB plain. Statistics and dictionaries only on identity columns."""
+    compression = {path: "none" if path.endswith(UNCOMPRESSED) else "zstd"
                    for field in schema for path in _parquet_paths(field.name, field.type)}
     return {"compression": compression,
             "column_encoding": {"depth_index.list.element": "DELTA_BINARY_PACKED"},
@@ -61,17 +67,48 @@ def _parquet_options(schema: pa.Schema) -> dict:
             "data_page_size": 1 << 20, "store_schema": True}
 
 
+class _HashingFile(io.RawIOBase):
+    """A write-only binary file that keeps the sha256 of everything written to it.
+
+    Parquet is written front to back, so the digest at close is the file's: no read-back
+    of the shard (which cost ~0.15 ms a sample from the page cache, on top of the hash).
+    """
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self._file = open(path, "wb", buffering=0)
+        self._sha256 = hashlib.sha256()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        self._sha256.update(data)
+        return self._file.write(data)
+
+    def close(self) -> None:
+        self._file.close()
+        super().close()
+
+    def hexdigest(self) -> str:
+        return self._sha256.hexdigest()
+
+
 class ParquetShard:
     """Append record batches to one Parquet file (one row group per batch)."""
 
     def __init__(self, path: Path, schema: pa.Schema):
-        self._writer = pq.ParquetWriter(path, schema, **_parquet_options(schema))
+        self._sink = _HashingFile(path)
+        self._writer = pq.ParquetWriter(self._sink, schema, **_parquet_options(schema))
 
     def write(self, table: pa.Table) -> None:
         self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
 
-    def close(self) -> None:
+    def close(self) -> str:
+        """Finish the file; its hex sha256."""
         self._writer.close()
+        self._sink.close()
+        return self._sink.hexdigest()
 
 
 def _hdf5_dtype(kind: pa.DataType):
@@ -140,6 +177,7 @@ class Hdf5Shard:
     """Append record batches to one HDF5 file in the layout of ``schemas/shard_record.json``."""
 
     def __init__(self, path: Path, schema: pa.Schema):
+        self._path = path
         self._file = h5py.File(path, "w", track_order=True, libver=("earliest", "v110"))
         self._leaves = _leaf_types(schema)
         for key, value in schema.metadata.items():
@@ -176,8 +214,10 @@ class Hdf5Shard:
                 dataset[self._rows:self._rows + n] = values
         self._rows += n
 
-    def close(self) -> None:
+    def close(self) -> str:
+        """Finish the file; its hex sha256 (read back: HDF5 rewrites its header)."""
         self._file.close()
+        return sha256_file(self._path)
 
 
 def read_hdf5_table(path: str | Path) -> pa.Table:

@@ -8,6 +8,7 @@ encodes them into a dict of the record schema's fields.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
-from geoprep.geometry.scan_depth import ScanMotion, scan_depth_points
+from geoprep.geometry.scan_depth import ScanMotion, scan_depths_points
 from geoprep.io.depth_png import depth_to_uint16
 from geoprep.kitti.calib import CameraCalib
 from geoprep.kitti.velodyne import load_velodyne
@@ -80,28 +81,60 @@ class SampleJob:
         return f"{self.drive} frame {self.frame} side {self.side}"
 
 
-def sparse_depth_values(job: SampleJob) -> tuple[np.ndarray, np.ndarray]:
-    """Row-major pixel indices (uint32, ascending) and depth * 256 (uint16) of the
-    sample's LiDAR ground truth at native size: from the depth PNG if given, else
-    projected from the scan by the projection core (as ``geoprep depth`` does).
+Depth = tuple[np.ndarray, np.ndarray]
+"""(P,) uint32 ascending row-major pixel indices and (P,) uint16 depth * 256."""
 
-    Raises:
-        GeoprepError: unreadable depth PNG of the wrong size, or a bad scan.
+
+def _png_depth(path: str, size: tuple[int, int]) -> Depth:
+    width, height = size
+    units = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if units is None or units.dtype != np.uint16 or units.shape != (height, width):
+        raise GeoprepError(f"depth PNG unreadable or not uint16 {width}x{height}", path)
+    flat = units.ravel()
+    index = np.flatnonzero(flat != 0)  # on bool: ~4x faster than on uint16 here
+    return index.astype(np.uint32), flat[index]
+
+
+def _scan_depths(jobs: Sequence[SampleJob]) -> list[Depth]:
+    """The depth of each of ``jobs``, which share one scan (and so its motion)."""
+    lead = jobs[0]
+    points = load_velodyne(lead.scan.path)
+    out = []
+    for pixel, depth in scan_depths_points(points, [j.camera for j in jobs], lead.motion,
+                                           lead.min_depth):
+        units = depth_to_uint16(depth)
+        hit = np.flatnonzero(units)  # a depth below 1/512 m rounds to 0 = no measurement
+        out.append((pixel[hit].astype(np.uint32), units[hit]))
+    return out
+
+
+def window_depths(jobs: Sequence[SampleJob]) -> list[Depth | GeoprepError]:
+    """The LiDAR ground truth of each job at native size, or the error that stops it:
+    read from its depth PNG if given, else projected by the projection core (as
+    ``geoprep depth`` does), each scan among ``jobs`` read and compensated once for
+    all the cameras that use it (a frame's two sides).
+
+    Errors: an unreadable depth PNG of the wrong size, or a bad scan (for every job of
+    that scan).
     """
-    width, height = job.depth_size
-    if job.depth_png is not None:
-        units = cv2.imread(job.depth_png, cv2.IMREAD_UNCHANGED)
-        if units is None or units.dtype != np.uint16 or units.shape != (height, width):
-            raise GeoprepError(f"depth PNG unreadable or not uint16 {width}x{height}",
-                               job.depth_png)
-        flat = units.ravel()
-        index = np.flatnonzero(flat != 0)  # on bool: ~4x faster than on uint16 here
-        return index.astype(np.uint32), flat[index]
-    pixel, depth = scan_depth_points(load_velodyne(job.scan.path), job.camera, job.motion,
-                                     job.min_depth)
-    units = depth_to_uint16(depth)
-    hit = np.flatnonzero(units)  # a depth below 1/512 m rounds to 0 = no measurement
-    return pixel[hit].astype(np.uint32), units[hit]
+    out: dict[int, Depth | GeoprepError] = {}
+    by_scan: dict[str, list[int]] = {}
+    for i, job in enumerate(jobs):
+        if job.depth_png is None:
+            by_scan.setdefault(job.scan.path, []).append(i)
+            continue
+        try:
+            out[i] = _png_depth(job.depth_png, job.depth_size)
+        except GeoprepError as error:
+            out[i] = error
+    for members in by_scan.values():
+        try:
+            depths: list[Depth | GeoprepError] = list(_scan_depths([jobs[i] for i in members]))
+        except GeoprepError as error:
+            depths = [error] * len(members)
+        for i, depth in zip(members, depths):
+            out[i] = depth
+    return [out[i] for i in range(len(jobs))]
 
 
 def _image(source: Source | None, job: SampleJob, encoding: Encoding,
@@ -114,12 +147,12 @@ def _image(source: Source | None, job: SampleJob, encoding: Encoding,
     return {"bytes": stored[source.path], "path": source.rel}
 
 
-def build_record(job: SampleJob, encoding: Encoding, stored: dict[str, bytes] | None = None
-                 ) -> dict[str, Any]:
+def build_record(job: SampleJob, encoding: Encoding, depth: Depth,
+                 stored: dict[str, bytes] | None = None) -> dict[str, Any]:
     """The record of ``job`` as a dict keyed by schema field.
 
-    ``stored``: image bytes already stored by source path, shared by the records of one
-    batch and filled here (in mode ``both`` a frame is the target, stereo, previous or
+    ``depth``: its ground truth from :func:`window_depths`. ``stored``: image bytes
+    already stored by source path, shared by the records of one window and filled here (in mode ``both`` a frame is the target, stereo, previous or
     next image of up to four samples; read and checked once, the records share the
     bytes object).
 
@@ -127,7 +160,7 @@ def build_record(job: SampleJob, encoding: Encoding, stored: dict[str, bytes] | 
         GeoprepError: any source missing or corrupt (names the file).
     """
     stored = {} if stored is None else stored
-    index, value = sparse_depth_values(job)
+    index, value = depth
     image, stereo, prev, next_ = (_image(s, job, encoding, stored) for s in job.images)
     return {
         "date": job.date, "drive": job.drive, "frame": job.frame, "side": job.side,

@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import json
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import BinaryIO
 
 from geoprep.errors import GeoprepError, OnError
 from geoprep.io.atomic import atomic_path, atomic_write_text
 from geoprep.shards.formats import SUFFIX, Format, Hdf5Shard, ParquetShard
-from geoprep.shards.manifest import sha256_stream
-from geoprep.shards.records import Encoding, SampleJob, build_record
+from geoprep.shards.records import Encoding, SampleJob, build_record, window_depths
 from geoprep.shards.schema import Mode, record_schema
 from geoprep.shards.table import records_table
 
@@ -35,7 +32,9 @@ class ShardJob:
             ``<folder>/<split>/<name><suffix>``.
         fingerprint: hash of the build's plan; a ``.done`` record with another one is
             stale.
-        batch_rows: records per Parquet row group / HDF5 write (bounds memory).
+        batch_rows: samples per window: a window's records make one Parquet row group /
+            HDF5 write (this bounds memory), and its scans are read once for all
+            their cameras.
     """
 
     folder: str
@@ -115,11 +114,6 @@ def finished(job: ShardJob) -> ShardResult | None:
                        skipped=tuple(SkippedSample(**s) for s in done["skipped"]), reused=True)
 
 
-def _sha256_closing(f: BinaryIO) -> str:
-    with f:
-        return sha256_stream(f)
-
-
 def write_shard(job: ShardJob) -> ShardResult:
     """Write one shard (worker entry): reuse a finished one, else build it atomically."""
     previous = finished(job)
@@ -129,34 +123,34 @@ def write_shard(job: ShardJob) -> ShardResult:
     skipped: list[SkippedSample] = []
     count = 0
     try:
-        with ThreadPoolExecutor(1) as hasher, contextlib.ExitStack() as stack:
+        with contextlib.ExitStack() as stack:
             paths = [stack.enter_context(atomic_path(job.file(fmt))) for fmt in job.formats]
             writers = [WRITERS[fmt](path, schema) for fmt, path in zip(job.formats, paths)]
-            batch: list[dict] = []
-            stored: dict[str, bytes] = {}  # image bytes of the batch, by source path
-            for i, sample in enumerate(job.samples):
-                try:
-                    batch.append(build_record(sample, job.encoding, stored))
-                except GeoprepError as error:
-                    if job.on_error == "fail":
-                        raise _Stop(_skipped(sample, error)) from None
-                    skipped.append(_skipped(sample, error))
-                if batch and (len(batch) == job.batch_rows or i == len(job.samples) - 1):
+            for start in range(0, len(job.samples), job.batch_rows):
+                window = job.samples[start:start + job.batch_rows]
+                batch: list[dict] = []
+                stored: dict[str, bytes] = {}  # image bytes of the window, by source path
+                for sample, depth in zip(window, window_depths(window)):
+                    try:
+                        if isinstance(depth, GeoprepError):
+                            raise depth
+                        batch.append(build_record(sample, job.encoding, depth, stored))
+                    except GeoprepError as error:
+                        if job.on_error == "fail":
+                            raise _Stop(_skipped(sample, error)) from None
+                        skipped.append(_skipped(sample, error))
+                if batch:
                     table = records_table(batch, schema, job.file(job.formats[0]))
                     for writer in writers:
                         writer.write(table)
                     count += len(batch)
-                    batch, stored = [], {}
-            for writer in writers:
-                writer.close()
-            # hashed by a thread while leaving the stack fsyncs and renames the files
-            digests = [hasher.submit(_sha256_closing, open(path, "rb")) for path in paths]
+            digests = [writer.close() for writer in writers]  # then fsync and rename
     except _Stop as stop:
         return ShardResult(split=job.split, name=job.name, error=stop.skipped)
     folder = Path(job.folder)
     files = tuple({"file": job.file(fmt).relative_to(folder).as_posix(), "format": fmt,
                    "samples": count, "bytes": job.file(fmt).stat().st_size,
-                   "sha256": digest.result()} for fmt, digest in zip(job.formats, digests))
+                   "sha256": digest} for fmt, digest in zip(job.formats, digests))
     result = ShardResult(split=job.split, name=job.name, files=files, samples=count,
                          skipped=tuple(skipped))
     atomic_write_text(job.done_path, json.dumps({**result.to_json(),

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.geometry.projection import DepthKind
-from geoprep.geometry.scan_depth import ScanMotion, scan_depth
+from geoprep.geometry.scan_depth import ScanMotion, scan_depths
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
@@ -105,9 +105,8 @@ class FrameResult:
 
 def frame_depths(job: FrameJob) -> list[np.ndarray]:
     """Depth maps of every camera of ``job`` (raises GeoprepError on a bad scan)."""
-    points = load_velodyne(job.scan)
-    return [scan_depth(points, camera, job.motion, job.min_depth, job.kind)
-            for camera in job.cameras]
+    return scan_depths(load_velodyne(job.scan), job.cameras, job.motion, job.min_depth,
+                       job.kind)
 
 
 def run_frame(job: FrameJob) -> FrameResult:

@@ -30,6 +30,7 @@ from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
+from geoprep.geometry.scan_depth import ScanMotion
 from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
@@ -122,6 +123,13 @@ class DriveContext:
     frames: dict[str, set[int]]
     scans: set[int]
     T_world_imu: dict[int, np.ndarray]
+    depth_maps: dict[str, set[int]]
+    """Per side, the frames with a reusable ``geoprep depth`` map (read where the scan is
+    absent; projecting the scan is faster: 1.5 against 2.7 ms a 1242x375 sample)."""
+
+    def has_depth(self, side: str, frame: int) -> bool:
+        """Whether the frame's ground truth can be had for ``side``: scan or depth map."""
+        return frame in self.scans or frame in self.depth_maps[side]
 
 
 @dataclass
@@ -154,8 +162,19 @@ def read_gravity(workdir: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]
     return {k: tuple(map(float, v)) for k, v in zip(keys, vectors)}, ",".join(methods)
 
 
-def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError
-                   ) -> DriveContext:
+def _depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set[int]]:
+    """Per side, the frames of ``drive`` that have a ``geoprep depth`` map (none unless
+    ``reuse``: made with the options this build projects with)."""
+    out: dict[str, set[int]] = {}
+    for side, camera in SIDES.items():
+        folder = depth_png_path(workdir, drive, camera, 0).parent
+        out[side] = {int(p.stem) for p in folder.glob("*.png") if p.stem.isdigit()} \
+            if reuse and folder.is_dir() else set()
+    return out
+
+
+def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError,
+                   depth_maps: dict[str, set[int]]) -> DriveContext:
     if drive.date_dir not in calibs:
         calibs[drive.date_dir] = load_calibration(drive.date_dir)
     motion = drive_motion(drive, True, on_error)
@@ -167,7 +186,8 @@ def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: O
     return DriveContext(
         drive=drive, calib=calibs[drive.date_dir], motion=motion,
         frames={side: set(drive.frames(f"image_0{cam}").tolist()) for side, cam in SIDES.items()},
-        scans=set(drive.frames("velodyne_points").tolist()), T_world_imu=poses)
+        scans=set(drive.frames("velodyne_points").tolist()), T_world_imu=poses,
+        depth_maps=depth_maps)
 
 
 def _needed(mode: Mode, sample: Sample) -> list[tuple[str, int]]:
@@ -189,7 +209,7 @@ def _missing_source(ctx: DriveContext | None, sample: Sample, mode: Mode) -> str
             return (f"no image_0{SIDES[side]} frame {frame} (mode {mode} needs frame ± 1 and "
                     "the other side)" if frame != sample.frame or side != sample.side
                     else f"no image_0{SIDES[side]} frame {frame}")
-    if sample.frame not in ctx.scans:
+    if not ctx.has_depth(sample.side, sample.frame):
         return f"no Velodyne scan for frame {sample.frame}"
     return None
 
@@ -199,7 +219,7 @@ def _candidates(contexts: dict[str, DriveContext], mode: Mode) -> list[Sample]:
     out = []
     for ctx in contexts.values():
         for side in SIDES:
-            for frame in sorted(ctx.frames[side] & ctx.scans):
+            for frame in sorted(ctx.frames[side] & (ctx.scans | ctx.depth_maps[side])):
                 sample = Sample(ctx.drive.date, ctx.drive.name, frame, side)
                 if _missing_source(ctx, sample, mode) is None:
                     out.append(sample)
@@ -231,10 +251,8 @@ class _Planner:
         self.raw_root, self.workdir, self.options = raw_root, workdir, options
         self.contexts, self.plan = contexts, plan
         self.gravity, self.gravity_method = read_gravity(workdir)
-        self.reuse_depth = _depth_reusable(workdir, options)
-        if self.reuse_depth:
-            plan.depth_source = f"read from {workdir / 'depth'} (geoprep depth, same options)"
         self.checked_masks: set[tuple[str, int]] = set()
+        self.motions: dict[tuple[str, int], ScanMotion | None] = {}  # both sides share one
 
     def reject(self, split: str, sample: Sample, path: Path | str, line: int | None,
                reason: str) -> None:
@@ -287,6 +305,12 @@ class _Planner:
             return None
         return self._assemble(split, sample, ctx, camera, mask, gravity)
 
+    def _motion(self, ctx: DriveContext, frame: int) -> ScanMotion | None:
+        key = (ctx.drive.name, frame)
+        if key not in self.motions:
+            self.motions[key] = ctx.motion.motion(frame, ctx.calib)
+        return self.motions[key]
+
     def _assemble(self, split: str, sample: Sample, ctx: DriveContext, camera: int,
                   mask: Path, gravity: tuple[float, ...]) -> SampleJob:
         options, calib = self.options, ctx.calib.camera(camera)
@@ -304,8 +328,8 @@ class _Planner:
                     self._source(ctx, sample.side, f + 1) if mono else None),
             mask=Source(str(mask), relative(mask, self.workdir)),
             scan=Source(str(scan), relative(scan, self.raw_root)),
-            depth_png=str(depth_png) if self.reuse_depth and depth_png.exists() else None,
-            camera=calib, motion=ctx.motion.motion(f, ctx.calib), min_depth=options.min_depth,
+            depth_png=None if f in ctx.scans else str(depth_png),
+            camera=calib, motion=self._motion(ctx, f), min_depth=options.min_depth,
             image_size=tuple(stored),
             K=tuple(resized_intrinsics(calib.K, calib.S_rect, stored).ravel().tolist()),
             baseline_m=ctx.calib.baseline_m, gravity_cam=gravity,
@@ -322,7 +346,8 @@ def estimated_bytes(job: SampleJob, options: ShardOptions) -> int:
         w, h = options.resize
         per_image = {"raw": 3 * w * h, "png": 2 * w * h, "jpeg": w * h // 3}
         size = len(images) * per_image[options.image_codec] + w * h // 8
-    return size + os.path.getsize(job.scan.path) // 8  # ~1/4 of the points, 6 bytes each
+    width, height = job.depth_size  # ~4% of native pixels hold a LiDAR point (KITTI: 19k
+    return size + 6 * width * height // 25  # of 466k), 6 bytes each; the same without scans
 
 
 def _fraction_mode(split_files: list[SplitFile]) -> bool:
@@ -350,7 +375,12 @@ def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPla
     calibs: dict[Path, Calibration] = {}
     named = {s.drive for sf in plan.split_files for s in sf.samples}
     wanted = [d for name, d in drives.items() if _fraction_mode(plan.split_files) or name in named]
-    contexts = {d.name: _drive_context(d, calibs, options.on_error) for d in wanted}
+    reuse = _depth_reusable(workdir, options)
+    if reuse:
+        plan.depth_source += (f", or read from {workdir / 'depth'} (geoprep depth, same "
+                              "options) where the scan is absent")
+    contexts = {d.name: _drive_context(d, calibs, options.on_error,
+                                       _depth_maps(workdir, d.name, reuse)) for d in wanted}
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
     selected = _select(plan.split_files, contexts, options, plan)
