@@ -8,12 +8,13 @@ warm for both after the first round):
   plain         read every input file a record reads (4 images, the mask, and the scan
                 or, in the depth variant, the depth PNG), each time a record reads it,
                 and write their bytes into one output file; one process, no decoding,
-                no checks, no fsync; and once more with a sha256 of the output and an
-                fsync (what the build's checksums and atomic files add, for reference)
+                no checks, no fsync (the goal's bound: page-cache speed); again with an
+                fsync at the end (on disk, as durable as the build's shards), and with
+                a sha256 of the output as well (what the build's checksums add)
   build-shards  ``run_build_shards`` end to end (planning, --workers pool, native PNG
                 copy, mode both, Parquet, fsync, sha256, manifest)
 and prints samples/s, input MB/s (the records' input bytes per second; the build reads
-an image once per batch, plain once per use), the build's output MB/s, CPU ms per
+an image once per window, plain once per use), the build's output MB/s, CPU ms per
 sample (this process and its pool workers) and the ratio of samples/s build/plain
 (goal >= 0.5). Then, per variant, the build's per-stage ms/sample
 (every shard written inline in this process, each stage timed where the worker calls
@@ -21,7 +22,7 @@ it; see ``build_stages.py``) and the planning time. The machine's load average i
 printed before and after: other jobs on the cores skew both rows, so read best-of.
 Usage:
   python benchmarks/bench_build_shards.py [--drives 2] [--frames 40] [--size 1242x375]
-      [--workers 2] [--repeat 3] [--samples-per-shard 8] [--keep DIR]
+      [--workers 2] [--repeat 5] [--samples-per-shard 8] [--keep DIR]
 ``--keep DIR`` generates the synthetic workdirs in DIR once and reuses them.
 """
 
@@ -60,9 +61,11 @@ def input_paths(plan: BuildPlan) -> list[list[str]]:
             for shard in plan.shards for job in shard.samples]
 
 
-def plain_copy(samples: list[list[str]], out: Path, durable: bool = False) -> int:
+def plain_copy(samples: list[list[str]], out: Path, fsync: bool = False,
+               sha256: bool = False) -> int:
     """Read each sample's input files and write their bytes to ``out``; bytes written.
-    ``durable``: also sha256 what is written and fsync ``out`` at the end."""
+    ``fsync``: fsync ``out`` at the end (on disk, as the build's shards are);
+    ``sha256``: also hash what is written."""
     written, digest = 0, hashlib.sha256()
     with open(out, "wb") as f:
         for paths in samples:
@@ -70,9 +73,9 @@ def plain_copy(samples: list[list[str]], out: Path, durable: bool = False) -> in
                 with open(path, "rb") as src:
                     data = src.read()
                 written += f.write(data)
-                if durable:
+                if sha256:
                     digest.update(data)
-        if durable:
+        if fsync:
             f.flush()
             os.fsync(f.fileno())
     return written
@@ -128,25 +131,28 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
     plan = plan_build(raw, work, options)
     planning = time.perf_counter() - start
     samples = input_paths(plan)
-    plain, durable, build = Timing(), Timing(), Timing()
+    plain, synced, durable, build = Timing(), Timing(), Timing(), Timing()
     for _ in range(repeat):
         read = timed(lambda: plain_copy(samples, scratch / "plain.bin"), plain)
-        timed(lambda: plain_copy(samples, scratch / "plain.bin", durable=True), durable)
+        timed(lambda: plain_copy(samples, scratch / "plain.bin", fsync=True), synced)
+        timed(lambda: plain_copy(samples, scratch / "plain.bin", fsync=True, sha256=True),
+              durable)
         shutil.rmtree(work / "shards", ignore_errors=True)
         summary = timed(lambda: run_build_shards(raw, work, options, progress=False,
                                                  command="bench"), build)
     n = len(samples)
     assert summary.samples == n, (summary.samples, n)
     print(f"{name}: {n} samples, {read / MB / n:.2f} MB read per sample, {plan.depth_source}")
-    rows = (("plain read+write", plain, read), ("  + sha256, fsync", durable, read),
-            ("build-shards", build, summary.bytes))
+    rows = (("plain read+write", plain, read), ("  + fsync", synced, read),
+            ("  + fsync, sha256", durable, read), ("build-shards", build, summary.bytes))
     for label, t, out in rows:
         print(f"  {label:17s}: {n / t.seconds:7.1f} samples/s  in {read / MB / t.seconds:7.1f} "
               f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample")
     ratio = plain.seconds / build.seconds
     verdict = "met" if ratio >= GOAL else "not met"
     print(f"  ratio build/plain {ratio:.2f} (goal >= {GOAL}: {verdict}); CPU time ratio "
-          f"{plain.cpu / build.cpu:.2f}; build/(plain + sha256, fsync) "
+          f"{plain.cpu / build.cpu:.2f}; build/(plain + fsync) "
+          f"{synced.seconds / build.seconds:.2f}; build/(plain + fsync, sha256) "
           f"{durable.seconds / build.seconds:.2f}")
     stages = stage_timings(plan.shards)
     wall, cpu = stages.pop("total")
@@ -163,7 +169,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--size", default="1242x375")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--samples-per-shard", type=int, default=8)
     parser.add_argument("--keep", type=Path, help="folder to keep the synthetic data in")
     args = parser.parse_args()

@@ -35,7 +35,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("Parquet write", "geoprep.shards.formats", "ParquetShard.write"),
     ("Parquet close", "geoprep.shards.formats", "ParquetShard.close"),
     ("  file: sha256 + write(2)", "geoprep.shards.formats", "_HashingFile.write"),
-    ("fsync (shard + .done)", "os", "fsync"),
+    ("fsync (shard)", "os", "fsync"),
 )
 """(label, module, attribute) of each timed stage; ``Class.method`` for methods."""
 

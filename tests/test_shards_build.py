@@ -62,18 +62,18 @@ def _column_chunks(path: Path) -> dict[str, tuple[str, tuple[str, ...]]]:
             for i in range(group.num_columns)}
 
 
-def test_parquet_compresses_every_column_but_the_encoded_bytes_and_depth_values(built):
+def test_parquet_compresses_every_column_but_the_encoded_bytes(built):
     _, work, _ = built
     files = sorted((work / "shards").glob("*/*.parquet"))
     assert files
     for path in files:
         chunks = _column_chunks(path)
         stored = {p for p, (codec, _) in chunks.items() if codec == "UNCOMPRESSED"}
-        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS} | {
-            "depth_value.list.element"}, path
+        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS}, path
         assert {codec for p, (codec, _) in chunks.items() if p not in stored} == {"ZSTD"}
         assert "depth_value.list.element" in chunks and "K.list.element" in chunks
         assert "DELTA_BINARY_PACKED" in chunks["depth_index.list.element"][1]
+        assert "BYTE_STREAM_SPLIT" in chunks["depth_value.list.element"][1]
 
 
 def test_every_field_equals_its_source(built):

@@ -85,6 +85,24 @@ def test_sigkill_part_way_then_resume_is_byte_identical(fresh, tmp_path):
     assert manifest_got == manifest_want
 
 
+def test_a_damaged_done_record_rebuilds_its_shard(fresh):
+    """``.done`` records are not fsynced: one that a power loss emptied, truncated or
+    filled with garbage reads as unfinished, and the re-run rebuilds identical bytes."""
+    raw, work = fresh
+    run_build_shards(raw, work, OPTIONS, progress=False, command="test")
+    expected = _files(work / "shards")
+    records = sorted((work / "shards" / ".done").glob("*.json"))
+    damage = (b"", records[1].read_bytes()[:40], b"\xff\xfe\x00garbage", b"0")
+    for record, data in zip(records, damage):
+        record.write_bytes(data)
+        shard = work / "shards" / json.loads(expected[record.relative_to(
+            work / "shards").as_posix()])["files"][0]["file"]
+        shard.unlink()  # rebuilt only because its record no longer vouches for it
+    summary = run_build_shards(raw, work, OPTIONS, progress=False, command="test")
+    assert summary.reused == len(records) - len(damage)
+    assert _files(work / "shards") == expected
+
+
 def test_verify_reports_flipped_byte_truncation_and_missing_file(fresh):
     raw, work = fresh
     run_build_shards(raw, work, OPTIONS, progress=False, command="test")

@@ -32,8 +32,6 @@ FORMATS: tuple[str, ...] = ("parquet", "hdf5")
 SUFFIX = {"parquet": ".parquet", "hdf5": ".h5"}
 IDENTITY = ("date", "drive", "frame", "side", "split")
 HDF5_CHUNK_ROWS = 16
-UNCOMPRESSED = (".bytes", "depth_value.list.element")
-"""Parquet leaf columns (path suffixes) written without compression."""
 
 
 def _parquet_paths(name: str, kind: pa.DataType) -> list[str]:
@@ -53,15 +51,17 @@ def _parquet_options(schema: pa.Schema) -> dict:
 
     Compression, per leaf column: none for image and mask bytes (PNG and JPEG are
     compressed already; raw uint8 RGB would be ~10% smaller with zstd but read ~5x
-    slower: 1.7 against 0.35 ms for a record's four 640x192 images, from page cache)
-    and for ``depth_value`` (zstd saved 17%, 6 kB of a 1.66 MB native record, for
-    0.3 ms a sample), zstd at Arrow's default level 1 elsewhere. ``depth_index``
-    (ascending) is also delta-encoded: 11.6 kB a KITTI sample, against 58 kB with zstd
-    alone and 82 kB plain. Statistics and dictionaries only on identity columns."""
-    compression = {path: "none" if path.endswith(UNCOMPRESSED) else "zstd"
+    slower: 1.7 against 0.35 ms for a record's four 640x192 images, from page cache),
+    zstd at Arrow's default level 1 elsewhere. ``depth_index`` (ascending) is also
+    delta-encoded: 11.6 kB a KITTI sample, against 58 kB with zstd alone and 82 kB
+    plain. ``depth_value`` (uint16, stored as INT32) is byte-stream-split: 23 kB a KITTI
+    sample, against 30 kB with zstd alone, and a third less time (0.21 against 0.32 ms
+    a synthetic sample). Statistics and dictionaries only on identity columns."""
+    compression = {path: "none" if path.endswith(".bytes") else "zstd"
                    for field in schema for path in _parquet_paths(field.name, field.type)}
     return {"compression": compression,
-            "column_encoding": {"depth_index.list.element": "DELTA_BINARY_PACKED"},
+            "column_encoding": {"depth_index.list.element": "DELTA_BINARY_PACKED",
+                                "depth_value.list.element": "BYTE_STREAM_SPLIT"},
             "use_dictionary": ["date", "drive", "side", "split"],
             "write_statistics": list(IDENTITY), "version": "2.6",
             "data_page_size": 1 << 20, "store_schema": True}

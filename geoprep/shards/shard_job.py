@@ -101,9 +101,9 @@ def finished(job: ShardJob) -> ShardResult | None:
     """The result of an earlier run of ``job`` if its files and ``.done`` record match."""
     try:
         done = json.loads(job.done_path.read_text(encoding="utf-8"))
-    except (FileNotFoundError, json.JSONDecodeError):
+    except (FileNotFoundError, ValueError):  # ValueError: not UTF-8 or not JSON
         return None
-    if done.get("fingerprint") != job.fingerprint:
+    if not isinstance(done, dict) or done.get("fingerprint") != job.fingerprint:
         return None
     folder = Path(job.folder)
     if not all((folder / f["file"]).is_file() and (folder / f["file"]).stat().st_size
@@ -153,7 +153,10 @@ def write_shard(job: ShardJob) -> ShardResult:
                    "sha256": digest} for fmt, digest in zip(job.formats, digests))
     result = ShardResult(split=job.split, name=job.name, files=files, samples=count,
                          skipped=tuple(skipped))
+    # not fsynced: a .done lost or emptied by a power loss reads as unfinished (the shard
+    # is rebuilt), and the shard itself was fsynced before its rename
     atomic_write_text(job.done_path, json.dumps({**result.to_json(),
                                                  "fingerprint": job.fingerprint},
-                                                indent=1, sort_keys=True) + "\n")
+                                                indent=1, sort_keys=True) + "\n",
+                      durable=False)
     return result

@@ -253,6 +253,7 @@ class _Planner:
         self.gravity, self.gravity_method = read_gravity(workdir)
         self.checked_masks: set[tuple[str, int]] = set()
         self.motions: dict[tuple[str, int], ScanMotion | None] = {}  # both sides share one
+        self.sources: dict[tuple[str, str, int], Source] = {}
 
     def reject(self, split: str, sample: Sample, path: Path | str, line: int | None,
                reason: str) -> None:
@@ -263,8 +264,11 @@ class _Planner:
                                                path=str(path), line=line, reason=reason))
 
     def _source(self, ctx: DriveContext, side: str, frame: int) -> Source:
-        path = ctx.drive.sensor_file(f"image_0{SIDES[side]}", frame)
-        return Source(str(path), relative(path, self.raw_root))
+        key = (ctx.drive.name, side, frame)  # an image is read by up to four samples
+        if key not in self.sources:
+            path = ctx.drive.sensor_file(f"image_0{SIDES[side]}", frame)
+            self.sources[key] = Source(str(path), relative(path, self.raw_root))
+        return self.sources[key]
 
     def job(self, split: str, sample: Sample, origin: SplitFile | None) -> SampleJob | None:
         """The job of one sample, or None if it was rejected (under ``skip``).
@@ -318,7 +322,6 @@ class _Planner:
         stereo = mode in ("stereo", "both")
         mono = mode in ("mono", "both")
         stored = options.resize or calib.S_rect
-        depth_png = depth_png_path(self.workdir, sample.drive, camera, f)
         scan = ctx.drive.sensor_file("velodyne_points", f)
         return SampleJob(
             split=split, date=sample.date, drive=sample.drive, frame=f, side=sample.side,
@@ -328,7 +331,8 @@ class _Planner:
                     self._source(ctx, sample.side, f + 1) if mono else None),
             mask=Source(str(mask), relative(mask, self.workdir)),
             scan=Source(str(scan), relative(scan, self.raw_root)),
-            depth_png=None if f in ctx.scans else str(depth_png),
+            depth_png=None if f in ctx.scans else
+            str(depth_png_path(self.workdir, sample.drive, camera, f)),
             camera=calib, motion=self._motion(ctx, f), min_depth=options.min_depth,
             image_size=tuple(stored),
             K=tuple(resized_intrinsics(calib.K, calib.S_rect, stored).ravel().tolist()),
