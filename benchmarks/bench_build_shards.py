@@ -16,7 +16,8 @@ warm for both after the first round):
 and prints samples/s, input MB/s (the records' input bytes per second; the build reads
 an image once per window, plain once per use), the build's output MB/s, CPU ms per
 sample (this process and its pool workers) and the ratio of samples/s build/plain
-(goal >= 0.5). Then, per variant, the build's per-stage ms/sample
+(goal >= 0.5), best against best and per round (less exposed to the machine's load
+changing between the two). Then, per variant, the build's per-stage ms/sample
 (every shard written inline in this process, each stage timed where the worker calls
 it; see ``build_stages.py``) and the planning time. The machine's load average is
 printed before and after: other jobs on the cores skew both rows, so read best-of.
@@ -36,10 +37,14 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from geoprep.shards.allocator import arrow_on_system_allocator  # noqa: E402
+
+arrow_on_system_allocator()  # as the command line does, before pyarrow loads
 
 from build_stages import stage_timings  # noqa: E402  (the script's folder is on sys.path)
 from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
@@ -90,12 +95,15 @@ def cpu_seconds() -> float:
 
 @dataclass
 class Timing:
-    """Best wall time of a timed action over the repeats, and its CPU time."""
+    """Best wall time of a timed action over the repeats, its CPU time, and every
+    round's wall time."""
 
     seconds: float = float("inf")
     cpu: float = 0.0
+    rounds: list[float] = field(default_factory=list)
 
     def record(self, seconds: float, cpu: float) -> None:
+        self.rounds.append(seconds)
         if seconds < self.seconds:
             self.seconds, self.cpu = seconds, cpu
 
@@ -150,7 +158,11 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
               f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample")
     ratio = plain.seconds / build.seconds
     verdict = "met" if ratio >= GOAL else "not met"
-    print(f"  ratio build/plain {ratio:.2f} (goal >= {GOAL}: {verdict}); CPU time ratio "
+    per_round = sorted(p / b for p, b in zip(plain.rounds, build.rounds))
+    print(f"  ratio build/plain {ratio:.2f} (goal >= {GOAL}: {verdict}); per round (the "
+          f"two timed back to back) min {per_round[0]:.2f}, median "
+          f"{per_round[len(per_round) // 2]:.2f}, max {per_round[-1]:.2f}")
+    print(f"  CPU time ratio "
           f"{plain.cpu / build.cpu:.2f}; build/(plain + fsync) "
           f"{synced.seconds / build.seconds:.2f}; build/(plain + fsync, sha256) "
           f"{durable.seconds / build.seconds:.2f}")

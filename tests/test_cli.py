@@ -1,6 +1,9 @@
 """The command line: command list, the demo chain, usage errors."""
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -15,6 +18,19 @@ def test_help_lists_working_commands():
     assert result.exit_code == 0
     for command in ("gravity", "synth", "demo"):
         assert command in result.output
+
+
+def test_the_command_line_puts_arrow_on_the_system_allocator():
+    """pyarrow's mimalloc pool grew a build's RSS with every shard; the CLI picks the
+    system allocator before pyarrow loads, unless the user chose one."""
+    code = "import geoprep.cli, pyarrow as pa; print(pa.default_memory_pool().backend_name)"
+    env = {k: v for k, v in os.environ.items() if k != "ARROW_DEFAULT_MEMORY_POOL"}
+    run = [sys.executable, "-c", code]
+    assert subprocess.run(run, env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() == "system"
+    chosen = subprocess.run(run, env={**env, "ARROW_DEFAULT_MEMORY_POOL": "jemalloc"},
+                            capture_output=True, text=True, check=True).stdout.strip()
+    assert chosen == "jemalloc"
 
 
 def test_demo_runs_the_chain_and_checks_truth(tmp_path):

@@ -7,9 +7,13 @@ from __future__ import annotations
 
 import sys
 
-from geoprep.cli import demo, depth, gravity, segment, shards, synth  # noqa: F401  (registers commands)
-from geoprep.cli import train  # noqa: F401,E402  (registers train, evaluate)
-from geoprep.cli.common import app
+from geoprep.shards.allocator import arrow_on_system_allocator
+
+arrow_on_system_allocator()  # before pyarrow loads with the stages
+
+# importing the command modules registers their commands
+from geoprep.cli import demo, depth, gravity, segment, shards, synth, train  # noqa: E402,F401
+from geoprep.cli.common import app  # noqa: E402
 
 __all__ = ["app", "main"]
 

@@ -17,8 +17,9 @@ from geoprep.errors import GeoprepError
 app = typer.Typer(
     name="geoprep",
     help="Data preparation for geo-supervised depth prediction on KITTI: gravity in the "
-         "camera frame from OXTS, synthetic KITTI drives with known truth, and (in later "
-         "stages) depth ground truth, semantic masks and training shards.",
+         "camera frame from OXTS, LiDAR depth ground truth, semantic masks, sharded "
+         "training records, SIGL training and Eigen evaluation; synthetic KITTI drives "
+         "with known truth for all of it. `geoprep demo` runs the whole chain.",
     add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
     rich_markup_mode="markdown",
     context_settings={"help_option_names": ["-h", "--help"]},

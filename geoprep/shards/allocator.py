@@ -8,12 +8,19 @@ the ~7 ms a record takes (frustum mask 1.6 -> 0.8 ms, scan read 1.0 -> 0.5 ms; s
 ``benchmarks/bench_build_shards.py``). Raising both thresholds makes freed blocks
 reused instead. Peak RSS stays set by the working set (freed memory is reused, not
 added to). Elsewhere (musl, macOS, Windows) this is a no-op.
+
+Arrow's buffers (Parquet pages above all) come from pyarrow's C++ default pool, which it
+picks once, from ``ARROW_DEFAULT_MEMORY_POOL``, when it first allocates. Its default,
+mimalloc, kept more memory with every shard a build wrote: peak RSS 190 -> 222 MB from 6
+to 60 frames, against 171 -> 181 MB on the system allocator
+(``benchmarks/bench_build_rss.py``). :func:`arrow_on_system_allocator` picks the latter.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
@@ -33,3 +40,13 @@ def reuse_freed_memory() -> bool:
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and \
         bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+
+
+ARROW_POOL_VARIABLE = "ARROW_DEFAULT_MEMORY_POOL"
+
+
+def arrow_on_system_allocator() -> None:
+    """Make the system allocator pyarrow's default memory pool unless the environment
+    already names one; it takes effect only before pyarrow's first allocation (the
+    command line calls it before importing the stages)."""
+    os.environ.setdefault(ARROW_POOL_VARIABLE, "system")

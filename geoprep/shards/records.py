@@ -2,8 +2,9 @@
 
 A :class:`SampleJob` carries everything a worker needs, computed by the planner in the
 main process (intrinsics, gravity, poses, scan motion) plus the paths of the files to
-read (images, mask, scan or an existing depth PNG). :func:`build_record` reads and
-encodes them into a dict of the record schema's fields.
+read (images, mask, scan or an existing depth PNG). :func:`window_depths` projects the
+ground truth of a window of samples, :func:`build_record` reads and encodes the rest into
+a dict of the record schema's fields.
 """
 
 from __future__ import annotations
@@ -152,9 +153,9 @@ def build_record(job: SampleJob, encoding: Encoding, depth: Depth,
     """The record of ``job`` as a dict keyed by schema field.
 
     ``depth``: its ground truth from :func:`window_depths`. ``stored``: image bytes
-    already stored by source path, shared by the records of one window and filled here (in mode ``both`` a frame is the target, stereo, previous or
-    next image of up to four samples; read and checked once, the records share the
-    bytes object).
+    already stored by source path, shared by the records of one window and filled here
+    (in mode ``both`` a frame is the target, stereo, previous or next image of up to
+    four samples; read and checked once, the records share the bytes object).
 
     Raises:
         GeoprepError: any source missing or corrupt (names the file).
