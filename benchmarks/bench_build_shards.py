@@ -4,7 +4,7 @@ Builds a synthetic workdir (``--drives`` drives of ``--frames`` frames at ``--si
 gravity, truth masks), and a second workdir where ``geoprep depth`` ran first, built
 from a copy of the raw tree without its scans (the maps then stand in for them). For each
 variant it times, alternately and ``--repeat`` times on the same samples (page cache
-warm for both after the first round):
+warm for both after the first round, nothing left to write back before each):
   plain         read every input file a record reads (4 images, the mask, and the scan
                 or, in the depth variant, the depth PNG), each time a record reads it,
                 and write their bytes into one output file; one process, no decoding,
@@ -109,7 +109,11 @@ class Timing:
 
 
 def timed(action, timing: Timing):
-    """Run ``action()``, record its wall and CPU time in ``timing``, return its value."""
+    """Run ``action()``, record its wall and CPU time in ``timing``, return its value.
+
+    ``os.sync()`` first, untimed: each action starts with nothing waiting to be written
+    back."""
+    os.sync()
     cpu, start = cpu_seconds(), time.perf_counter()
     value = action()
     timing.record(time.perf_counter() - start, cpu_seconds() - cpu)
@@ -140,11 +144,17 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
     planning = time.perf_counter() - start
     samples = input_paths(plan)
     plain, synced, durable, build = Timing(), Timing(), Timing(), Timing()
+    out = scratch / "plain.bin"
     for _ in range(repeat):
-        read = timed(lambda: plain_copy(samples, scratch / "plain.bin"), plain)
-        timed(lambda: plain_copy(samples, scratch / "plain.bin", fsync=True), synced)
-        timed(lambda: plain_copy(samples, scratch / "plain.bin", fsync=True, sha256=True),
-              durable)
+        # every copy and build writes new files, as the first round does: truncating the
+        # last copy's 540 MB first (ext4 mounted with discard) held the next copy to
+        # ~250 samples/s instead of ~730
+        out.unlink(missing_ok=True)
+        read = timed(lambda: plain_copy(samples, out), plain)
+        out.unlink()
+        timed(lambda: plain_copy(samples, out, fsync=True), synced)
+        out.unlink()
+        timed(lambda: plain_copy(samples, out, fsync=True, sha256=True), durable)
         shutil.rmtree(work / "shards", ignore_errors=True)
         summary = timed(lambda: run_build_shards(raw, work, options, progress=False,
                                                  command="bench"), build)
@@ -155,7 +165,8 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
             ("  + fsync, sha256", durable, read), ("build-shards", build, summary.bytes))
     for label, t, out in rows:
         print(f"  {label:17s}: {n / t.seconds:7.1f} samples/s  in {read / MB / t.seconds:7.1f} "
-              f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample")
+              f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample"
+              f"  (rounds: {' '.join(f'{n / r:.0f}' for r in t.rounds)})")
     ratio = plain.seconds / build.seconds
     verdict = "met" if ratio >= GOAL else "not met"
     per_round = sorted(p / b for p, b in zip(plain.rounds, build.rounds))
