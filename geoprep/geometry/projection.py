@@ -97,6 +97,10 @@ def border_planes(T_cam_velo: np.ndarray, K: np.ndarray, size: tuple[int, int]) 
     return np.concatenate([normals @ T[:3, :3], (normals @ T[:3, 3])[:, None]], axis=1)
 
 
+ALL_FOUR = np.frombuffer(np.ones(4, dtype=np.uint8).tobytes(), dtype=np.uint32)[0]
+"""Four true bytes read as one uint32."""
+
+
 def frustum_mask(points_velo: np.ndarray, planes: np.ndarray, margin: float) -> np.ndarray:
     """Which points lie within ``margin`` (m) of a view pyramid (:func:`border_planes`).
 
@@ -119,10 +123,6 @@ def frustum_mask(points_velo: np.ndarray, planes: np.ndarray, margin: float) -> 
     M[:, channels] = planes[:, 3] + margin
     signed = cv2.transform(np.ascontiguousarray(points_velo).reshape(-1, 1, channels), M)
     return (signed >= 0).reshape(-1, 4).view(np.uint32).ravel() == ALL_FOUR
-
-
-ALL_FOUR = np.frombuffer(np.ones(4, dtype=np.uint8).tobytes(), dtype=np.uint32)[0]
-"""Four true bytes read as one uint32."""
 
 
 def sparse_depth_points(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,

@@ -1,7 +1,7 @@
 """Keep freed memory in the process for reuse, for the shard workers (glibc only).
 
-A shard worker allocates and frees the same few MB per sample (a 2 MB scan, (5, N)
-frustum distances, image bytes). With glibc's defaults, blocks above the dynamic mmap
+A shard worker allocates and frees the same few MB per sample (a 2 MB scan, its (N, 4)
+distances to the view's planes, image bytes). With glibc's defaults, blocks above the dynamic mmap
 threshold are fresh mappings and the heap top is trimmed back to the OS, so each
 sample page-faults its buffers in again: on the project's 2-core VM this cost ~2 ms of
 the ~7 ms a record takes (frustum mask 1.6 -> 0.8 ms, scan read 1.0 -> 0.5 ms; see
@@ -12,7 +12,7 @@ added to). Elsewhere (musl, macOS, Windows) this is a no-op.
 Arrow's buffers (Parquet pages above all) come from pyarrow's C++ default pool, which it
 picks once, from ``ARROW_DEFAULT_MEMORY_POOL``, when it first allocates. Its default,
 mimalloc, kept more memory with every shard a build wrote: peak RSS 190 -> 222 MB from 6
-to 60 frames, against 171 -> 181 MB on the system allocator
+to 60 frames, against 171 -> 178 MB on the system allocator
 (``benchmarks/bench_build_rss.py``). :func:`arrow_on_system_allocator` picks the latter.
 """
 

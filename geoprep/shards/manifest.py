@@ -6,7 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_text
@@ -17,17 +17,11 @@ MANIFEST_VERSION = 1
 _TYPES = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
 
 
-def sha256_stream(f: BinaryIO) -> str:
-    """Hex sha256 of an open binary file from its position to the end
-    (``hashlib.file_digest``: one reused buffer, where reading fresh 4 MiB blocks cost
-    ~30% more on top of the hash)."""
-    return hashlib.file_digest(f, "sha256").hexdigest()
-
-
 def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file."""
+    """Hex sha256 of a file (``hashlib.file_digest``: one reused buffer, where reading
+    fresh 4 MiB blocks cost ~30% more on top of the hash)."""
     with open(path, "rb") as f:
-        return sha256_stream(f)
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _is(value: Any, kind: str) -> bool:

@@ -219,7 +219,7 @@ def _candidates(contexts: dict[str, DriveContext], mode: Mode) -> list[Sample]:
     out = []
     for ctx in contexts.values():
         for side in SIDES:
-            for frame in sorted(ctx.frames[side] & (ctx.scans | ctx.depth_maps[side])):
+            for frame in sorted(ctx.frames[side]):
                 sample = Sample(ctx.drive.date, ctx.drive.name, frame, side)
                 if _missing_source(ctx, sample, mode) is None:
                     out.append(sample)
