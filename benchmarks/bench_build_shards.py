@@ -1,36 +1,44 @@
 """build-shards throughput on synthetic drives against a plain read-then-write bound.
 
 Builds a synthetic workdir (``--drives`` drives of ``--frames`` frames at ``--size``,
-gravity, truth masks), and a second workdir where ``geoprep depth`` ran first, built
+gravity, truth masks; ``--copies N`` hard-links every drive N times under new numbers)
+and, without ``--copies``, a second workdir where ``geoprep depth`` ran first, built
 from a copy of the raw tree without its scans (the maps then stand in for them). For each
-variant it times, alternately and ``--repeat`` times on the same samples (page cache
-warm for both after the first round, nothing left to write back before each):
+variant it times, alternately and ``--repeat`` times on the same samples (input in the
+page cache after the first round, nothing left to write back before each):
   plain         read every input file a record reads (4 images, the mask, and the scan
                 or, in the depth variant, the depth PNG), each time a record reads it,
                 and write their bytes into one output file; one process, no decoding,
-                no checks, no fsync (the goal's bound: page-cache speed); again with an
-                fsync at the end (on disk, as durable as the build's shards), and with
-                a sha256 of the output as well (what the build's checksums add)
+                no checks, no fsync (the goal's bound); again to disk, as the build
+                writes a shard (write-back started every 4 MB while copying, fsync at
+                the end), and to disk with a sha256 of the output too
   build-shards  ``run_build_shards`` end to end (planning, --workers pool, native PNG
-                copy, mode both, Parquet, fsync, sha256, manifest)
+                copy, mode both, Parquet, sha256, write-back, fsync, manifest)
 and prints samples/s, input MB/s (the records' input bytes per second; the build reads
 an image once per window, plain once per use), the build's output MB/s, CPU ms per
-sample (this process and its pool workers) and the ratio of samples/s build/plain
-(goal >= 0.5), best against best and per round (less exposed to the machine's load
-changing between the two). Then, per variant, the build's per-stage ms/sample
-(every shard written inline in this process, each stage timed where the worker calls
-it; see ``build_stages.py``) and the planning time. The machine's load average is
-printed before and after: other jobs on the cores skew both rows, so read best-of.
+sample (this process and its pool workers) and the ratio of samples/s build/plain for
+each plain row (goal >= 0.5 against plain read+write), best against best and per round
+(less exposed to the machine's load changing between the two). Then, per variant, the
+build's per-stage ms/sample (every shard written inline in this process, each stage
+timed where the worker calls it; see ``build_stages.py``) and the planning time. The
+machine's load average is printed before and after: other jobs on the cores skew both
+rows, so read best-of.
+
+Scale: the default set (152 samples, 540 MB of plain output) fits in the page cache
+(and the disk's write cache), so the plain copy never waits for the disk, while a real
+build (KITTI raw is 175 GB) cannot avoid it. ``--copies 21`` (3192 samples, 11 GB of
+plain output) measures that regime: there the plain copy runs at the disk's sustained
+speed (~700 MB/s on the project's VM, as the issue quotes).
 Usage:
   python benchmarks/bench_build_shards.py [--drives 2] [--frames 40] [--size 1242x375]
-      [--workers 2] [--repeat 5] [--samples-per-shard 8] [--keep DIR]
-``--keep DIR`` generates the synthetic workdirs in DIR once and reuses them.
+      [--copies 1] [--workers 2] [--repeat 5] [--samples-per-shard 8] [--keep DIR]
+``--keep DIR`` generates the synthetic workdirs in a subfolder of DIR named for the
+data's options once, and reuses them.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import resource
 import shutil
@@ -47,7 +55,9 @@ from geoprep.shards.allocator import arrow_on_system_allocator  # noqa: E402
 arrow_on_system_allocator()  # as the command line does, before pyarrow loads
 
 from build_stages import stage_timings  # noqa: E402  (the script's folder is on sys.path)
+from geoprep.io.writeback import WritebackFile  # noqa: E402
 from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
+from geoprep.stages.gravity import run_gravity  # noqa: E402
 from geoprep.stages.shards import (  # noqa: E402
     BuildPlan,
     ShardOptions,
@@ -66,21 +76,20 @@ def input_paths(plan: BuildPlan) -> list[list[str]]:
             for shard in plan.shards for job in shard.samples]
 
 
-def plain_copy(samples: list[list[str]], out: Path, fsync: bool = False,
+def plain_copy(samples: list[list[str]], out: Path, to_disk: bool = False,
                sha256: bool = False) -> int:
     """Read each sample's input files and write their bytes to ``out``; bytes written.
-    ``fsync``: fsync ``out`` at the end (on disk, as the build's shards are);
-    ``sha256``: also hash what is written."""
-    written, digest = 0, hashlib.sha256()
-    with open(out, "wb") as f:
+
+    ``to_disk``: write as the build writes its shards (a :class:`WritebackFile`, so the
+    disk writes while the copy goes on, and an fsync at the end); ``sha256``: also hash
+    what is written, as the build does."""
+    written = 0
+    with WritebackFile(out, sha256=sha256) if to_disk else open(out, "wb") as f:
         for paths in samples:
             for path in paths:
                 with open(path, "rb") as src:
-                    data = src.read()
-                written += f.write(data)
-                if sha256:
-                    digest.update(data)
-        if fsync:
+                    written += f.write(src.read())
+        if to_disk:
             f.flush()
             os.fsync(f.fileno())
     return written
@@ -120,20 +129,40 @@ def timed(action, timing: Timing):
     return value
 
 
-def workdirs(root: Path, drives: int, frames: int, size: tuple[int, int]
-             ) -> tuple[Path, Path, Path, Path]:
-    """(raw, workdir, raw without scans, workdir with ``geoprep depth`` run) under
-    ``root``, made once."""
-    raw, work, with_depth = root / "raw", root / "work", root / "work_depth"
-    no_scans = root / "raw_no_scans"
-    if not (with_depth / "depth").exists() or not no_scans.exists():
+def workdirs(root: Path, drives: int, frames: int, size: tuple[int, int], copies: int
+             ) -> tuple[Path, Path]:
+    """(raw, workdir) under ``root``, made once: ``drives`` synthetic drives, each also
+    hard-linked ``copies - 1`` times under new drive numbers (raw files and masks; the
+    gravity table is recomputed), so a build can outgrow the page cache while the input
+    stays as small as the synthetic drives."""
+    raw, work = root / "raw", root / "work"
+    if not (work / "gravity.parquet").exists():
         shutil.rmtree(root, ignore_errors=True)
         synth_workdir(root, frames=frames, drives=tuple(range(1, drives + 1)), size=size)
+        originals = sorted(raw.glob("*/*_sync"))
+        for copy in range(1, copies):
+            for number, drive in enumerate(originals, start=1 + copy * len(originals)):
+                name = f"{drive.parent.name}_drive_{number:04d}_sync"
+                shutil.copytree(drive, drive.parent / name, copy_function=os.link)
+                shutil.copytree(work / "masks" / drive.name, work / "masks" / name,
+                                copy_function=os.link)
+        if copies > 1:
+            run_gravity(raw, work, progress=False)
+    return raw, work
+
+
+def depth_workdirs(root: Path, raw: Path, work: Path) -> tuple[Path, Path]:
+    """(raw without scans, workdir with ``geoprep depth`` run) under ``root``, made once
+    from ``raw`` and ``work``."""
+    no_scans, with_depth = root / "raw_no_scans", root / "work_depth"
+    if not (with_depth / "depth").exists() or not no_scans.exists():
+        shutil.rmtree(with_depth, ignore_errors=True)
+        shutil.rmtree(no_scans, ignore_errors=True)
         shutil.copytree(work, with_depth)
         run_depth(raw, with_depth, DepthOptions(cameras=(2, 3)), progress=False)
         shutil.copytree(raw, no_scans, ignore=shutil.ignore_patterns("*.bin"),
                         copy_function=os.link)
-    return raw, work, no_scans, with_depth
+    return no_scans, with_depth
 
 
 def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int,
@@ -143,7 +172,7 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
     plan = plan_build(raw, work, options)
     planning = time.perf_counter() - start
     samples = input_paths(plan)
-    plain, synced, durable, build = Timing(), Timing(), Timing(), Timing()
+    plain, on_disk, hashed, build = Timing(), Timing(), Timing(), Timing()
     out = scratch / "plain.bin"
     for _ in range(repeat):
         # every copy and build writes new files, as the first round does: truncating the
@@ -152,31 +181,30 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
         out.unlink(missing_ok=True)
         read = timed(lambda: plain_copy(samples, out), plain)
         out.unlink()
-        timed(lambda: plain_copy(samples, out, fsync=True), synced)
+        timed(lambda: plain_copy(samples, out, to_disk=True), on_disk)
         out.unlink()
-        timed(lambda: plain_copy(samples, out, fsync=True, sha256=True), durable)
+        timed(lambda: plain_copy(samples, out, to_disk=True, sha256=True), hashed)
         shutil.rmtree(work / "shards", ignore_errors=True)
         summary = timed(lambda: run_build_shards(raw, work, options, progress=False,
                                                  command="bench"), build)
     n = len(samples)
     assert summary.samples == n, (summary.samples, n)
     print(f"{name}: {n} samples, {read / MB / n:.2f} MB read per sample, {plan.depth_source}")
-    rows = (("plain read+write", plain, read), ("  + fsync", synced, read),
-            ("  + fsync, sha256", durable, read), ("build-shards", build, summary.bytes))
+    rows = (("plain read+write", plain, read), ("plain, to disk", on_disk, read),
+            ("  + sha256", hashed, read), ("build-shards", build, summary.bytes))
     for label, t, out in rows:
         print(f"  {label:17s}: {n / t.seconds:7.1f} samples/s  in {read / MB / t.seconds:7.1f} "
               f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample"
               f"  (rounds: {' '.join(f'{n / r:.0f}' for r in t.rounds)})")
-    ratio = plain.seconds / build.seconds
-    verdict = "met" if ratio >= GOAL else "not met"
-    per_round = sorted(p / b for p, b in zip(plain.rounds, build.rounds))
-    print(f"  ratio build/plain {ratio:.2f} (goal >= {GOAL}: {verdict}); per round (the "
-          f"two timed back to back) min {per_round[0]:.2f}, median "
-          f"{per_round[len(per_round) // 2]:.2f}, max {per_round[-1]:.2f}")
-    print(f"  CPU time ratio "
-          f"{plain.cpu / build.cpu:.2f}; build/(plain + fsync) "
-          f"{synced.seconds / build.seconds:.2f}; build/(plain + fsync, sha256) "
-          f"{durable.seconds / build.seconds:.2f}")
+    for label, bound in (("plain read+write", plain), ("plain, to disk", on_disk),
+                         ("plain, to disk + sha256", hashed)):
+        ratio = bound.seconds / build.seconds
+        per_round = sorted(p / b for p, b in zip(bound.rounds, build.rounds))
+        verdict = f" (goal >= {GOAL}: {'met' if ratio >= GOAL else 'not met'})" \
+            if bound is plain else ""
+        print(f"  build / {label}: {ratio:.2f}{verdict}; per round (timed back to back) min "
+              f"{per_round[0]:.2f}, median {per_round[len(per_round) // 2]:.2f}, max "
+              f"{per_round[-1]:.2f}")
     stages = stage_timings(plan.shards)
     wall, cpu = stages.pop("total")
     print(f"  per stage, inline, ms/sample wall / CPU (planning {1e3 * planning / n:.2f} wall; "
@@ -194,23 +222,28 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--samples-per-shard", type=int, default=8)
+    parser.add_argument("--copies", type=int, default=1,
+                        help="hard-linked copies of each drive (a dataset-scale run)")
     parser.add_argument("--keep", type=Path, help="folder to keep the synthetic data in")
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
     options = ShardOptions(samples_per_shard=args.samples_per_shard, workers=args.workers,
                            val_fraction=0.0)
     print(f"load average {os.getloadavg()} on {os.cpu_count()} cores; {args.drives} drives x "
-          f"{args.frames} frames {args.size}, mode both, native PNG copy, Parquet, "
+          f"{args.frames} frames {args.size} x {args.copies} copies, mode both, native PNG copy, Parquet, "
           f"{args.samples_per_shard} samples/shard, workers={args.workers} (plain: 1 process), "
           f"best of {args.repeat}")
     with tempfile.TemporaryDirectory() as tmp:
-        root = args.keep or Path(tmp) / "data"
-        raw, work, no_scans, with_depth = workdirs(root, args.drives, args.frames, size)
+        root = (args.keep or Path(tmp)) / (f"{args.drives}x{args.frames}-{args.size}"
+                                           f"-copies{args.copies}")
+        raw, work = workdirs(root, args.drives, args.frames, size, args.copies)
         compare("inline depth", raw, work, options, args.repeat, Path(tmp))
-        compare("depth maps of geoprep depth, scans absent", no_scans, with_depth, options,
-                args.repeat, Path(tmp))
-        for folder in (work, with_depth):
-            shutil.rmtree(folder / "shards", ignore_errors=True)
+        shutil.rmtree(work / "shards", ignore_errors=True)
+        if args.copies == 1:
+            no_scans, with_depth = depth_workdirs(root, raw, work)
+            compare("depth maps of geoprep depth, scans absent", no_scans, with_depth,
+                    options, args.repeat, Path(tmp))
+            shutil.rmtree(with_depth / "shards", ignore_errors=True)
     print(f"load average {os.getloadavg()}")
 
 

@@ -7,8 +7,6 @@ never held in memory whole. Equal inputs give byte-identical files.
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 from pathlib import Path
 from typing import Literal
@@ -18,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from geoprep.io.writeback import WritebackFile
 from geoprep.shards.schema import (
     KEY_RECORD_SCHEMA,
     NULL_FREE,
@@ -67,38 +66,14 @@ def _parquet_options(schema: pa.Schema) -> dict:
             "data_page_size": 1 << 20, "store_schema": True}
 
 
-class _HashingFile(io.RawIOBase):
-    """A write-only binary file that keeps the sha256 of everything written to it.
-
-    Parquet is written front to back, so the digest at close is the file's: no read-back
-    of the shard (which cost ~0.15 ms a sample from the page cache, on top of the hash).
-    """
-
-    def __init__(self, path: Path):
-        super().__init__()
-        self._file = open(path, "wb", buffering=0)
-        self._sha256 = hashlib.sha256()
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, data) -> int:
-        self._sha256.update(data)
-        return self._file.write(data)
-
-    def close(self) -> None:
-        self._file.close()
-        super().close()
-
-    def hexdigest(self) -> str:
-        return self._sha256.hexdigest()
-
-
 class ParquetShard:
     """Append record batches to one Parquet file (one row group per batch)."""
 
     def __init__(self, path: Path, schema: pa.Schema):
-        self._sink = _HashingFile(path)
+        # hashed while written: Parquet is written front to back, so no read-back (which
+        # cost ~0.15 ms a sample); its write-back overlaps the encoding (the fsync before
+        # the rename had idled a core for ~0.7 ms a sample, 2 workers on 2 cores)
+        self._sink = WritebackFile(path, sha256=True)
         self._writer = pq.ParquetWriter(self._sink, schema, **_parquet_options(schema))
 
     def write(self, table: pa.Table) -> None:

@@ -1,0 +1,76 @@
+"""A write-only file that hashes what it writes and starts its disk write-back early.
+
+Writing a large file and then fsyncing it leaves the disk idle while the file is
+produced and the writer idle while the disk catches up. :class:`WritebackFile` starts a
+background ``fdatasync`` every :data:`WRITEBACK_BYTES`, so the disk writes while the
+producer (the Parquet encoder) still works, and a final fsync waits only for the tail.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import threading
+from pathlib import Path
+
+WRITEBACK_BYTES = 4 << 20
+"""Bytes written between two background ``fdatasync`` calls."""
+
+_sync_data = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
+
+
+class WritebackFile(io.RawIOBase):
+    """A new file at ``path``, written front to back (a sink for ``pyarrow.parquet``).
+
+    Every ``WRITEBACK_BYTES`` written, a daemon thread ``fdatasync``s what is there,
+    unless the previous one still runs; :meth:`close` waits for it. Durability still
+    needs an fsync after the last write (:func:`geoprep.io.atomic.atomic_path` does it).
+    ``sha256``: keep the sha256 of everything written (:meth:`hexdigest`), so the file
+    need not be read back to checksum it.
+    """
+
+    def __init__(self, path: str | Path, sha256: bool = False):
+        super().__init__()
+        self._file = open(path, "wb")  # buffered: a write writes all its bytes, or raises
+        self._sha256 = hashlib.sha256() if sha256 else None
+        self._unsynced = 0
+        self._writeback: threading.Thread | None = None
+
+    def writable(self) -> bool:
+        return True
+
+    def fileno(self) -> int:
+        return self._file.fileno()
+
+    def write(self, data) -> int:
+        if self._sha256 is not None:
+            self._sha256.update(data)
+        written = self._file.write(data)
+        self._unsynced += written
+        if self._unsynced >= WRITEBACK_BYTES and not (self._writeback
+                                                      and self._writeback.is_alive()):
+            self._unsynced = 0
+            self._file.flush()
+            self._writeback = threading.Thread(target=_sync_data, args=(self.fileno(),),
+                                               daemon=True)
+            self._writeback.start()
+        return written
+
+    def flush(self) -> None:
+        if not self._file.closed:  # IOBase.close flushes after the file is closed
+            self._file.flush()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        if self._writeback is not None:
+            self._writeback.join()
+        self._file.close()
+        super().close()
+
+    def hexdigest(self) -> str:
+        """Hex sha256 of every byte written (the file's, once closed)."""
+        if self._sha256 is None:
+            raise ValueError("WritebackFile opened without sha256")
+        return self._sha256.hexdigest()
