@@ -2,7 +2,7 @@
 
 Builds a synthetic workdir (``--drives`` drives of ``--frames`` frames at ``--size``,
 gravity, truth masks; ``--copies N`` hard-links every drive N times under new numbers)
-and, without ``--copies``, a second workdir where ``geoprep depth`` ran first, built
+and, with ``--copies 1``, a second workdir where ``geoprep depth`` ran first, built
 from a copy of the raw tree without its scans (the maps then stand in for them). For each
 variant it times, alternately and ``--repeat`` times on the same samples (input in the
 page cache after the first round, nothing left to write back before each):
@@ -24,14 +24,16 @@ timed where the worker calls it; see ``build_stages.py``) and the planning time.
 machine's load average is printed before and after: other jobs on the cores skew both
 rows, so read best-of.
 
-Scale: the default set (152 samples, 540 MB of plain output) fits in the page cache
-(and the disk's write cache), so the plain copy never waits for the disk, while a real
-build (KITTI raw is 175 GB) cannot avoid it. ``--copies 21`` (3192 samples, 11 GB of
-plain output) measures that regime: there the plain copy runs at the disk's sustained
-speed (~700 MB/s on the project's VM, as the issue quotes).
+Scale: a real build cannot keep its output in the page cache (KITTI raw is 175 GB), so
+neither may the bound. By default each drive is hard-linked 21 times (3192 samples,
+11 GB of plain output, 5 GB of shards; ~6 min): the plain copy then runs at the disk's
+sustained speed (~700-950 MB/s on the project's VM; the issue quotes ~700). With
+``--copies 1`` (152 samples, 540 MB; ~1.5 min) the plain copy never leaves the page
+cache (2.6-2.8 GB/s), which no durable build of that output can match; that run also
+times the depth-map variant.
 Usage:
   python benchmarks/bench_build_shards.py [--drives 2] [--frames 40] [--size 1242x375]
-      [--copies 1] [--workers 2] [--repeat 5] [--samples-per-shard 8] [--keep DIR]
+      [--copies 21] [--workers 2] [--repeat 3] [--samples-per-shard 8] [--keep DIR]
 ``--keep DIR`` generates the synthetic workdirs in a subfolder of DIR named for the
 data's options once, and reuses them.
 """
@@ -220,10 +222,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--size", default="1242x375")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--samples-per-shard", type=int, default=8)
-    parser.add_argument("--copies", type=int, default=1,
-                        help="hard-linked copies of each drive (a dataset-scale run)")
+    parser.add_argument("--copies", type=int, default=21,
+                        help="hard-linked copies of each drive: 21 makes 3192 samples, 11 GB "
+                             "of plain output (past the page cache); 1, a quick run that "
+                             "fits in it, plus the depth-map variant")
     parser.add_argument("--keep", type=Path, help="folder to keep the synthetic data in")
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
