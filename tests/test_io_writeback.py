@@ -57,3 +57,19 @@ def test_without_sha256_there_is_no_digest(tmp_path):
     assert (tmp_path / "x").read_bytes() == b"abc"
     with pytest.raises(ValueError, match="without sha256"):
         sink.hexdigest()
+
+
+def test_a_failing_background_sync_loses_no_bytes_and_is_left_to_the_final_fsync(
+        tmp_path, monkeypatch):
+    def refuse(fd: int) -> None:
+        raise OSError(22, "sync not supported")
+    monkeypatch.setattr(writeback, "WRITEBACK_BYTES", 1 << 10)
+    monkeypatch.setattr(writeback, "_sync_data", refuse)
+    errors: list = []
+    monkeypatch.setattr("threading.excepthook", errors.append)
+    sink = WritebackFile(tmp_path / "x", sha256=True)
+    data = np.random.default_rng(0).bytes(10_000)
+    for start in range(0, len(data), 1000):
+        sink.write(data[start:start + 1000])
+    sink.close()
+    assert (tmp_path / "x").read_bytes() == data and not errors

@@ -20,6 +20,16 @@ WRITEBACK_BYTES = 4 << 20
 _sync_data = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
 
 
+def _start_writeback(fd: int) -> None:
+    """Write back ``fd``'s dirty pages (background thread). An error is left to the
+    final fsync, which raises it in the writer's thread (a file system that cannot
+    sync at all fails there)."""
+    try:
+        _sync_data(fd)
+    except OSError:
+        pass
+
+
 class WritebackFile(io.RawIOBase):
     """A new file at ``path``, written front to back (a sink for ``pyarrow.parquet``).
 
@@ -52,7 +62,7 @@ class WritebackFile(io.RawIOBase):
                                                       and self._writeback.is_alive()):
             self._unsynced = 0
             self._file.flush()
-            self._writeback = threading.Thread(target=_sync_data, args=(self.fileno(),),
+            self._writeback = threading.Thread(target=_start_writeback, args=(self.fileno(),),
                                                daemon=True)
             self._writeback.start()
         return written
