@@ -58,6 +58,7 @@ arrow_on_system_allocator()  # as the command line does, before pyarrow loads
 
 from build_stages import stage_timings  # noqa: E402  (the script's folder is on sys.path)
 from geoprep.io.writeback import WritebackFile  # noqa: E402
+from geoprep.kitti.discovery import find_drives  # noqa: E402
 from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
 from geoprep.stages.gravity import run_gravity  # noqa: E402
 from geoprep.stages.shards import (  # noqa: E402
@@ -138,14 +139,17 @@ def workdirs(root: Path, drives: int, frames: int, size: tuple[int, int], copies
     gravity table is recomputed), so a build can outgrow the page cache while the input
     stays as small as the synthetic drives."""
     raw, work = root / "raw", root / "work"
-    if not (work / "gravity.parquet").exists():
+    complete = (work / "gravity.parquet").exists() and len(find_drives(raw)) == drives * copies
+    if not complete:
         shutil.rmtree(root, ignore_errors=True)
         synth_workdir(root, frames=frames, drives=tuple(range(1, drives + 1)), size=size)
-        originals = sorted(raw.glob("*/*_sync"))
+        originals = find_drives(raw)  # the synthetic drives (not raw/truth/)
+        if copies > 1:  # the table is rewritten last, so its presence means complete
+            (work / "gravity.parquet").unlink()
         for copy in range(1, copies):
             for number, drive in enumerate(originals, start=1 + copy * len(originals)):
-                name = f"{drive.parent.name}_drive_{number:04d}_sync"
-                shutil.copytree(drive, drive.parent / name, copy_function=os.link)
+                name = f"{drive.date}_drive_{number:04d}_sync"
+                shutil.copytree(drive.path, drive.date_dir / name, copy_function=os.link)
                 shutil.copytree(work / "masks" / drive.name, work / "masks" / name,
                                 copy_function=os.link)
         if copies > 1:
@@ -157,13 +161,15 @@ def depth_workdirs(root: Path, raw: Path, work: Path) -> tuple[Path, Path]:
     """(raw without scans, workdir with ``geoprep depth`` run) under ``root``, made once
     from ``raw`` and ``work``."""
     no_scans, with_depth = root / "raw_no_scans", root / "work_depth"
-    if not (with_depth / "depth").exists() or not no_scans.exists():
-        shutil.rmtree(with_depth, ignore_errors=True)
-        shutil.rmtree(no_scans, ignore_errors=True)
+    if not no_scans.exists():  # made last, under a temporary name: it means complete
+        partial = root / "raw_no_scans.partial"
+        for folder in (with_depth, partial):
+            shutil.rmtree(folder, ignore_errors=True)
         shutil.copytree(work, with_depth)
         run_depth(raw, with_depth, DepthOptions(cameras=(2, 3)), progress=False)
-        shutil.copytree(raw, no_scans, ignore=shutil.ignore_patterns("*.bin"),
+        shutil.copytree(raw, partial, ignore=shutil.ignore_patterns("*.bin"),
                         copy_function=os.link)
+        partial.rename(no_scans)
     return no_scans, with_depth
 
 

@@ -15,7 +15,7 @@ import pytest
 from geoprep.errors import GeoprepError
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import relative_camera_poses
-from geoprep.io.depth_png import read_depth_png
+from geoprep.io.depth_png import read_depth_units
 from geoprep.kitti.calib import load_calibration
 from geoprep.kitti.splits import Sample
 from geoprep.shards.codec import decode_image, decode_mask
@@ -99,8 +99,7 @@ def test_every_field_equals_its_source(built):
         assert r["image_size"] == r["depth_size"] == list(calib.camera(camera).S_rect)
         assert r["baseline_m"] == calib.baseline_m
         assert r["gravity_cam"] == gravity[(r["drive"], f)]
-        units = (read_depth_png(depth_png_path(depth_work, r["drive"], camera, f))
-                 * 256).round().astype(np.uint16).ravel()
+        units = read_depth_units(depth_png_path(depth_work, r["drive"], camera, f)).ravel()
         assert units.any()
         np.testing.assert_array_equal(r["depth_index"], np.flatnonzero(units))
         np.testing.assert_array_equal(r["depth_value"], units[units > 0])
@@ -133,15 +132,22 @@ def test_manifest_lists_every_shard_and_drives_are_interleaved(built):
             assert len(set(first.column("drive").to_pylist())) > 1, split
 
 
-def test_depth_maps_stand_in_for_absent_scans_with_identical_shards(built, tmp_path):
-    """Where geoprep depth ran, scans are still projected (faster than reading the maps);
-    a raw tree without its scans builds from the maps, byte-identical."""
+def _without_scans(built, tmp_path: Path) -> tuple[Path, Path]:
+    """(raw tree without its .bin scans, workdir with the depth maps of geoprep depth)."""
     raw, work, depth_work = built
     other = tmp_path / "work"
     shutil.copytree(work, other, ignore=shutil.ignore_patterns("shards"))
     shutil.copytree(depth_work / "depth", other / "depth")
     no_scans = tmp_path / "raw"
     shutil.copytree(raw, no_scans, ignore=shutil.ignore_patterns("*.bin"))
+    return no_scans, other
+
+
+def test_depth_maps_stand_in_for_absent_scans_with_identical_shards(built, tmp_path):
+    """Where geoprep depth ran, scans are still projected (faster than reading the maps);
+    a raw tree without its scans builds from the maps, byte-identical."""
+    work = built[1]
+    no_scans, other = _without_scans(built, tmp_path)
     summary = run_build_shards(no_scans, other, OPTIONS, progress=False, command="test")
     assert "where the scan is absent" in read_manifest(other / "shards")["provenance"]["depth"]
     assert summary.samples == len(_records(work)) and not summary.skipped
@@ -159,6 +165,27 @@ def test_depth_maps_stand_in_for_absent_scans_with_identical_shards(built, tmp_p
     with pytest.raises(GeoprepError, match="no Velodyne scan for frame"):
         run_build_shards(no_scans, bare, replace(OPTIONS, splits=(str(split),)),
                          progress=False, command="test")
+
+
+def test_a_bad_depth_map_standing_in_for_a_scan_is_named_and_skipped(built, tmp_path):
+    work = built[1]
+    no_scans, other = _without_scans(built, tmp_path)
+    drive = _records(work)[0]["drive"]
+    garbage = depth_png_path(other, drive, 2, 2)
+    garbage.write_bytes(b"not a png")
+    small = depth_png_path(other, drive, 3, 2)
+    cv2.imwrite(str(small), np.ones((4, 6), np.uint16))
+    from dataclasses import replace
+    with pytest.raises(GeoprepError, match="unreadable") as failed:
+        run_build_shards(no_scans, other, replace(OPTIONS, on_error="fail"), progress=False,
+                         command="test")
+    assert failed.value.path == garbage
+    summary = run_build_shards(no_scans, other, replace(OPTIONS, on_error="skip"),
+                               progress=False, command="test")
+    reasons = {(Path(s["path"]), s["sample"].split()[-1]): s["reason"] for s in summary.skipped}
+    assert "unreadable" in reasons[(garbage, "l")]
+    assert "is 6x4, the camera's image" in reasons[(small, "r")]
+    assert summary.samples == len(_records(work)) - 2
 
 
 def test_pool_build_is_byte_identical(built, tmp_path):

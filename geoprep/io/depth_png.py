@@ -29,8 +29,8 @@ def encode_depth_png(depth: np.ndarray) -> bytes:
     return data.tobytes()
 
 
-def read_depth_png(path: str | Path) -> np.ndarray:
-    """(H, W) float32 metres from a KITTI depth PNG (0 = no measurement).
+def read_depth_units(path: str | Path) -> np.ndarray:
+    """(H, W) uint16 KITTI units (depth * 256, 0 = no measurement) of a depth PNG.
 
     Raises:
         GeoprepError: missing, unreadable, or not a 16-bit single-channel PNG.
@@ -41,4 +41,13 @@ def read_depth_png(path: str | Path) -> np.ndarray:
     if image.dtype != np.uint16 or image.ndim != 2:
         raise GeoprepError(f"not a KITTI depth PNG (uint16, one channel): got {image.dtype} "
                            f"with shape {image.shape}", path)
-    return image.astype(np.float32) / np.float32(SCALE)
+    return image
+
+
+def read_depth_png(path: str | Path) -> np.ndarray:
+    """(H, W) float32 metres from a KITTI depth PNG (0 = no measurement).
+
+    Raises:
+        GeoprepError: as :func:`read_depth_units`.
+    """
+    return read_depth_units(path).astype(np.float32) / np.float32(SCALE)

@@ -14,12 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths_points
-from geoprep.io.depth_png import depth_to_uint16
+from geoprep.io.depth_png import depth_to_uint16, read_depth_units
 from geoprep.kitti.calib import CameraCalib
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.shards.codec import stored_image, stored_mask
@@ -88,9 +87,10 @@ Depth = tuple[np.ndarray, np.ndarray]
 
 def _png_depth(path: str, size: tuple[int, int]) -> Depth:
     width, height = size
-    units = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if units is None or units.dtype != np.uint16 or units.shape != (height, width):
-        raise GeoprepError(f"depth PNG unreadable or not uint16 {width}x{height}", path)
+    units = read_depth_units(path)
+    if units.shape != (height, width):
+        raise GeoprepError(f"depth PNG is {units.shape[1]}x{units.shape[0]}, the camera's "
+                           f"image {width}x{height}", path)
     flat = units.ravel()
     index = np.flatnonzero(flat != 0)  # on bool: ~4x faster than on uint16 here
     return index.astype(np.uint32), flat[index]
