@@ -35,20 +35,20 @@ def small_model(path: Path) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--model", default=None, help="an ONNX file or `demo` (the bundled one)")
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--threads", type=int, default=0)
     args = parser.parse_args()
 
+    from geoprep.models import model_path
     from geoprep.segment.model import load_model
     from geoprep.segment.preprocess import pad_to_multiple, to_input
     from geoprep.stages.segment import SegmentOptions, run_segment
     from geoprep.stages.synth import run_synth
 
     work = Path(tempfile.mkdtemp())
-    if args.model is None:
-        args.model = small_model(work / "small.onnx")
+    args.model = small_model(work / "small.onnx") if args.model is None else model_path(args.model)
     synth = run_synth(work / "raw", frames=args.frames, seed=11, progress=False)
     model = load_model(args.model, threads=args.threads)
     images = [cv2.imread(str(p)) for p in sorted((synth.drive_dir / "image_02/data").glob("*.png"))]

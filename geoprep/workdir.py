@@ -11,6 +11,7 @@ from pathlib import Path
 
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_text
+from geoprep.log import logger
 
 DEFAULT_WORKDIR = Path("geoprep-work")
 RECORD = "geoprep.json"
@@ -20,7 +21,9 @@ RECORD_VERSION = 1
 def workdir_path(workdir: str | Path | None) -> Path:
     """The workdir to use: the argument, else ``$GEOPREP_WORKDIR``, else ``./geoprep-work``."""
     chosen = workdir or os.environ.get("GEOPREP_WORKDIR") or DEFAULT_WORKDIR
-    return Path(chosen).expanduser().resolve()
+    path = Path(chosen).expanduser().resolve()
+    logger.debug("workdir %s", path)
+    return path
 
 
 def read_record(workdir: Path) -> dict:
@@ -57,4 +60,5 @@ def resolve_raw_root(raw: Path | None, workdir: Path) -> Path:
     if recorded is None:
         raise GeoprepError("no KITTI raw root given and none recorded in this workdir: pass RAW "
                            "or run `geoprep gravity RAW` first", workdir / RECORD)
+    logger.info("raw root %s (recorded in %s)", recorded, workdir / RECORD)
     return Path(recorded)

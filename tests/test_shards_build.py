@@ -296,9 +296,9 @@ def test_missing_stage_outputs_name_the_command(built, tmp_path):
     raw, work, _ = built
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(GeoprepError, match="run `geoprep gravity`"):
+    with pytest.raises(GeoprepError, match=f"run `geoprep gravity {raw} -w {empty}`"):
         run_build_shards(raw, empty, OPTIONS, progress=False)
     shutil.copy(work / "gravity.parquet", empty / "gravity.parquet")
     with pytest.raises(GeoprepError, match="no masks for .*drive_0001_sync image_02: run "
-                                           "`geoprep segment`"):
+                                           "`geoprep segment --camera 2 --model pspnet.onnx -w"):
         run_build_shards(raw, empty, OPTIONS, progress=False)

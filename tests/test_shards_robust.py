@@ -177,9 +177,10 @@ def test_bad_inputs_fail_with_a_clear_message_and_keep_finished_shards(fresh):
     with pytest.raises(GeoprepError) as info:
         run_build_shards(raw, work, OPTIONS, progress=False)
     message = str(info.value)
-    assert "mask missing: run `geoprep segment`" in message or "no gravity row" in message
+    assert (f"mask missing: run `geoprep segment --camera 3 --model pspnet.onnx -w {work}`" in message
+            or "no gravity row" in message and f"run `geoprep gravity {raw} -w {work}` again" in message)
     os.remove(work / GRAVITY_FILE)  # planning errors come first; now the worker ones
-    with pytest.raises(GeoprepError, match="run `geoprep gravity`"):
+    with pytest.raises(GeoprepError, match=f"run `geoprep gravity {raw} -w {work}` first"):
         run_build_shards(raw, work, OPTIONS, progress=False)
 
 

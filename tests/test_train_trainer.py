@@ -42,8 +42,11 @@ def test_short_stereo_sigl_run_lowers_the_loss_and_writes_every_artefact(tmp_pat
     assert {"photometric", "lr_consistency", "smoothness", "sigl", "sigl/0", "sigl/3", "samples_per_s"} <= set(steps[0])
     assert 0 < epochs[-1]["val/abs_rel"] and "val/a1" in epochs[-1]
     assert TrainConfig.from_json((out / "config.json").read_text()) == config(epochs=3)
-    for name in ("last.pt", "epoch_001.pt", "epoch_003.pt"):
-        assert load_checkpoint(out / "checkpoints" / name)["step"] in (4, 12)
+    # the newest keep_checkpoints (2) epoch checkpoints stay, and last.pt
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "epoch_002.pt", "epoch_003.pt", "last.pt"]
+    for name, step in (("last.pt", 12), ("epoch_002.pt", 8), ("epoch_003.pt", 12)):
+        assert load_checkpoint(out / "checkpoints" / name)["step"] == step
     curve = cv2.imread(str(out / "loss_curve.png"))
     assert curve is not None and curve.shape[2] == 3
     panel = cv2.imread(str(out / "qualitative" / "epoch_003.png"))

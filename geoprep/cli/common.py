@@ -6,13 +6,16 @@ Exit codes: 0 ok, 1 failed (bad input or a failed stage), 2 bad usage.
 from __future__ import annotations
 
 import functools
+import sys
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Callable, TypeVar
 
 import typer
 
+from geoprep import __version__
 from geoprep.errors import GeoprepError
+from geoprep.log import setup_logging
 
 app = typer.Typer(
     name="geoprep",
@@ -20,7 +23,7 @@ app = typer.Typer(
          "camera frame from OXTS, LiDAR depth ground truth, semantic masks, sharded "
          "training records, SIGL training and Eigen evaluation; synthetic KITTI drives "
          "with known truth for all of it. `geoprep demo` runs the whole chain.",
-    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+    add_completion=True, no_args_is_help=True, pretty_exceptions_enable=False,
     rich_markup_mode="markdown",
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -34,7 +37,8 @@ WorkdirOpt = Annotated[Path | None, typer.Option(
 RawArg = Annotated[Path | None, typer.Argument(
     help="KITTI raw root: a folder of date folders (2011_09_26/), one date folder, or one "
          "drive folder. Default: the root recorded in the workdir.", show_default=False)]
-QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+QuietOpt = Annotated[bool, typer.Option(
+    "--quiet", "-q", help="No progress bars (they are shown on a terminal only).")]
 
 
 class OnErrorChoice(str, Enum):
@@ -48,9 +52,38 @@ class CameraChoice(str, Enum):
     both = "both"
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"geoprep {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _group() -> None:
+def _group(
+    verbose: Annotated[int, typer.Option(
+        "--verbose", "-v", count=True, help="More log lines on stderr: -v info, -vv debug.")] = 0,
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_print_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
     """Staged CLIs over a shared --workdir; run `geoprep COMMAND --help` for each."""
+    setup_logging(verbose)
+
+
+def require_torch(command: str) -> None:
+    """Raise a one-line GeoprepError if torch is not installed (a data-only install)."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise GeoprepError(f"`geoprep {command}` needs torch, which this install lacks: pip "
+                           "install 'geoprep[train]' (keeps a torch you installed first, e.g. "
+                           "a CUDA build)") from None
+
+
+def show_progress(quiet: bool) -> bool:
+    """Progress bars unless --quiet, and only on a terminal: a log file or CI gets the
+    summaries without thousands of bar updates."""
+    return not quiet and sys.stderr.isatty()
 
 
 def handles_errors(command: F) -> F:

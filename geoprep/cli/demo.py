@@ -6,7 +6,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors, parse_size
+from geoprep.cli.common import (QuietOpt, WorkdirOpt, app, handles_errors, parse_size,
+                                require_torch, show_progress)
 from geoprep.errors import GeoprepError
 from geoprep.stages.demo_options import DemoOptions
 
@@ -46,13 +47,14 @@ def demo(
     category. The depth metrics are printed, not bounded: they depend on the budget (with
     the defaults, about 1.5 CPU minutes of training, AbsRel is about 0.3).
     """
+    require_torch("demo")
     from geoprep.stages.demo import format_summary, run_demo
     from geoprep.workdir import workdir_path
 
     options = DemoOptions(frames=frames, size=parse_size(size), seed=seed,
                           resize=parse_size(resize), steps=steps, batch_size=batch_size,
                           lr=DEFAULTS.lr)
-    summary = run_demo(workdir_path(workdir), options, progress=not quiet)
+    summary = run_demo(workdir_path(workdir), options, progress=show_progress(quiet))
     typer.echo(format_summary(summary))
     if not summary.passed:
         raise GeoprepError("the outputs do not match the synthetic truth (see above)")

@@ -8,8 +8,7 @@ from typing import Annotated
 import typer
 
 from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
-                            cameras_of,
-                            handles_errors)
+                                cameras_of, handles_errors, show_progress)
 
 @app.command()
 @handles_errors
@@ -81,7 +80,7 @@ def depth(
     if export_eval is not None:
         split_file, out = export_eval
         count, skipped = export(read_split(split_file), out, root, options,
-                                progress=not quiet)
+                                progress=show_progress(quiet))
         typer.echo(f"export-eval: {count} sample(s) of {split_file} -> {out}"
                    + (f"; skipped {len(skipped)}" if skipped else ""))
         for s in skipped[:10]:
@@ -92,6 +91,6 @@ def depth(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--frames") from None
     summary = run_depth(root, wd, options, frames=chosen,
-                        samples=read_split(split) if split else None, progress=not quiet)
+                        samples=read_split(split) if split else None, progress=show_progress(quiet))
     record_raw_root(wd, root)
     typer.echo(format_summary(summary))

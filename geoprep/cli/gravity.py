@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors
+from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
+                                handles_errors, show_progress)
 
 class MethodChoice(str, Enum):
     attitude = "attitude"
@@ -52,5 +53,5 @@ def gravity(
     wd = workdir_path(workdir)
     options = GravityOptions(method=method.value, lidar_stride=lidar_stride, preview=preview,
                              on_error=on_error.value, workers=workers)
-    summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=not quiet)
+    summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=show_progress(quiet))
     typer.echo(format_summary(summary))

@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 from enum import Enum
-
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
-                            cameras_of,
-                            handles_errors)
+                                cameras_of, handles_errors, show_progress)
 
 class FixedModeChoice(str, Enum):
     slide = "slide"
@@ -41,12 +38,15 @@ def parse_triple(text: str | None, name: str) -> tuple[float, float, float] | No
 @handles_errors
 def segment(
     raw: RawArg = None,
-    model: Annotated[Path, typer.Option(
+    model: Annotated[str, typer.Option(
+        metavar="ONNX|demo",
         help="Segmentation model, ONNX: one float32 input (N, 3, H, W) with fixed or "
              "dynamic H, W; output (N, C, h, w) logits or probabilities, h <= H, w <= W. "
-             "`pipelines/export_pspnet.py` exports PSPNet.", show_default=False)] = ...,
+             "`pipelines/export_pspnet.py` exports PSPNet. `demo` = the bundled demo "
+             "segmenter (trained on synthetic drives only).", show_default=False)] = ...,
     camera: Annotated[CameraChoice, typer.Option(
-        help="Which images: 2 (image_02), 3 (image_03) or both.")] = CameraChoice.left,
+        help="Which images: 2 (image_02), 3 (image_03) or both (what `build-shards` needs "
+             "for its default --mode both).")] = CameraChoice.both,
     batch: Annotated[int, typer.Option(min=1, help="Frames per session.run.")] = 4,
     threads: Annotated[int, typer.Option(
         min=0, help="onnxruntime intra-op threads; 0 = all cores.")] = 0,
@@ -101,6 +101,7 @@ def segment(
     4 object, 5 nature, 6 sky), 255 = void. Preprocessing is read from the model's
     metadata (written by geoprep's exporters); explicit flags override it.
     """
+    from geoprep.models import model_path
     from geoprep.stages.segment import SegmentOptions, format_summary, run_segment
     from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
 
@@ -111,11 +112,11 @@ def segment(
                  "mean": parse_triple(mean, "--mean"), "std": parse_triple(std, "--std"),
                  "pad_multiple": pad_multiple}
     options = SegmentOptions(
-        model=model, cameras=cameras_of(camera),
+        model=model_path(model), cameras=cameras_of(camera),
         batch=batch, threads=threads,
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
         overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
         preview=preview, force=force, on_error=on_error.value, io_workers=io_workers)
-    summary = run_segment(root, wd, options, progress=not quiet)
+    summary = run_segment(root, wd, options, progress=show_progress(quiet))
     record_raw_root(wd, root)
     typer.echo(format_summary(summary))

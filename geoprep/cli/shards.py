@@ -8,8 +8,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors,
-                            parse_size)
+from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
+                                handles_errors, parse_size, show_progress)
 
 
 class FormatChoice(str, Enum):
@@ -123,7 +123,7 @@ def build_shards(
         codec=image_codec.value if image_codec else None, val_fraction=val_fraction,
         workers=workers, scheduler=scheduler, on_error=on_error.value,
         allow_test_leakage=allow_test_leakage)
-    summary = run_build_shards(root, wd, options, progress=not quiet)
+    summary = run_build_shards(root, wd, options, progress=show_progress(quiet))
     record_raw_root(wd, root)
     typer.echo(format_summary(summary))
 
@@ -133,15 +133,18 @@ def build_shards(
 def verify(
     shards: Annotated[Path, typer.Argument(
         help="The shards folder holding manifest.json, e.g. `<workdir>/shards`.")],
+    as_json: Annotated[bool, typer.Option(
+        "--json", help="Print the report as one JSON object (ok, folder, files, records, "
+                       "problems, seconds) instead of the summary.")] = False,
 ) -> None:
     """Re-check a build: every shard's size and sha256 against the manifest, its schema
     and version, its record count, and that every record decodes (images, mask, depth).
 
     Exits 1 and lists each problem with its shard and record if anything is wrong.
     """
-    from geoprep.stages.verify import format_report, run_verify
+    from geoprep.stages.verify import format_report, report_json, run_verify
 
     report = run_verify(shards)
-    typer.echo(format_report(report))
+    typer.echo(report_json(report) if as_json else format_report(report))
     if not report.ok:
         raise typer.Exit(1)

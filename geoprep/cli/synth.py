@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import QuietOpt, app, handles_errors, parse_size
+from geoprep.cli.common import (QuietOpt, app, handles_errors, parse_size, show_progress)
 
 class LidarChoice(str, Enum):
     rolling = "rolling"
@@ -47,5 +47,5 @@ def synth(
     from geoprep.stages.synth import format_summary, run_synth
 
     summary = run_synth(out, frames=frames, size=parse_size(size), seed=seed, date=date,
-                        drive=drive, lidar=lidar.value, progress=not quiet)
+                        drive=drive, lidar=lidar.value, progress=show_progress(quiet))
     typer.echo(format_summary(summary))

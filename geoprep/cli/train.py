@@ -8,7 +8,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors
+from geoprep.cli.common import (QuietOpt, WorkdirOpt, app, handles_errors, require_torch,
+                                show_progress)
 
 ShardsArg = Annotated[Path | None, typer.Argument(
     help="Shards root (holding manifest.json). Default: `<workdir>/shards`.", show_default=False)]
@@ -88,7 +89,11 @@ def train(
     device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
     workers: Annotated[int, typer.Option(min=0, help="DataLoader worker processes.")] = 0,
     out: Annotated[Path | None, typer.Option(
-        help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
+        help="Run folder. Default: `<workdir>/runs/<mode>[-sigl]-seed<S>`, which "
+             "`geoprep evaluate <mode>[-sigl]-seed<S>` finds by name.", show_default=False)] = None,
+    keep_checkpoints: Annotated[int, typer.Option(
+        min=0, help="Epoch checkpoints (`epoch_NNN.pt`) to keep, the newest; `last.pt` is "
+                    "always kept.")] = 2,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     workdir: WorkdirOpt = None,
@@ -98,18 +103,22 @@ def train(
     val each epoch when there is one).
 
     Writes the run folder: config.json, steps.jsonl and epochs.jsonl, checkpoints/ (state
-    dicts: last.pt, epoch_NNN.pt), loss_curve.png and qualitative/ (Fig. 3 style). A run
+    dicts: last.pt, the newest --keep-checkpoints epoch_NNN.pt), loss_curve.png and
+    qualitative/ (Fig. 3 style). A run
     resumed with --resume continues exactly where its last checkpoint left it. Images
     must be stored at --width x --height (`geoprep build-shards --resize 640x192`).
 
     Examples:
 
-        geoprep train --mode stereo --epochs 10 --out runs/stereo-sigl
+        geoprep train --mode stereo --epochs 10 --out runs/stereo-sigl --keep-checkpoints 5
 
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
+    require_torch("train")
+    from geoprep.stages.runs import RUNS_DIR, run_name
     from geoprep.stages.train import run_train
     from geoprep.train.trainer import TrainConfig
+    from geoprep.workdir import workdir_path
 
     chosen = _names(categories)
     flat = _names(horizontal)
@@ -118,19 +127,25 @@ def train(
         vertical=tuple(c for c in chosen if c not in flat), category_weights=_weights(category_weight),
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
-        batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
-    run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
+        batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
+        keep_checkpoints=keep_checkpoints)
+    run = out or workdir_path(workdir) / RUNS_DIR / run_name(mode.value, sigl, seed)
     summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
-                        progress=not quiet)
+                        progress=show_progress(quiet))
     typer.echo("\n".join(summary.lines()))
 
 
 @app.command()
 @handles_errors
 def evaluate(
-    target: Annotated[Path, typer.Argument(help="A run folder (its checkpoints/last.pt) or a checkpoint file.")],
+    target: Annotated[Path | None, typer.Argument(
+        metavar="[RUN]", help="A run folder (its checkpoints/last.pt), a checkpoint file, or the "
+                              "name of a run in `<workdir>/runs` (as `geoprep train` prints it). "
+                              "Default: the run there trained last.", show_default=False)] = None,
     shards: ShardsArg = None,
-    split: Annotated[str, typer.Option(help="Manifest split to evaluate.")] = "test",
+    split: Annotated[str | None, typer.Option(
+        help="Manifest split to evaluate. Default: test if the shards have one, else val.",
+        show_default=False)] = None,
     cap: Annotated[list[float] | None, typer.Option(
         help="Depth cap (m), repeatable: --cap 80 --cap 50. Default 80.", show_default=False)] = None,
     crop: Annotated[CropChoice, typer.Option(help="Garg et al.'s crop, Eigen et al.'s, or none.")] = CropChoice.garg,
@@ -156,13 +171,18 @@ def evaluate(
 
     Examples:
 
-        geoprep evaluate runs/stereo-sigl-seed0 --cap 80 --cap 50
+        geoprep evaluate stereo-sigl-seed0 --cap 80 --cap 50
 
-        geoprep evaluate runs/mono-seed0/checkpoints/epoch_003.pt --split val --crop none
+        geoprep evaluate mono-seed0 --split val --crop none
+
+        geoprep evaluate runs/stereo-sigl/checkpoints/epoch_010.pt
     """
+    require_torch("evaluate")
     from geoprep.stages.evaluate import run_evaluate
+    from geoprep.stages.runs import find_run
+    from geoprep.workdir import workdir_path
 
-    summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
+    summary = run_evaluate(find_run(target, workdir_path(workdir)), _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
-                           pictures=pictures, device=device.value, progress=not quiet)
+                           pictures=pictures, device=device.value, progress=show_progress(quiet))
     typer.echo("\n".join(summary.lines()))

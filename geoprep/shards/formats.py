@@ -92,10 +92,16 @@ def _hdf5_dtype(kind: pa.DataType):
     if pa.types.is_binary(kind):
         return h5py.vlen_dtype(np.uint8), ()
     if pa.types.is_list(kind):
-        return h5py.vlen_dtype(kind.value_type.to_pandas_dtype()), ()
+        return h5py.vlen_dtype(_numpy_dtype(kind.value_type)), ()
     if pa.types.is_fixed_size_list(kind):
-        return kind.value_type.to_pandas_dtype(), (kind.list_size,)
-    return kind.to_pandas_dtype(), ()
+        return _numpy_dtype(kind.value_type), (kind.list_size,)
+    return _numpy_dtype(kind), ()
+
+
+def _numpy_dtype(kind: pa.DataType) -> np.dtype:
+    """The numpy dtype of a primitive Arrow type (``to_pandas_dtype`` would import pandas
+    on pyarrow < 17)."""
+    return pa.array([], type=kind).to_numpy(zero_copy_only=False).dtype
 
 
 def _leaf_types(schema: pa.Schema) -> dict[str, pa.DataType]:

@@ -82,9 +82,15 @@ def write_manifest(folder: Path, doc: dict) -> Path:
 
 
 def no_manifest(where: str | Path) -> GeoprepError:
-    """The error for a shards root without ``manifest.json`` (``where``: the missing file)."""
-    return GeoprepError("no manifest: run `geoprep build-shards` (the manifest is written "
-                        "last, so an unfinished build has none)", where)
+    """The error for a shards root without ``manifest.json`` (``where``: the missing file).
+    For a workdir's ``shards/`` folder it names the exact ``geoprep build-shards`` line."""
+    from geoprep.fix_commands import command
+
+    folder = Path(where).parent if "://" not in str(where) else None
+    fix = (command("build-shards", folder.parent) if folder is not None and folder.name == "shards"
+           else "geoprep build-shards")
+    return GeoprepError(f"no manifest: run `{fix}` (the manifest is written last, so an "
+                        "unfinished build has none)", where)
 
 
 def parse_manifest(text: str, where: str | Path) -> dict:

@@ -153,6 +153,8 @@ def resolve_shards(source: Location | Sequence[Location], split: str | Sequence[
                 raise GeoprepError("split= applies to a shards root with a manifest, not to "
                                    "shard files", name)
             out.append(ShardFile(fs, path, name, _format_of(name)))
+        elif "://" not in name and Path(name).name == "shards":  # a workdir's, not built yet
+            raise no_manifest(os.path.join(name, MANIFEST))
         else:
             raise GeoprepError("no such shard file or shards folder", name)
     return out

@@ -33,6 +33,7 @@ from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
+from geoprep.log import logger
 
 DEPTH_DIR = "depth"
 PREVIEW_DIR = "previews/depth"
@@ -285,6 +286,8 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
     started = time.perf_counter()
     _check_fingerprint(workdir, options)
     plan = plan_depth(raw_root, workdir, options, frames, samples)
+    for warning in plan.warnings:
+        logger.warning(warning)
     workers = options.workers or os.cpu_count() or 1
     results, failed = _execute(plan.jobs, workers, options.on_error, progress)
     skipped = plan.skipped + failed
@@ -425,6 +428,5 @@ def format_summary(summary: DepthSummary) -> str:
     if summary.missing_samples:
         lines.append(f"  {summary.missing_samples} split sample(s) have no scan under the raw "
                      "root")
-    lines += [f"  warning: {w}" for w in summary.warnings]
     lines += tail_lines(summary.previews, summary.skipped, "frame", summary.report)
     return "\n".join(lines)

@@ -21,6 +21,7 @@ from geoprep.evaluate.table import format_table
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
+from geoprep.shards.source import filesystem, read_manifest_at
 from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_checkpoint
 from geoprep.train.figures import qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
@@ -59,18 +60,36 @@ def load_model(checkpoint: Path, device: torch.device) -> tuple[DepthNet, TrainC
     return model.to(device).eval(), config
 
 
-def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[float, ...] = (80.0,),
+def default_split(shards: Path) -> str:
+    """The split ``geoprep evaluate`` takes without ``--split``: test if the manifest has
+    one, else val.
+
+    Raises:
+        GeoprepError: neither (lists the manifest's splits).
+    """
+    fs, root, name = filesystem(shards)
+    splits = read_manifest_at(fs, root, name)["splits"]
+    for split in ("test", "val"):
+        if split in splits:
+            return split
+    raise GeoprepError(f"no test or val split to evaluate; the manifest has "
+                       f"{', '.join(sorted(splits)) or 'none'}: pass --split NAME", shards)
+
+
+def run_evaluate(target: Path, shards: Path, split: str | None = None, caps: tuple[float, ...] = (80.0,),
                  crop: str = "garg", median_scaling: bool | None = None, out: Path | None = None,
                  batch_size: int = 4, pictures: int = 4, device: str = "cpu", progress: bool = True,
                  ) -> EvaluateSummary:
     """Evaluate the checkpoint of ``target`` (a run folder or a ``.pt``) on ``split``.
 
-    median_scaling None means: on for mono-trained runs, off for stereo (metric) ones.
+    split None means :func:`default_split`; median_scaling None means: on for mono-trained
+    runs, off for stereo (metric) ones.
 
     Raises:
         GeoprepError: a bad checkpoint, shards of another schema version, an unknown or
             empty split, or ground truth with no valid pixel anywhere.
     """
+    split = split or default_split(shards)
     checkpoint = checkpoint_of(Path(target))
     model, config = load_model(checkpoint, torch.device(device))
     scaling = config.mode == "mono" if median_scaling is None else median_scaling

@@ -35,6 +35,7 @@ from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import SIDES, Sample
+from geoprep.log import logger
 from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.formats import FORMATS, Format
 from geoprep.shards.manifest import MANIFEST, MANIFEST_VERSION, sha256_file, write_manifest
@@ -51,6 +52,7 @@ from geoprep.shards.records import Encoding, SampleJob, Source, relative
 from geoprep.shards.schema import SCHEMA_NAME, SCHEMA_VERSION, Codec, Mode
 from geoprep.shards.shard_job import ShardJob, ShardResult, SkippedSample, write_shard
 from geoprep.stages.depth import DepthOptions, depth_png_path
+from geoprep.fix_commands import command, segment_command
 from geoprep.stages.gravity import GRAVITY_FILE
 from geoprep.stages.segment import MASK_DIR, mask_path
 from geoprep.stages.summary_lines import skipped_lines
@@ -146,15 +148,16 @@ class BuildPlan:
     gravity_method: str = ""
 
 
-def read_gravity(workdir: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]], str]:
+def read_gravity(workdir: Path, raw_root: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]], str]:
     """(drive, frame) -> gravity_cam from ``<workdir>/gravity.parquet``, and its method.
 
     Raises:
-        GeoprepError: the file is missing (names ``geoprep gravity``) or unreadable.
+        GeoprepError: the file is missing (names ``geoprep gravity RAW_ROOT``) or unreadable.
     """
     path = workdir / GRAVITY_FILE
     if not path.exists():
-        raise GeoprepError("no gravity table: run `geoprep gravity` first", path)
+        raise GeoprepError(f"no gravity table: run `{command('gravity', workdir, raw_root)}` "
+                           "first", path)
     table = pq.read_table(path, columns=["drive", "frame", "gravity_cam", "method"])
     vectors = table.column("gravity_cam").combine_chunks().flatten().to_numpy().reshape(-1, 3)
     keys = zip(table.column("drive").to_pylist(), table.column("frame").to_pylist())
@@ -250,7 +253,7 @@ class _Planner:
                  contexts: dict[str, DriveContext], plan: BuildPlan):
         self.raw_root, self.workdir, self.options = raw_root, workdir, options
         self.contexts, self.plan = contexts, plan
-        self.gravity, self.gravity_method = read_gravity(workdir)
+        self.gravity, self.gravity_method = read_gravity(workdir, raw_root)
         self.checked_masks: set[tuple[str, int]] = set()
         self.motions: dict[tuple[str, int], ScanMotion | None] = {}  # both sides share one
         self.sources: dict[tuple[str, str, int], Source] = {}
@@ -290,18 +293,20 @@ class _Planner:
         mask = mask_path(self.workdir, sample.drive, camera, sample.frame)
         if (sample.drive, camera) not in self.checked_masks:
             if not mask.parent.is_dir():
-                raise GeoprepError(f"no masks for {sample.drive} image_0{camera}: run `geoprep "
-                                   "segment`", mask.parent)
+                raise GeoprepError(f"no masks for {sample.drive} image_0{camera}: run "
+                                   f"`{segment_command(self.workdir, camera)}`", mask.parent)
             self.checked_masks.add((sample.drive, camera))
         if not mask.exists():
-            self.reject(split, sample, mask, None, "mask missing: run `geoprep segment` (it "
-                        "resumes and writes only the missing masks)")
+            self.reject(split, sample, mask, None, "mask missing: run "
+                        f"`{segment_command(self.workdir, camera)}` (it resumes and writes only "
+                        "the missing masks)")
             return None
         gravity = self.gravity.get((sample.drive, sample.frame))
         if gravity is None:
             self.reject(split, sample, self.workdir / GRAVITY_FILE, None,
                         f"no gravity row for {sample.drive} frame {sample.frame}: run "
-                        "`geoprep gravity` again (or the frame's OXTS packet is bad)")
+                        f"`{command('gravity', self.workdir, self.raw_root)}` again (or the "
+                        "frame's OXTS packet is bad)")
             return None
         if sample.frame in ctx.motion.lost_frames:
             self.reject(split, sample, ctx.drive.sensor_file("oxts", sample.frame), None,
@@ -595,6 +600,8 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     """
     started = time.perf_counter()
     plan = plan_build(raw_root, workdir, options)
+    for warning in plan.warnings:
+        logger.warning(warning)
     folder = workdir / SHARDS_DIR
     (folder / MANIFEST).unlink(missing_ok=True)
     remove_stale(folder, plan.shards)
@@ -620,7 +627,6 @@ def format_summary(summary: BuildSummary) -> str:
              f"{summary.seconds:.1f} s ({rate:.1f} samples/s) -> {summary.folder}"]
     lines += [f"  {split}: {s['samples']} samples in {s['shards']} file(s), "
               f"{s['bytes'] / 2 ** 20:.1f} MiB" for split, s in summary.splits.items()]
-    lines += [f"  warning: {w}" for w in summary.warnings]
     lines += skipped_lines(summary.skipped, "sample")
     lines.append(f"  manifest {summary.manifest}")
     return "\n".join(lines)

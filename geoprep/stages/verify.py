@@ -8,8 +8,9 @@ native image and ascending, one value each). Problems are listed with shard and 
 
 from __future__ import annotations
 
+import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -120,3 +121,9 @@ def format_report(report: VerifyReport) -> str:
         return head + "\n  OK: checksums, schema and every record decode"
     return "\n".join([head, f"  {len(report.problems)} problem(s):"]
                      + [f"    {p}" for p in report.problems])
+
+
+def report_json(report: VerifyReport) -> str:
+    """The report as one JSON object: ok, folder, files, records, problems, seconds."""
+    return json.dumps({"ok": report.ok, **asdict(report), "folder": str(report.folder)},
+                      sort_keys=True)

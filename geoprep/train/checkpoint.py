@@ -26,6 +26,16 @@ def last_checkpoint(run: Path) -> Path:
     return Path(run) / CHECKPOINT_DIR / "last.pt"
 
 
+def prune_epoch_checkpoints(folder: Path, keep: int) -> list[Path]:
+    """Delete all but the ``keep`` newest ``epoch_NNN.pt`` in ``folder`` (``last.pt`` is
+    never touched); return the deleted paths."""
+    epochs = sorted(Path(folder).glob("epoch_[0-9][0-9][0-9]*.pt"))
+    doomed = epochs[:max(len(epochs) - keep, 0)]
+    for path in doomed:
+        path.unlink()
+    return doomed
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """Write ``state`` (the REQUIRED keys, format set here) atomically."""
     state = {**state, "format": FORMAT}

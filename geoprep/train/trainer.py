@@ -3,7 +3,7 @@ with a run folder that can be resumed exactly.
 
 Run folder (``out``): ``config.json``; ``steps.jsonl`` (one record per step: losses,
 samples/s) and ``epochs.jsonl`` (epoch means, validation metrics); ``checkpoints/last.pt``
-(also ``epoch_NNN.pt`` at each epoch end); ``loss_curve.png``; ``qualitative/epoch_NNN.png``.
+(also ``epoch_NNN.pt`` at each epoch end, the newest ``keep_checkpoints`` kept); ``loss_curve.png``; ``qualitative/epoch_NNN.png``.
 A checkpoint holds the model and optimiser state dicts, the torch RNG state and the data
 position (epoch, next batch), so a resumed run takes exactly the steps the uninterrupted
 one would have taken, with the same weights after each.
@@ -27,7 +27,8 @@ from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
-from geoprep.train.checkpoint import last_checkpoint, load_checkpoint, save_checkpoint
+from geoprep.train.checkpoint import (last_checkpoint, load_checkpoint, prune_epoch_checkpoints,
+                                      save_checkpoint)
 from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
@@ -36,7 +37,7 @@ from geoprep.train.runlog import read_jsonl, write_jsonl
 from geoprep.train.sigl import SiglSpec
 from geoprep.train.sources import BatchSource
 
-RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every"})
+RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every", "keep_checkpoints"})
 """Config fields a resumed run may change; any other difference is refused."""
 
 
@@ -54,6 +55,7 @@ class TrainConfig:
     region at the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
     regularisers. height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). checkpoint_every: steps.
+    keep_checkpoints: how many ``epoch_NNN.pt`` to keep (the newest; ``last.pt`` always).
     """
 
     mode: str = "stereo"
@@ -80,6 +82,7 @@ class TrainConfig:
     device: str = "cpu"
     max_steps: int | None = None
     checkpoint_every: int = 200
+    keep_checkpoints: int = 2
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
@@ -279,6 +282,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             write_qualitative(out / "qualitative" / f"epoch_{epoch + 1:03d}.png", model, val_batches[0], device)
         epochs_log.append(record)
         checkpoint(epoch + 1, 0, ckpt_dir / f"epoch_{epoch + 1:03d}.pt")
+        prune_epoch_checkpoints(ckpt_dir, config.keep_checkpoints)
     if stopped or not epochs_log or epochs_log[-1]["step"] != step:
         checkpoint(epoch, position)
     recent = [r["total"] for r in steps_log[-max(len(source), 1):]]
