@@ -6,11 +6,15 @@ Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth mas
 shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
 steps (stereo + SIGL flat/vehicle/construction, batch ``--batch-size``) from each source
 after ``--warmup`` untimed steps, and ``--steps`` steps from memory with SIGL off.
-Goal: the shard loader reaches >= 90% of the in-memory rate. Epochs must be long enough
+Goal: the shard loader reaches >= 90% of the in-memory rate. The native row trains on
+shards of the same drive stored at its native size (``--native-size``, KITTI's 1242x375 by
+default), resized to the input in the DataLoader workers; goal: >= 80% of the pre-resized
+shards' rate at 320x96 with ``--workers 2``. Epochs must be long enough
 that the DataLoader's start-up per epoch (worker processes are not persistent, so that
 they see each epoch's order) is not what is measured: with --frames 12 (6 batches an
 epoch) it costs ~20%; the default 40 frames give ~19 batches an epoch. Usage:
   python benchmarks/bench_train.py [--frames 40] [--resize 320x96] [--steps 36] [--workers 1]
+      [--native-size 1242x375]
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import shutil
 import sys
 import tempfile
 import time
@@ -35,6 +40,7 @@ from geoprep.train.trainer import TrainConfig, build_model  # noqa: E402
 from geoprep.stages.oracle import synth_workdir  # noqa: E402
 
 GOAL = 0.9
+NATIVE_GOAL = 0.8
 
 
 def timed_steps(config: TrainConfig, batches, steps: int, warmup: int) -> float:
@@ -71,6 +77,22 @@ def loss_ms(config: TrainConfig, batches: list, repeat: int) -> float:
     return 1000 * best
 
 
+def streamed(shards: ShardBatches):
+    """The batches of epoch 0, 1, ... without end."""
+    return itertools.chain.from_iterable(shards.batches(e) for e in itertools.count())
+
+
+def native_rate(raw: Path, work: Path, config: TrainConfig, args: argparse.Namespace) -> float:
+    """Training samples/s from native-size shards of ``work``'s drive (a copy of the
+    workdir, built without --resize), resized to the input as the workers decode them."""
+    native = work.parent / "work-native"
+    shutil.copytree(work, native, ignore=shutil.ignore_patterns("shards"))
+    run_build_shards(raw, native, ShardOptions(val_fraction=0.0, workers=1), progress=False)
+    shards = ShardBatches(native / "shards", "train", args.batch_size, num_workers=args.workers,
+                          size=(config.width, config.height))
+    return timed_steps(config, streamed(shards), args.steps, args.warmup)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
@@ -80,11 +102,13 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--native-size", default="1242x375", help="synthetic drive's (native) WxH")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     width, height = (int(v) for v in args.resize.split("x"))
+    native_size = tuple(int(v) for v in args.native_size.split("x"))
     with tempfile.TemporaryDirectory() as tmp:
-        raw, work = synth_workdir(Path(tmp), frames=args.frames, size=(416, 128))
+        raw, work = synth_workdir(Path(tmp), frames=args.frames, size=native_size)
         run_build_shards(raw, work, ShardOptions(resize=(width, height), val_fraction=0.0, workers=1),
                          progress=False)
         shards = ShardBatches(work / "shards", "train", args.batch_size, num_workers=args.workers)
@@ -92,9 +116,9 @@ def main() -> None:
         epochs = range(total // len(shards) + 1)
         memory = list(itertools.islice(itertools.chain.from_iterable(shards.batches(e) for e in epochs), total))
         config = TrainConfig(height=height, width=width, batch_size=args.batch_size, min_region_pixels=64)
-        streamed = itertools.chain.from_iterable(shards.batches(e) for e in itertools.count())
-        rate_shards = timed_steps(config, streamed, args.steps, args.warmup)
+        rate_shards = timed_steps(config, streamed(shards), args.steps, args.warmup)
         rate_memory = timed_steps(config, memory, args.steps, args.warmup)
+        rate_native = native_rate(raw, work, config, args)
         loss_sigl = loss_ms(config, memory, 5)
         loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
     print(f"input {width}x{height}, batch {args.batch_size}, {args.steps} timed steps, "
@@ -102,6 +126,9 @@ def main() -> None:
     print(f"from memory:  {rate_memory:7.2f} samples/s")
     print(f"from shards:  {rate_shards:7.2f} samples/s  ({rate_shards / rate_memory:.0%} of memory; "
           f"goal >= {GOAL:.0%}: {'PASS' if rate_shards >= GOAL * rate_memory else 'FAIL'})")
+    print(f"from native {native_size[0]}x{native_size[1]} shards, resized in the loader: "
+          f"{rate_native:7.2f} samples/s  ({rate_native / rate_shards:.0%} of the pre-resized shards; "
+          f"goal >= {NATIVE_GOAL:.0%}: {'PASS' if rate_native >= NATIVE_GOAL * rate_shards else 'FAIL'})")
     print(f"losses per step (forward + backward, model excluded, best of 5): baseline {loss_plain:.1f} ms, "
           f"with SIGL {loss_sigl:.1f} ms (SIGL +{loss_sigl - loss_plain:.1f} ms, "
           f"{(loss_sigl - loss_plain) / loss_plain:+.0%})")

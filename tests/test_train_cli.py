@@ -74,9 +74,6 @@ def test_bad_inputs_exit_1_with_a_clear_message(tmp_path, shards):
     result = invoke("train", shards, "--height", 64, "--width", 128, "--batch-size", 64, "--out",
                     tmp_path / "r", "--quiet")
     assert result.exit_code == 1 and "not one batch" in result.output
-    result = invoke("train", shards, "--height", 96, "--width", 128, "--batch-size", 2, "--max-steps", 1,
-                    "--out", tmp_path / "s", "--quiet")
-    assert result.exit_code == 1 and "config says" in result.output
     bad = tmp_path / "bad.pt"
     torch.save([1, 2], bad)
     result = invoke("evaluate", bad, shards, "--split", "train", "--quiet")

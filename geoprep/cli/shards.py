@@ -37,8 +37,9 @@ def build_shards(
     splits: Annotated[list[str] | None, typer.Option(
         "--splits", metavar="DIR|FILE|NAME=FILE",
         help="Split files, repeatable: a folder (every `*_files.txt` in it, e.g. "
-             "`../shared/splits/eigen_zhou` -> train, val), a file (`test_files.txt` -> "
-             "test) or NAME=FILE. Lines as `2011_09_26/2011_09_26_drive_0002_sync 0000000069 "
+             "`splits/eigen_zhou` -> train, val), a file (`test_files.txt` -> test) or "
+             "NAME=FILE; the standard splits ship with geoprep and go by name: `eigen_zhou`, "
+             "`eigen_full`, `eigen/test_files.txt` (or `eigen`), `eigen_benchmark`. Lines as `2011_09_26/2011_09_26_drive_0002_sync 0000000069 "
              "l` (l = image_02, r = image_03). Without a train or val file, train and val are "
              "all frames of the raw root's drives (less any test split's drives) divided by "
              "--val-fraction.", show_default=False)] = None,
@@ -105,7 +106,7 @@ def build_shards(
 
     Examples:
 
-        geoprep build-shards --splits ../shared/splits/eigen_zhou --splits ../shared/splits/eigen/test_files.txt --mode mono --resize 640x192
+        geoprep build-shards --splits eigen_zhou --splits eigen/test_files.txt --mode mono --resize 640x192
 
         geoprep build-shards /data/kitti_raw --format both --samples-per-shard 512 --workers 8
 

@@ -82,8 +82,9 @@ def train(
     max_steps: Annotated[int | None, typer.Option(
         min=1, help="Stop after this many steps in all (a budget).", show_default=False)] = None,
     batch_size: Annotated[int, typer.Option(min=1)] = 4,
-    height: Annotated[int, typer.Option(min=64, help="Input height; the shards' image size.")] = 192,
-    width: Annotated[int, typer.Option(min=64, help="Input width; the shards' image size.")] = 640,
+    height: Annotated[int, typer.Option(min=64, help="Input height. Shards stored at another size (native, or mixed KITTI "
+                     "dates) are resized to it on the fly in the DataLoader workers.")] = 192,
+    width: Annotated[int, typer.Option(min=64, help="Input width (see --height).")] = 640,
     lr: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
     device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
     workers: Annotated[int, typer.Option(min=0, help="DataLoader worker processes.")] = 0,
@@ -99,8 +100,11 @@ def train(
 
     Writes the run folder: config.json, steps.jsonl and epochs.jsonl, checkpoints/ (state
     dicts: last.pt, epoch_NNN.pt), loss_curve.png and qualitative/ (Fig. 3 style). A run
-    resumed with --resume continues exactly where its last checkpoint left it. Images
-    must be stored at --width x --height (`geoprep build-shards --resize 640x192`).
+    resumed with --resume continues exactly where its last checkpoint left it. Records
+    stored at another size than --width x --height (native shards, mixed recording days)
+    are resized as they are read (images INTER_AREA, masks nearest, K scaled; depth stays
+    native for validation); shards built with `--resize WxH` at the input size skip that
+    work (the fast path).
 
     Examples:
 

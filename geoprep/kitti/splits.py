@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geoprep.errors import GeoprepError
+from geoprep.splits import shipped_names
 
 SIDES = {"l": 2, "r": 3}
 """Split side letter -> camera number."""
@@ -40,7 +41,8 @@ def read_split(path: str | Path) -> list[Sample]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise GeoprepError("split file missing", path) from None
+        raise GeoprepError("split file missing (geoprep ships these splits by name: "
+                           + ", ".join(shipped_names()) + ")", path) from None
     samples = []
     for number, line in enumerate(text.splitlines(), start=1):
         fields = line.split()

@@ -40,6 +40,19 @@ def _encode(image: np.ndarray, codec: Codec) -> bytes:
     return out.tobytes()
 
 
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """An (H, W, 3) uint8 image resized to ``size`` (W', H') with ``cv2.INTER_AREA``: the
+    one image resampling of geoprep (build-time ``--resize`` and the reader's on-the-fly
+    resize), so both give the same pixels."""
+    return cv2.resize(np.ascontiguousarray(image), size, interpolation=cv2.INTER_AREA)
+
+
+def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """An (H, W) uint8 category mask resized to ``size`` (W', H') by centre-aligned
+    nearest neighbour (``cv2.INTER_NEAREST_EXACT``), never mixing two ids."""
+    return cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST_EXACT)
+
+
 def stored_image(path: str | Path, native_size: tuple[int, int],
                  resize: tuple[int, int] | None, codec: Codec) -> bytes:
     """The bytes to store for a KITTI colour PNG at ``path``.
@@ -54,8 +67,7 @@ def stored_image(path: str | Path, native_size: tuple[int, int],
     data = read_png_checked(path, native_size, 3, "image")
     if resize is None:
         return data
-    image = cv2.resize(_decode_png(data, path, cv2.IMREAD_COLOR), resize,
-                       interpolation=cv2.INTER_AREA)
+    image = resize_image(_decode_png(data, path, cv2.IMREAD_COLOR), resize)
     if codec == "raw":
         return np.ascontiguousarray(image[..., ::-1]).tobytes()
     return _encode(image, codec)
@@ -74,7 +86,7 @@ def stored_mask(path: str | Path, image_size: tuple[int, int], resize: tuple[int
     if resize is None:
         return data
     mask = _decode_png(data, path, cv2.IMREAD_UNCHANGED)
-    return _encode(cv2.resize(mask, resize, interpolation=cv2.INTER_NEAREST_EXACT), "png")
+    return _encode(resize_mask(mask, resize), "png")
 
 
 def decode_image(data: bytes, codec: Codec, size: tuple[int, int],

@@ -76,6 +76,10 @@ class ShardDataset(IterableDataset):
         shuffle_buffer: records held per worker for the within-shard shuffle (memory:
             this many encoded records per worker).
         depth: ``dense`` (Hd, Wd) metres maps, or ``sparse`` index/value lists.
+        resize_to: (W, H): records stored at another size are resized to it as the
+            workers decode them (images INTER_AREA, masks nearest, K scaled; depth stays
+            native), so native shards feed a fixed-size model; None: as stored (a batch
+            of several sizes is padded, see :mod:`geoprep.shards.decode`).
         drop_last: drop each worker's last partial batch.
         rank, world_size: this process's place among distributed ranks (default from
             ``torch.distributed`` when initialised, else 0 of 1).
@@ -89,7 +93,8 @@ class ShardDataset(IterableDataset):
     def __init__(self, source: Location | Sequence[Location], split: str | Sequence[str] | None
                  = None, *, batch_size: int, num_workers: int = 0, fmt: Format | None = None,
                  shuffle: bool = True, seed: int = 0, shuffle_buffer: int = 64,
-                 depth: DepthLayout = "dense", drop_last: bool = False,
+                 depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None,
+                 drop_last: bool = False,
                  rank: int | None = None, world_size: int | None = None, even: bool = True):
         if batch_size < 1 or num_workers < 0 or seed < 0 or shuffle_buffer < 0:
             raise GeoprepError(f"need batch_size >= 1, num_workers >= 0, seed >= 0, "
@@ -101,7 +106,10 @@ class ShardDataset(IterableDataset):
         self.counts, self.codec, self.mode = shard_layout(self.shards)
         self.rank, self.world_size = _distributed(rank, world_size)
         self.batch_size, self.num_workers, self.shuffle = batch_size, num_workers, shuffle
+        if resize_to is not None and (len(resize_to) != 2 or min(resize_to) < 1):
+            raise GeoprepError(f"resize_to must be (width, height) >= 1, got {resize_to!r}")
         self.seed, self.shuffle_buffer, self.depth = seed, shuffle_buffer, depth
+        self.resize_to = None if resize_to is None else (int(resize_to[0]), int(resize_to[1]))
         self.drop_last, self.even = drop_last, even
         self.epoch = 0
         self.position = 0
@@ -154,7 +162,8 @@ class ShardDataset(IterableDataset):
                                    min(len(order), batches * self.batch_size))
         batch: list[dict[str, Any]] = []
         for record in records:
-            batch.append(decode_sample(record, self.codec, self.mode, self.depth))
+            batch.append(decode_sample(record, self.codec, self.mode, self.depth,
+                                       self.resize_to))
             if len(batch) == self.batch_size:
                 yield collate(batch)
                 batch = []

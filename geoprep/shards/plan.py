@@ -15,6 +15,7 @@ import numpy as np
 
 from geoprep.errors import GeoprepError
 from geoprep.kitti.splits import Sample, read_split
+from geoprep.splits import shipped_split
 
 VAL_BLOCK = 10
 """Consecutive frames of a drive that the validation fraction keeps together, so that
@@ -46,7 +47,8 @@ def split_name(path: Path) -> str:
 
 def read_split_args(specs: Sequence[str]) -> list[SplitFile]:
     """Parse ``--splits`` values: a folder (every ``*_files.txt`` in it), a file, or
-    ``NAME=FILE``. Sorted by name.
+    ``NAME=FILE``; a path that does not exist may name a shipped split
+    (:mod:`geoprep.splits`: ``eigen_zhou``, ``eigen/test_files.txt``). Sorted by name.
 
     Raises:
         GeoprepError: a missing path, a folder with no split file, a malformed file,
@@ -56,6 +58,8 @@ def read_split_args(specs: Sequence[str]) -> list[SplitFile]:
     for spec in specs:
         name, sep, rest = spec.partition("=")
         path = Path(rest if sep else spec).expanduser()
+        if not path.exists():
+            path = shipped_split(str(path)) or path
         if path.is_dir():
             files = sorted(path.glob("*_files.txt"))
             if not files:

@@ -11,12 +11,12 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import torch
 from tqdm import tqdm
 
 from geoprep.errors import GeoprepError
-from geoprep.evaluate.protocol import EvalOptions, EvalResult, aggregate, evaluate_image
+from geoprep.evaluate.native import evaluate_batch, native_ground_truth
+from geoprep.evaluate.protocol import EvalOptions, EvalResult, aggregate
 from geoprep.evaluate.table import format_table
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
@@ -75,7 +75,8 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
     model, config = load_model(checkpoint, torch.device(device))
     scaling = config.mode == "mono" if median_scaling is None else median_scaling
     options = {cap: EvalOptions(cap=cap, crop=crop, median_scaling=scaling) for cap in caps}
-    data = ShardBatches(shards, split, batch_size, shuffle=False, drop_last=False)
+    data = ShardBatches(shards, split, batch_size, shuffle=False, drop_last=False,
+                        size=(config.width, config.height))
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINT_DIR else checkpoint.parent
     out = out or run_dir / "eval.json"
     per_cap: dict[float, list] = {cap: [] for cap in caps}
@@ -83,10 +84,10 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
     for batch in tqdm(data.batches(0), total=len(data), desc=f"evaluate {split}", disable=not progress):
         depth = predict_depth(model, batch["image"].to(device), batch["K"].to(device), batch["baseline_m"].to(device))
         depth = depth[:, 0].cpu().numpy()
-        for i, (pred, gt) in enumerate(zip(depth, batch["depth"].numpy())):
-            labels = cv2.resize(batch["mask"][i].numpy(), gt.shape[::-1], interpolation=cv2.INTER_NEAREST)
-            for cap in caps:
-                per_cap[cap].append(evaluate_image(1.0 / pred, gt, options[cap], labels))
+        gts = native_ground_truth(batch["depth"].numpy(), batch["depth_size"].numpy())
+        for cap in caps:
+            per_cap[cap] += evaluate_batch(1.0 / depth, gts, options[cap], batch["mask"].numpy())
+        for i, (pred, gt) in enumerate(zip(depth, gts)):
             if len(written) < pictures:
                 path = out.parent / "eval" / f"{split}_{len(written):03d}.png"
                 image = batch["image"][i].permute(1, 2, 0).numpy()

@@ -38,11 +38,12 @@ class SynthSummary:
     seconds: float
 
 
-def run_synth(out: Path, *, frames: int = 20, size: tuple[int, int] = (1242, 375),
+def run_synth(out: Path, *, frames: int = 20, size: tuple[int, int] | None = None,
               seed: int = 0, date: str = "2011_01_01", drive: int = 1,
               lidar: str = "rolling", progress: bool = True) -> SynthSummary:
     """Generate a synthetic drive under ``out`` (see :mod:`geoprep.synth`).
 
+    ``size`` None: the date's KITTI image size (:mod:`geoprep.synth.rigs`).
     ``lidar``: ``"rolling"`` (each beam from the pose at its own capture time, as KITTI's
     raw scans) or ``"instant"`` (all beams from the pose at the trigger time). Same
     arguments give byte-identical files, also when re-run into the same ``out``.

@@ -37,12 +37,13 @@ class TrainSummary:
                 f"loss_curve.png{', qualitative/' if self.validated else ''})"]
 
 
-def validation_batches(root: Path, batch_size: int, split: str = "val") -> list[dict] | None:
-    """The first :data:`VAL_BATCHES` batches of ``split`` in stored order, or None when
-    the shards have no such split."""
+def validation_batches(root: Path, batch_size: int, split: str = "val",
+                       size: tuple[int, int] | None = None) -> list[dict] | None:
+    """The first :data:`VAL_BATCHES` batches of ``split`` in stored order (images at
+    ``size`` (W, H), depth native), or None when the shards have no such split."""
     if split not in read_manifest_at(*filesystem(root))["splits"]:
         return None
-    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False)
+    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False, size=size)
     out = []
     for batch in source.batches(0):
         out.append(batch)
@@ -60,11 +61,13 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
             train split without a full batch, or as :func:`geoprep.train.trainer.train`.
     """
     started = time.perf_counter()
-    source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers)
+    size = (config.width, config.height)  # native shards are resized in the workers
+    source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers,
+                          size=size)
     if source.mode not in (config.mode, "both"):
         raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "
                            f"{config.mode} needs --mode {config.mode} or both", shards)
-    val = validation_batches(shards, config.batch_size)
+    val = validation_batches(shards, config.batch_size, size=size)
     before = _steps_done(out) if resume else 0
     result = train(config, source, out, resume=resume, val_batches=val, progress=progress)
     seconds = time.perf_counter() - started

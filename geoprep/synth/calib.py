@@ -16,12 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from geoprep.synth.rigs import Rig, rig_for
 from geoprep.synth.seeding import rng_for
 
-REFERENCE_SIZE = (1242, 375)
-"""Image size of the real KITTI rectified colour cameras; intrinsics scale from it."""
 _RAW_SIZE = (1392, 512)
-_FX, _CX, _CY = 721.5377, 609.5593, 172.854
+"""Unrectified image size of the 1242x375 rig; other rigs scale it."""
+_RAW_REFERENCE = (1242, 375)
 # Small rotations (rotation vectors, rad) near those of the real 2011_09_26 calibration.
 _VELO_TO_CAM_BASE = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 _VELO_TO_CAM_ROTVEC = np.array([-0.00067, 0.01481, -0.00753])
@@ -119,7 +119,7 @@ def _calib_times(date: str) -> tuple[str, str, str]:
 def _raw_cameras(rng: np.random.Generator, size: tuple[int, int],
                  R_rect_00: np.ndarray) -> tuple[RawCameras, np.ndarray]:
     """Unrectified cameras and the (4, 3) rectified centre offsets ``K^-1 P_rect[:, 3]``."""
-    sx, sy = size[0] / REFERENCE_SIZE[0], size[1] / REFERENCE_SIZE[1]
+    sx, sy = size[0] / _RAW_REFERENCE[0], size[1] / _RAW_REFERENCE[1]
     S = np.tile([round(_RAW_SIZE[0] * sx), round(_RAW_SIZE[1] * sy)], (4, 1)).astype(float)
     f = 960.0 * sx * (1 + 0.02 * rng.standard_normal(4))
     K = np.zeros((4, 3, 3))
@@ -142,17 +142,24 @@ def _raw_cameras(rng: np.random.Generator, size: tuple[int, int],
     return rounded, offsets
 
 
+def rectified_K(rig: Rig, size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) rectified intrinsics of ``rig`` for images of ``size`` (width, height):
+    the rig's values scaled by ``size / rig.size`` (fy scales with the width, as fx)."""
+    sx, sy = size[0] / rig.size[0], size[1] / rig.size[1]
+    return kitti_round([[rig.fx * sx, 0.0, rig.cx * sx], [0.0, rig.fx * sx, rig.cy * sy],
+                        [0.0, 0.0, 1.0]])
+
+
 def make_calib(size: tuple[int, int], date: str) -> SynthCalib:
-    """Realistic calibration for image ``size`` (width, height), perturbed by the ``date``
+    """Realistic calibration for image ``size`` (width, height) in the style of ``date``
     (``YYYY_MM_DD``): one rig per day, as in KITTI, so drives of one date share it.
 
-    Rectified intrinsics scale with the width (``fx = fy = 721.5377 W / 1242``,
-    ``cx = 0.4908 W``, ``cy = 0.4609 H``); ``R_rect_00`` is a 0.5 deg rotation about a
-    seeded axis; velo->cam and imu->velo are the real ones perturbed by ~0.1 deg, ~5 mm.
+    Rectified intrinsics are the day's (:func:`geoprep.synth.rigs.rig_for`), scaled to
+    ``size``; ``R_rect_00`` is a 0.5 deg rotation about an axis seeded by the date;
+    velo->cam and imu->velo are the real ones perturbed by ~0.1 deg, ~5 mm.
     """
     rng = rng_for(int(date.replace("_", "")), "calib")
-    sx, sy = size[0] / REFERENCE_SIZE[0], size[1] / REFERENCE_SIZE[1]
-    K = kitti_round([[_FX * sx, 0.0, _CX * sx], [0.0, _FX * sx, _CY * sy], [0.0, 0.0, 1.0]])
+    K = rectified_K(rig_for(date), size)
     axis = rng.standard_normal(3)
     R_rect_00 = kitti_round(_rotation(axis / np.linalg.norm(axis) * math.radians(0.5)))
     raw, offsets = _raw_cameras(rng, size, R_rect_00)

@@ -25,6 +25,7 @@ from geoprep.synth.camera import CameraImage, render_camera
 from geoprep.synth.lidar import LidarScan, capture_times_ns, ray_columns, scan
 from geoprep.synth.motion import MotionProfile, oxts_packets, pose_world_imu, \
     profile_from_seed, station
+from geoprep.synth.rigs import rig_for
 from geoprep.synth.scene import Scene, build_scene
 from geoprep.synth.timestamps import seconds_since, sensor_times_ns
 
@@ -51,6 +52,8 @@ def _is_calendar_day(date: str) -> bool:
 class SynthConfig:
     """Arguments of a synthetic drive; validated on construction.
 
+    ``size`` None: the date's KITTI image size (:func:`geoprep.synth.rigs.rig_for`).
+
     Raises:
         GeoprepError: frames < 1, size below 64x32, seed < 0, drive outside 0..9999,
             date not a real ``YYYY_MM_DD`` day from 1970 on, or lidar not in
@@ -58,7 +61,7 @@ class SynthConfig:
     """
 
     frames: int = 20
-    size: tuple[int, int] = (1242, 375)
+    size: tuple[int, int] | None = None
     seed: int = 0
     date: str = "2011_01_01"
     drive: int = 1
@@ -67,7 +70,11 @@ class SynthConfig:
     def __post_init__(self) -> None:
         if not _is_int(self.frames) or self.frames < 1:
             raise GeoprepError(f"frames must be an integer >= 1, got {self.frames!r}")
-        size = self.size
+        if not (isinstance(self.date, str) and re.fullmatch(r"\d{4}_\d{2}_\d{2}", self.date)
+                and _is_calendar_day(self.date)):
+            raise GeoprepError(f"date must be a calendar day from 1970 on, written "
+                               f"YYYY_MM_DD, got {self.date!r}")
+        size = rig_for(self.date).size if self.size is None else self.size
         if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(map(_is_int, size))
                 and size[0] >= 64 and size[1] >= 32):
             raise GeoprepError(f"size must be two integers (width, height) of at least "
@@ -77,10 +84,6 @@ class SynthConfig:
             raise GeoprepError(f"seed must be an integer >= 0, got {self.seed!r}")
         if not _is_int(self.drive) or not 0 <= self.drive <= 9999:
             raise GeoprepError(f"drive must be an integer in 0..9999, got {self.drive!r}")
-        if not (isinstance(self.date, str) and re.fullmatch(r"\d{4}_\d{2}_\d{2}", self.date)
-                and _is_calendar_day(self.date)):
-            raise GeoprepError(f"date must be a calendar day from 1970 on, written "
-                               f"YYYY_MM_DD, got {self.date!r}")
         if not (isinstance(self.lidar, str) and self.lidar in LIDAR_MODES):
             raise GeoprepError(f"lidar must be one of {', '.join(LIDAR_MODES)}, "
                                f"got {self.lidar!r}")

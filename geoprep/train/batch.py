@@ -10,7 +10,10 @@ Keys (B samples at the model's input size H x W):
   (B, 4, 4) float, mapping points of this camera into the neighbour's camera frame.
 - SIGL: ``gravity_cam`` (B, 3) float and ``mask`` (B, H, W) uint8 category ids (255 void).
 - evaluation, optional: ``depth`` (B, Hd, Wd) float ground-truth depth (m, 0 = none) at
-  its native size (the shards' LiDAR maps are never resized).
+  its native size (the shards' LiDAR maps are never resized) and ``depth_size`` (B, 2)
+  int64 (width, height) of each sample's map: a batch mixing KITTI's recording days (five
+  native sizes) is zero-padded to its largest, and ``depth[i, :h_i, :w_i]`` is sample i's
+  map (:func:`geoprep.evaluate.native.native_ground_truth`).
 """
 
 from __future__ import annotations

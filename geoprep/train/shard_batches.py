@@ -16,12 +16,14 @@ IMAGE_KEYS = ("image", "image_stereo", "image_prev", "image_next")
 SIDE_SIGN = {"l": 1.0, "r": -1.0}
 """Where the stereo image's camera is, seen from the sample's: image_02 (l) has image_03 to
 its right (+1); image_03 (r) has image_02 to its left (-1)."""
-PASSED = ("K", "gravity_cam", "T_prev_cur", "T_next_cur", "mask", "depth", "baseline_m")
+PASSED = ("K", "gravity_cam", "T_prev_cur", "T_next_cur", "mask", "depth", "depth_size",
+          "baseline_m")
 
 
 def training_batch(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
     """A decoded shard batch -> trainer keys: uint8 images to float [0, 1], ``side`` to
-    ``stereo_side``; ``depth`` (B, Hd, Wd) native-size ground truth passes through."""
+    ``stereo_side``; ``depth`` (B, Hd, Wd) native-size ground truth (padded to the
+    batch's largest, ``depth_size`` (B, 2) each sample's (width, height)) passes through."""
     out = {k: batch[k].float() / 255.0 for k in IMAGE_KEYS if k in batch}
     out.update({k: batch[k] for k in PASSED if k in batch})
     out["stereo_side"] = torch.tensor([SIDE_SIGN[s] for s in batch["side"]], dtype=torch.float32)
@@ -36,6 +38,9 @@ class ShardBatches:
         split: manifest split, e.g. ``train``.
         batch_size, seed, num_workers, shuffle: as :class:`ShardDataset` (drop_last on, so
             every step has ``batch_size`` samples).
+        size: (width, height) the model takes: records stored at another size (native
+            shards) are resized to it in the DataLoader workers; shards built with
+            ``--resize`` at that size are the fast path (nothing to resize).
 
     Raises:
         GeoprepError: as :class:`ShardDataset` (no manifest, wrong schema version, unknown
@@ -43,9 +48,10 @@ class ShardBatches:
     """
 
     def __init__(self, root: str | Path, split: str, batch_size: int, seed: int = 0, num_workers: int = 0,
-                 shuffle: bool = True, drop_last: bool = True):
+                 shuffle: bool = True, drop_last: bool = True, size: tuple[int, int] | None = None):
         self.dataset = ShardDataset(root, split, batch_size=batch_size, num_workers=num_workers,
-                                    shuffle=shuffle, seed=seed, depth="dense", drop_last=drop_last)
+                                    shuffle=shuffle, seed=seed, depth="dense", resize_to=size,
+                                    drop_last=drop_last)
         if len(self.dataset) == 0:
             raise GeoprepError(f"split {split!r} has {sum(self.dataset.counts)} samples: not one batch of "
                                f"{batch_size}", root)

@@ -22,7 +22,8 @@ import torch
 from tqdm import tqdm
 
 from geoprep.errors import GeoprepError
-from geoprep.evaluate.protocol import EvalOptions, aggregate, evaluate_image
+from geoprep.evaluate.native import evaluate_batch, native_ground_truth
+from geoprep.evaluate.protocol import EvalOptions, aggregate
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
@@ -158,9 +159,13 @@ def validation_metrics(model: DepthNet, batches: list[dict[str, torch.Tensor]], 
     results = []
     for batch in batches:
         depth = predict_depth(model, batch["image"].to(device), batch["K"].to(device), batch["baseline_m"].to(device))
-        for pred, gt in zip(depth[:, 0].cpu().numpy(), batch["depth"].numpy()):
-            results.append(evaluate_image(1.0 / pred, gt, options))
+        results += evaluate_batch(1.0 / depth[:, 0].cpu().numpy(), _ground_truth(batch), options)
     return aggregate(results).metrics
+
+
+def _ground_truth(batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
+    size = batch.get("depth_size")
+    return native_ground_truth(batch["depth"].numpy(), None if size is None else size.numpy())
 
 
 def write_qualitative(path: Path, model: DepthNet, batch: dict[str, torch.Tensor], device: torch.device,
@@ -170,7 +175,7 @@ def write_qualitative(path: Path, model: DepthNet, batch: dict[str, torch.Tensor
                           batch["baseline_m"][:count].to(device))[:, 0].cpu().numpy()
     images = batch["image"][:count].permute(0, 2, 3, 1).numpy()
     size = images.shape[1:3]
-    gts = ([resample_sparse(d, size) for d in batch["depth"][:count].numpy()] if "depth" in batch
+    gts = ([resample_sparse(d, size) for d in _ground_truth(batch)[:count]] if "depth" in batch
            else [None] * len(images))
     write_png(path, np.concatenate([qualitative_panel(im, d, gt) for im, d, gt in zip(images, depth, gts)], 0))
 
