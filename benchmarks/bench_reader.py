@@ -39,7 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoprep.shards.dataset import ShardDataset  # noqa: E402
 from geoprep.shards.reader import iter_records  # noqa: E402
-from geoprep.stages.depth import DepthOptions, depth_png_path, run_depth  # noqa: E402
+from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
+from geoprep.workdir import depth_png_path  # noqa: E402
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.stages.oracle import synth_workdir  # noqa: E402
 

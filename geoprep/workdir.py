@@ -9,6 +9,7 @@ import json
 import os
 from pathlib import Path
 
+from geoprep import __version__
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_text
 
@@ -58,3 +59,101 @@ def resolve_raw_root(raw: Path | None, workdir: Path) -> Path:
         raise GeoprepError("no KITTI raw root given and none recorded in this workdir: pass RAW "
                            "or run `geoprep gravity RAW` first", workdir / RECORD)
     return Path(recorded)
+
+
+# --- layout: every stage's output paths and options records ------------------------------
+
+GRAVITY_FILE = "gravity.parquet"
+GRAVITY_REPORT = "gravity.report.json"
+DEPTH_DIR = "depth"
+MASK_DIR = "masks"
+SHARDS_DIR = "shards"
+PREVIEW_DIR = "previews"
+
+
+def gravity_path(workdir: Path) -> Path:
+    """``<workdir>/gravity.parquet`` (schema ``schemas/gravity.schema.json``)."""
+    return workdir / GRAVITY_FILE
+
+
+def gravity_report_path(workdir: Path) -> Path:
+    """``<workdir>/gravity.report.json``."""
+    return workdir / GRAVITY_REPORT
+
+
+def depth_folder(legacy_eigen: bool = False) -> str:
+    """``velodyne_raw`` (camera z, motion-compensated) or ``velodyne_raw_legacy_eigen``."""
+    return "velodyne_raw_legacy_eigen" if legacy_eigen else "velodyne_raw"
+
+
+def depth_png_path(workdir: Path, drive: str, camera: int, frame: int,
+                   legacy_eigen: bool = False) -> Path:
+    """``<workdir>/depth/<drive>/proj_depth/velodyne_raw/image_0<camera>/<frame>.png``."""
+    return (workdir / DEPTH_DIR / drive / "proj_depth" / depth_folder(legacy_eigen)
+            / f"image_0{camera}" / f"{frame:010d}.png")
+
+
+def depth_options_path(workdir: Path, legacy_eigen: bool = False) -> Path:
+    """``<workdir>/depth/velodyne_raw[_legacy_eigen].options.json``."""
+    return workdir / DEPTH_DIR / f"{depth_folder(legacy_eigen)}.options.json"
+
+
+def depth_fingerprint(legacy_eigen: bool, deskew: bool, min_depth: float) -> dict:
+    """What determines the bytes of a depth PNG (its options record; ``deskew``: motion
+    compensation requested, which ``legacy_eigen`` turns off)."""
+    return {"kind": "lidar_x" if legacy_eigen else "camera_z",
+            "deskew": deskew and not legacy_eigen, "min_depth": min_depth,
+            "geoprep_version": __version__}
+
+
+def mask_path(workdir: Path, drive: str, camera: int, frame: int, classes: bool = False) -> Path:
+    """``<workdir>/masks/<drive>/image_0<camera>[_classes]/<frame>.png``."""
+    folder = f"image_0{camera}_classes" if classes else f"image_0{camera}"
+    return workdir / MASK_DIR / drive / folder / f"{frame:010d}.png"
+
+
+def masks_options_path(workdir: Path) -> Path:
+    """``<workdir>/masks/options.json``: model sha256, category map, preprocessing."""
+    return workdir / MASK_DIR / "options.json"
+
+
+def report_path(workdir: Path, stage_dir: str) -> Path:
+    """``<workdir>/<depth|masks>/report.json``."""
+    return workdir / stage_dir / "report.json"
+
+
+def preview_dir(workdir: Path, stage: str) -> Path:
+    """``<workdir>/previews/<stage>`` (gravity, depth, segment)."""
+    return workdir / PREVIEW_DIR / stage
+
+
+def shards_dir(workdir: Path) -> Path:
+    """``<workdir>/shards`` (split folders, ``.done/`` records, ``manifest.json``)."""
+    return workdir / SHARDS_DIR
+
+
+def read_options_record(path: Path) -> dict | None:
+    """An options record written by :func:`check_options_record` (None if absent)."""
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise GeoprepError("options record is not valid JSON: delete it or pass --force",
+                           path) from None
+
+
+def check_options_record(path: Path, current: dict, force: bool, what: str) -> None:
+    """Refuse to resume ``what`` made with other options; then record ``current``.
+
+    ``current`` is compared as JSON reads it back (tuples become lists).
+
+    Raises:
+        GeoprepError: the record differs and ``force`` is not set (names the file).
+    """
+    current = json.loads(json.dumps(current))
+    previous = None if force else read_options_record(path)
+    if previous is not None and previous != current:
+        raise GeoprepError(f"existing {what} were made with other options {previous} (now "
+                           f"{current}); pass --force to rebuild them", path)
+    atomic_write_text(path, json.dumps(current, indent=2, sort_keys=True) + "\n")

@@ -16,7 +16,8 @@ from geoprep.models import DEMO_SEGMENTER as MODEL
 from geoprep.schemas import load_schema
 from geoprep.segment.categories import VOID, category_map
 from geoprep.segment.onnx_export import METADATA_PREFIX
-from geoprep.stages.segment import SegmentOptions, mask_path, run_segment
+from geoprep.stages.segment import SegmentOptions, run_segment
+from geoprep.workdir import mask_path
 from geoprep.stages.synth import run_synth
 
 HELDOUT_SEEDS = (4242, 5000, 5001, 5002)

@@ -14,7 +14,7 @@ from typer.testing import CliRunner, Result
 
 from geoprep.cli import app
 from geoprep.kitti.calib import CAM_TO_CAM
-from geoprep.stages.depth import depth_png_path
+from geoprep.workdir import depth_png_path
 from tests.conftest import DATE, DRIVE, copy_sample
 
 FRAMES = (0, 1, 2)

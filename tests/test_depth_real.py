@@ -14,7 +14,7 @@ from geoprep.kitti.oxts import read_oxts
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.kitti.discovery import find_drives
 from geoprep.kitti.scan_motion import drive_motion, spin_periods
-from geoprep.stages.depth import depth_png_path
+from geoprep.workdir import depth_png_path
 from tests.conftest import DATE, DRIVE, copy_sample
 
 

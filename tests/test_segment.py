@@ -15,7 +15,7 @@ from geoprep.segment.inference import (argmax_channels, classes_from_logits, pre
                                        predict_logits, resize_maps)
 from geoprep.segment.model import load_model
 from geoprep.segment.preprocess import Preprocess, to_input
-from geoprep.stages.segment import mask_path
+from geoprep.workdir import mask_path
 from geoprep.stages.synth import run_synth
 from tests import onnx_models
 

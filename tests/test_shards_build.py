@@ -23,8 +23,8 @@ from geoprep.shards.formats import read_hdf5_table
 from geoprep.shards.manifest import read_manifest
 from geoprep.shards.plan import interleave, pack_shards
 from geoprep.shards.schema import ENCODED_FIELDS
-from geoprep.stages.depth import DepthOptions, depth_png_path, run_depth
-from geoprep.stages.segment import mask_path
+from geoprep.stages.depth import DepthOptions, run_depth
+from geoprep.workdir import depth_png_path, mask_path
 from geoprep.stages.shards import ShardOptions, run_build_shards
 from geoprep.stages.oracle import synth_workdir
 

@@ -13,7 +13,7 @@ from geoprep.kitti.discovery import find_drives
 from geoprep.kitti.scan_motion import drive_motion
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.stages.gravity import run_gravity
-from geoprep.stages.segment import mask_path
+from geoprep.workdir import mask_path
 from geoprep.stages.shards import ShardOptions, run_build_shards
 from geoprep.stages.verify import run_verify
 

@@ -17,8 +17,8 @@ import pytest
 
 from geoprep.errors import GeoprepError
 from geoprep.shards.manifest import read_manifest
-from geoprep.stages.gravity import GRAVITY_FILE
-from geoprep.stages.segment import mask_path
+from geoprep.workdir import GRAVITY_FILE
+from geoprep.workdir import mask_path
 from geoprep.stages.shards import ShardOptions, run_build_shards
 from geoprep.stages.verify import run_verify
 from geoprep.stages.oracle import synth_workdir

@@ -46,7 +46,7 @@ def _weights(items: list[str] | None) -> dict[str, float]:
 
 
 def _shards(shards: Path | None, workdir: Path | None) -> Path:
-    from geoprep.stages.shards import SHARDS_DIR
+    from geoprep.workdir import SHARDS_DIR
     from geoprep.workdir import workdir_path
 
     return shards if shards is not None else workdir_path(workdir) / SHARDS_DIR

@@ -24,7 +24,7 @@ from geoprep.geometry.projection import (
     scatter,
     sparse_depth_points,
 )
-from geoprep.kitti.calib import CameraCalib
+from geoprep.geometry.camera import CameraCalib
 
 NOMINAL_SPIN_PERIOD = 0.1
 """Seconds per HDL-64 spin when the scan's start/end timestamps are unavailable (10 Hz)."""

@@ -19,7 +19,7 @@ import numpy as np
 from geoprep.errors import GeoprepError
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths_points
 from geoprep.io.depth_png import depth_to_uint16, read_depth_units
-from geoprep.kitti.calib import CameraCalib
+from geoprep.geometry.camera import CameraCalib
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.shards.codec import stored_image, stored_mask
 from geoprep.shards.schema import Codec

@@ -28,15 +28,21 @@ from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
 from geoprep.io.preview import read_color_image, write_png
-from geoprep.kitti.calib import CameraCalib, Calibration, load_calibration
+from geoprep.geometry.camera import CameraCalib
+from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
-
-DEPTH_DIR = "depth"
-PREVIEW_DIR = "previews/depth"
-
+from geoprep.workdir import (
+    DEPTH_DIR,
+    check_options_record,
+    depth_fingerprint,
+    depth_options_path,
+    depth_png_path,
+    preview_dir,
+    report_path,
+)
 
 @dataclass(frozen=True)
 class DepthOptions:
@@ -61,22 +67,9 @@ class DepthOptions:
         """Motion compensation requested (``--legacy-eigen`` implies none)."""
         return self.deskew and not self.legacy_eigen
 
-    @property
-    def folder(self) -> str:
-        return "velodyne_raw_legacy_eigen" if self.legacy_eigen else "velodyne_raw"
-
     def fingerprint(self) -> dict:
         """What determines the bytes of a depth PNG (checked when resuming)."""
-        return {"kind": self.kind, "deskew": self.compensate, "min_depth": self.min_depth,
-                "geoprep_version": __version__}
-
-
-def depth_png_path(workdir: Path, drive: str, camera: int, frame: int,
-                   legacy_eigen: bool = False) -> Path:
-    """``<workdir>/depth/<drive>/proj_depth/velodyne_raw/image_0<camera>/<frame>.png``."""
-    folder = "velodyne_raw_legacy_eigen" if legacy_eigen else "velodyne_raw"
-    return (workdir / DEPTH_DIR / drive / "proj_depth" / folder / f"image_0{camera}"
-            / f"{frame:010d}.png")
+        return depth_fingerprint(self.legacy_eigen, self.deskew, self.min_depth)
 
 
 @dataclass(frozen=True)
@@ -205,17 +198,6 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
     return plan
 
 
-def _check_fingerprint(workdir: Path, options: DepthOptions) -> None:
-    path = workdir / DEPTH_DIR / f"{options.folder}.options.json"
-    current = options.fingerprint()
-    if path.exists() and not options.force:
-        previous = json.loads(path.read_text(encoding="utf-8"))
-        if previous != current:
-            raise GeoprepError(f"existing depth maps were made with other options {previous} "
-                               f"(now {current}); pass --force to rebuild them", path)
-    atomic_write_text(path, json.dumps(current, indent=2, sort_keys=True) + "\n")
-
-
 def _execute(jobs: list[FrameJob], workers: int, on_error: OnError, progress: bool
              ) -> tuple[list[FrameResult], list[Skipped]]:
     """Run the jobs (inline for one worker, else a process pool), applying the policy."""
@@ -283,14 +265,15 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
             error stay (each is atomic) and a re-run resumes after them.
     """
     started = time.perf_counter()
-    _check_fingerprint(workdir, options)
+    check_options_record(depth_options_path(workdir, options.legacy_eigen),
+                         options.fingerprint(), options.force, "depth maps")
     plan = plan_depth(raw_root, workdir, options, frames, samples)
     workers = options.workers or os.cpu_count() or 1
     results, failed = _execute(plan.jobs, workers, options.on_error, progress)
     skipped = plan.skipped + failed
     valid = _valid_stats(results, options.cameras)
     previews = _previews(raw_root, workdir, options, plan, progress)
-    report = workdir / DEPTH_DIR / "report.json"
+    report = report_path(workdir, DEPTH_DIR)
     summary = DepthSummary(
         root=workdir / DEPTH_DIR, written=len(results), existing=plan.existing,
         seconds=time.perf_counter() - started, valid_pixels=valid,
@@ -353,7 +336,7 @@ def _previews(raw_root: Path, workdir: Path, options: DepthOptions, plan: Plan,
                 depth = read_depth_png(depth_png_path(workdir, drive.name, camera, frame,
                                                       options.legacy_eigen))
                 image = read_color_image(drive.sensor_file(f"image_0{camera}", frame))
-                path = (workdir / PREVIEW_DIR / drive.name / f"image_0{camera}"
+                path = (preview_dir(workdir, "depth") / drive.name / f"image_0{camera}"
                         / f"{frame:010d}.png")
                 write_png(path, overlay_depth(image, depth))
                 written.append(str(path))

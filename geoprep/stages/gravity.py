@@ -40,13 +40,10 @@ from geoprep.kitti.oxts import OxtsTable, read_oxts
 from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.schemas import validate_table
-from geoprep.workdir import record_raw_root
+from geoprep.workdir import gravity_path, gravity_report_path, preview_dir, record_raw_root
 
 Method = Literal["attitude", "accel", "accel-minimal"]
 METHODS: tuple[str, ...] = ("attitude", "accel", "accel-minimal")
-GRAVITY_FILE = "gravity.parquet"
-REPORT_FILE = "gravity.report.json"
-PREVIEW_DIR = "previews/gravity"
 
 
 @dataclass(frozen=True)
@@ -279,12 +276,12 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
         raise GeoprepError("no drive could be processed; nothing written", raw_root)
     table = build_table(results, options.method)
     all_skipped = skipped + [s for r in results for s in r.skipped]
-    output, report = workdir / GRAVITY_FILE, workdir / REPORT_FILE
+    output, report = gravity_path(workdir), gravity_report_path(workdir)
     with atomic_path(output) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     previews = {r.drive.name: _previews(r.drive, calibs[r.drive.date_dir], r.gravity,
                                         options.method, r.lidar_plane_deg, options.preview,
-                                        workdir / PREVIEW_DIR, progress) for r in results}
+                                        preview_dir(workdir, "gravity"), progress) for r in results}
     drives_report = [drive_report(r, previews[r.drive.name]) for r in results]
     skipped_report = [asdict(s) for s in all_skipped]
     atomic_write_text(report, json.dumps({

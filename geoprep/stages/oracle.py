@@ -12,7 +12,7 @@ from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_bytes
 from geoprep.segment.categories import category_map
 from geoprep.stages.gravity import run_gravity
-from geoprep.stages.segment import mask_path
+from geoprep.workdir import mask_path
 from geoprep.stages.synth import run_synth
 
 

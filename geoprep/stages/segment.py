@@ -29,16 +29,10 @@ from geoprep.segment.categories import VOID, CategoryMap
 from geoprep.segment.inference import FixedMode, classes_from_logits, predict_coarse
 from geoprep.segment.model import SegModel, load_model
 from geoprep.segment.preprocess import to_input
+from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_options_path,
+                             preview_dir, report_path)
 
-MASK_DIR = "masks"
-PREVIEW_DIR = "previews/segment"
 STAGES = ("decode", "preprocess", "run", "postprocess", "encode")
-
-
-def mask_path(workdir: Path, drive: str, camera: int, frame: int, classes: bool = False) -> Path:
-    """``<workdir>/masks/<drive>/image_0<camera>[_classes]/<frame>.png``."""
-    folder = f"image_0{camera}_classes" if classes else f"image_0{camera}"
-    return workdir / MASK_DIR / drive / folder / f"{frame:010d}.png"
 
 
 @dataclass(frozen=True)
@@ -222,7 +216,8 @@ def _previews(items: list[Item], workdir: Path, count: int) -> list[str]:
             image, mask = cv2.imread(str(item.image)), cv2.imread(str(item.mask), -1)
             if image is None or mask is None:
                 continue
-            path = workdir / PREVIEW_DIR / drive / f"image_0{camera}" / f"{item.frame:010d}.png"
+            path = (preview_dir(workdir, "segment") / drive / f"image_0{camera}"
+                    / f"{item.frame:010d}.png")
             write_png(path, colour_overlay(image, mask))
             written.append(str(path))
     return written
@@ -256,19 +251,6 @@ def fractions(pixels: dict[str, np.ndarray], categories: CategoryMap) -> dict[st
     return out
 
 
-def _check_fingerprint(workdir: Path, model: SegModel, options: SegmentOptions) -> None:
-    path = workdir / MASK_DIR / "options.json"
-    current = json.loads(json.dumps({  # as JSON reads it back (tuples -> lists)
-        "model_sha256": model.sha256, "category_map": model.categories.name,
-        "preprocess": asdict(model.preprocess), "fixed_mode": options.fixed_mode}))
-    if path.exists() and not options.force:
-        previous = json.loads(path.read_text(encoding="utf-8"))
-        if previous != current:
-            raise GeoprepError("existing masks were made with another model or options; pass "
-                               "--force to rebuild them", path)
-    atomic_write_text(path, json.dumps(current, indent=2, sort_keys=True) + "\n")
-
-
 def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True
                 ) -> SegmentSummary:
     """Segment every image of the chosen cameras; masks are atomic and resumable.
@@ -280,7 +262,10 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
     started = time.perf_counter()
     model = load_model(options.model, list(options.providers) if options.providers else None,
                        options.threads, options.overrides)
-    _check_fingerprint(workdir, model, options)
+    check_options_record(masks_options_path(workdir), {
+        "model_sha256": model.sha256, "category_map": model.categories.name,
+        "preprocess": asdict(model.preprocess), "fixed_mode": options.fixed_mode},
+        options.force, "masks (another model or options)")
     items, existing = plan_items(raw_root, workdir, options)
     pipeline_start = time.perf_counter()
     tally, skipped = process(items, model, options, progress)
@@ -293,7 +278,7 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
         stage_seconds=tally.seconds,
         fractions=fractions(tally.pixels, model.categories),
         skipped=[asdict(s) for s in skipped], previews=previews, providers=model.providers,
-        report=workdir / MASK_DIR / "report.json")
+        report=report_path(workdir, MASK_DIR))
     atomic_write_text(summary.report, json.dumps({
         "geoprep_version": __version__, "raw_root": str(raw_root), "model": str(model.path),
         "model_sha256": model.sha256, "providers": model.providers,

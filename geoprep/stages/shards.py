@@ -50,12 +50,18 @@ from geoprep.shards.plan import (
 from geoprep.shards.records import Encoding, SampleJob, Source, relative
 from geoprep.shards.schema import SCHEMA_NAME, SCHEMA_VERSION, Codec, Mode
 from geoprep.shards.shard_job import ShardJob, ShardResult, SkippedSample, write_shard
-from geoprep.stages.depth import DepthOptions, depth_png_path
-from geoprep.stages.gravity import GRAVITY_FILE
-from geoprep.stages.segment import MASK_DIR, mask_path
 from geoprep.stages.summary_lines import skipped_lines
+from geoprep.workdir import (
+    depth_fingerprint,
+    depth_options_path,
+    depth_png_path,
+    gravity_path,
+    mask_path,
+    masks_options_path,
+    read_options_record,
+    shards_dir,
+)
 
-SHARDS_DIR = "shards"
 STALE_RE = re.compile(r".+-\d{5}\.(parquet|h5|json)|\..+\.tmp")
 """Shard files and ``.done`` records, and temporary files an interrupted build left."""
 DEFAULT_SHARD_MB = 256.0
@@ -152,7 +158,7 @@ def read_gravity(workdir: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]
     Raises:
         GeoprepError: the file is missing (names ``geoprep gravity``) or unreadable.
     """
-    path = workdir / GRAVITY_FILE
+    path = gravity_path(workdir)
     if not path.exists():
         raise GeoprepError("no gravity table: run `geoprep gravity` first", path)
     table = pq.read_table(path, columns=["drive", "frame", "gravity_cam", "method"])
@@ -228,11 +234,8 @@ def _candidates(contexts: dict[str, DriveContext], mode: Mode) -> list[Sample]:
 
 def _depth_reusable(workdir: Path, options: ShardOptions) -> bool:
     """Whether ``geoprep depth`` maps in the workdir hold exactly the values we project."""
-    path = workdir / "depth" / "velodyne_raw.options.json"
-    if not path.exists():
-        return False
-    wanted = DepthOptions(min_depth=options.min_depth).fingerprint()
-    return json.loads(path.read_text(encoding="utf-8")) == wanted
+    return (read_options_record(depth_options_path(workdir))
+            == depth_fingerprint(legacy_eigen=False, deskew=True, min_depth=options.min_depth))
 
 
 def _pose(ctx: DriveContext, other: int, frame: int, camera: int) -> tuple[float, ...] | None:
@@ -299,7 +302,7 @@ class _Planner:
             return None
         gravity = self.gravity.get((sample.drive, sample.frame))
         if gravity is None:
-            self.reject(split, sample, self.workdir / GRAVITY_FILE, None,
+            self.reject(split, sample, gravity_path(self.workdir), None,
                         f"no gravity row for {sample.drive} frame {sample.frame}: run "
                         "`geoprep gravity` again (or the frame's OXTS packet is bad)")
             return None
@@ -388,7 +391,7 @@ def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPla
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
     selected = _select(plan.split_files, contexts, options, plan)
-    folder = workdir / SHARDS_DIR
+    folder = shards_dir(workdir)
     encoding = Encoding(resize=options.resize, codec=options.image_codec)
     shard_bytes = int((options.shard_mb or DEFAULT_SHARD_MB) * 2 ** 20)
     digest = hashlib.sha256(json.dumps([options.fingerprint(), str(raw_root)]).encode())
@@ -529,10 +532,7 @@ class BuildSummary:
 
 def _segmentation(workdir: Path) -> tuple[str | None, str | None]:
     """Model sha256 and category map recorded by ``geoprep segment`` (None if absent)."""
-    path = workdir / MASK_DIR / "options.json"
-    if not path.exists():
-        return None, None
-    record = json.loads(path.read_text(encoding="utf-8"))
+    record = read_options_record(masks_options_path(workdir)) or {}
     return record.get("model_sha256"), record.get("category_map")
 
 
@@ -595,7 +595,7 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     """
     started = time.perf_counter()
     plan = plan_build(raw_root, workdir, options)
-    folder = workdir / SHARDS_DIR
+    folder = shards_dir(workdir)
     (folder / MANIFEST).unlink(missing_ok=True)
     remove_stale(folder, plan.shards)
     results = execute(plan.shards, options, progress)

@@ -13,8 +13,8 @@ from scipy.ndimage import maximum_filter, minimum_filter
 from geoprep.geometry.rotations import angle_between_deg
 from geoprep.io.depth_png import read_depth_png
 from geoprep.segment.categories import VOID, category_map
-from geoprep.stages.depth import depth_png_path
-from geoprep.stages.segment import mask_path
+from geoprep.workdir import depth_png_path
+from geoprep.workdir import mask_path
 
 
 def gravity_errors_deg(gravity_file: Path, drive: str, truth_dir: Path) -> dict[str, float]:
