@@ -8,10 +8,7 @@ import shlex
 from pathlib import Path
 
 from geoprep.models import DEMO, DEMO_SEGMENTER
-from geoprep.workdir import workdir_path
-
-MASK_REPORT = Path("masks") / "report.json"
-"""Where ``geoprep segment`` records the model it used (relative to the workdir)."""
+from geoprep.workdir import MASK_DIR, report_path, workdir_path
 
 
 def command(stage: str, workdir: Path, *args: str | Path) -> str:
@@ -27,7 +24,7 @@ def segment_model(workdir: Path) -> str:
     """The ``--model`` value of the workdir's last ``geoprep segment`` run (``demo`` for the
     bundled segmenter), else a placeholder ``pspnet.onnx``."""
     try:
-        used = json.loads((workdir / MASK_REPORT).read_text(encoding="utf-8"))["model"]
+        used = json.loads(report_path(workdir, MASK_DIR).read_text(encoding="utf-8"))["model"]
     except (OSError, ValueError, KeyError, TypeError):
         return "pspnet.onnx"
     return DEMO if Path(used) == DEMO_SEGMENTER else str(used)

@@ -36,9 +36,8 @@ def ok(*args) -> str:
 
 
 @pytest.mark.parametrize("size", [
-    "640x192",  # the trainer's default input size: native shards already fit it
-    pytest.param("1242x375", marks=pytest.mark.xfail(
-        strict=True, reason="native-shard training lands with issue-18")),
+    "1242x375",  # KITTI's native size: train resizes the records to its 640x192 input
+    "640x192",  # records already at the input size (the fast path)
 ])
 def test_the_five_commands_compose_with_their_defaults(tmp_path, monkeypatch, size):
     """gravity RAW, segment --model, build-shards, train, evaluate RUN: no other option."""
