@@ -5,7 +5,7 @@ file against torch in onnxruntime.
 
     python pipelines/export_pspnet.py pspnet50.onnx --checkpoint train_epoch_200.pth
 
-Needs geoprep installed with the ``export`` extra (``pip install -e '.[export]'``). See
+Needs geoprep installed with the ``export`` extra (``pip install -c constraints.txt -e '.[export]'``). See
 pipelines/README.md for where the trained Cityscapes checkpoints come from.
 """
 
