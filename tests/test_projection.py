@@ -42,16 +42,12 @@ def test_nearest_point_wins_whatever_the_order():
         assert np.count_nonzero(depth) == 1 and depth.max() == pytest.approx(5.0)
 
 
-def test_min_depth_is_a_camera_z_test_and_lidar_x_kind():
+def test_min_depth_is_a_camera_z_test():
     T = T_CAM_VELO.copy()
     T[2, 3] = -1.0  # the camera sits 1 m ahead of the Velodyne: z_cam = x_velo - 1
     points = _velo([[0.0, 0.0, 1.5], [0.0, 0.0, 6.0]])  # x_velo 1.5 and 6.0
     depth = sparse_depth(points, T, K, SIZE, min_depth=1.0)
     assert np.count_nonzero(depth) == 1 and depth.max() == pytest.approx(5.0)
-    legacy = sparse_depth(points, T, K, SIZE, min_depth=1.0, kind="lidar_x")
-    assert legacy.max() == pytest.approx(6.0)
-    with pytest.raises(ValueError, match="kind"):
-        sparse_depth(points, T, K, SIZE, kind="range")
 
 
 def test_nearest_per_pixel_matches_minimum_at():
@@ -61,11 +57,6 @@ def test_nearest_per_pixel_matches_minimum_at():
     np.minimum.at(ref, pixel, depth)
     ref[np.isinf(ref)] = 0
     np.testing.assert_array_equal(nearest_per_pixel(pixel, depth, (10, 20)).ravel(), ref)
-    values = rng.normal(size=5000).astype(np.float32)
-    winners = nearest_per_pixel(pixel, depth, (10, 20), values=values).ravel()
-    hit = np.flatnonzero(ref)
-    best = {p: values[np.flatnonzero((pixel == p) & (depth == ref[p]))[0]] for p in hit[:20]}
-    assert all(winners[p] == v for p, v in best.items())
 
 
 def test_depth_png_round_trip(tmp_path):

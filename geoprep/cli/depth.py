@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
@@ -10,6 +11,11 @@ import typer
 from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
                             cameras_of,
                             handles_errors)
+
+class EvalFormat(str, Enum):
+    geoprep = "geoprep"
+    monodepth2 = "monodepth2"
+
 
 @app.command()
 @handles_errors
@@ -27,10 +33,13 @@ def depth(
         show_default=False)] = None,
     legacy_eigen: Annotated[bool, typer.Option(
         "--legacy-eigen",
-        help="Reproduce the historical Eigen-split ground truth behind published numbers: "
-             "depth = the point's LiDAR x (monodepth2's vel_depth=True), no motion "
-             "compensation. Written to `proj_depth/velodyne_raw_legacy_eigen/`. Default: "
-             "camera-z depth, as KITTI's own projected depth.")] = False,
+        help="Reproduce the historical Eigen-split ground truth behind published numbers, "
+             "pixel for pixel as monodepth2's export_gt_depth.py (generate_depth_map(..., "
+             "vel_depth=True)): depth = the point's LiDAR x, points with x >= 0, pixel "
+             "(round(u) - 1, round(v) - 1), its duplicate rule, no motion compensation, "
+             "--min-depth ignored. Written to `proj_depth/velodyne_raw_legacy_eigen/`. "
+             "Default: camera-z depth at (round(u), round(v)), as KITTI's own "
+             "velodyne_raw.")] = False,
     deskew: Annotated[bool, typer.Option(
         "--deskew/--no-deskew",
         help="Motion-compensate each rolling scan to the camera trigger time with the "
@@ -53,8 +62,15 @@ def depth(
     export_eval: Annotated[tuple[Path, Path] | None, typer.Option(
         metavar="SPLIT_FILE OUT",
         help="Instead of PNGs, write the evaluation ground truth of a split file as one "
-             "compressed .npz at OUT (keys `samples` and `depth_00000`..., float32 maps at "
-             "native size, loadable with allow_pickle=False).", show_default=False)] = None,
+             "compressed .npz at OUT, float32 maps at native size in split order (see "
+             "--eval-format).", show_default=False)] = None,
+    eval_format: Annotated[EvalFormat, typer.Option(
+        help="Format of --export-eval. geoprep: keys `samples` (the split lines) and "
+             "`depth_00000`..., loadable with allow_pickle=False (what `geoprep evaluate "
+             "--ground-truth` reads). monodepth2: what its export_gt_depth.py writes, key "
+             "`data`, an object array of the maps (pickled: opt-in; every split line must "
+             "be exported, so --on-error skip is refused). Use with --legacy-eigen for "
+             "monodepth2's eigen gt_depths.npz.")] = EvalFormat.geoprep,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -81,7 +97,7 @@ def depth(
     if export_eval is not None:
         split_file, out = export_eval
         count, skipped = export(read_split(split_file), out, root, options,
-                                progress=not quiet)
+                                fmt=eval_format.value, progress=not quiet)
         typer.echo(f"export-eval: {count} sample(s) of {split_file} -> {out}"
                    + (f"; skipped {len(skipped)}" if skipped else ""))
         for s in skipped[:10]:

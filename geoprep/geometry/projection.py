@@ -11,12 +11,9 @@ T_cam0_velo X``; geoprep composes this as ``K (T_camN_velo X)``, which is exact 
 
 from __future__ import annotations
 
-from typing import Literal
-
 import cv2
 import numpy as np
 
-DepthKind = Literal["camera_z", "lidar_x"]
 BLAS_CHUNK = 8192
 """Points per block of the thin (R, 3) x (3, N) products. OpenBLAS threads a product
 once M N K exceeds 262144; on busy cores the thread hand-off made a whole-scan product
@@ -126,35 +123,26 @@ def frustum_mask(points_velo: np.ndarray, planes: np.ndarray, margin: float) -> 
 
 
 def sparse_depth_points(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
-                        size: tuple[int, int], min_depth: float = 0.1,
-                        kind: DepthKind = "camera_z") -> tuple[np.ndarray, np.ndarray]:
+                        size: tuple[int, int], min_depth: float = 0.1
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """The pixels of :func:`sparse_depth` that hold a point, without the dense map.
 
     Shape: (N, >=3) Velodyne points -> (P,) int64 flat row-major pixel indices,
-    ascending and distinct, and (P,) float32 depths (metres, ``kind`` as there).
+    ascending and distinct, and (P,) float32 camera-z depths (metres).
     """
-    if kind not in ("camera_z", "lidar_x"):
-        raise ValueError(f"kind must be 'camera_z' or 'lidar_x', got {kind!r}")
-    width = size[0]
-    keep, rows, cols, z = project_to_pixels(points_velo, T_cam_velo, K, size, min_depth)
-    pixel = rows * width + cols
-    if kind == "camera_z":
-        return nearest_points(pixel, z)
-    return nearest_points(pixel, z, values=np.asarray(points_velo)[keep, 0])
+    _, rows, cols, z = project_to_pixels(points_velo, T_cam_velo, K, size, min_depth)
+    return nearest_points(rows * size[0] + cols, z)
 
 
 def sparse_depth(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
-                 size: tuple[int, int], min_depth: float = 0.1,
-                 kind: DepthKind = "camera_z") -> np.ndarray:
-    """Sparse depth map of a rectified camera from one scan; nearest point per pixel.
-
-    ``kind``: ``camera_z`` (depth along the camera's optical axis, default) or
-    ``lidar_x`` (the historical Eigen ground truth: the point's Velodyne x, as
-    monodepth2's ``vel_depth=True``; pixels still go to the point nearest in camera z).
+                 size: tuple[int, int], min_depth: float = 0.1) -> np.ndarray:
+    """Sparse depth map of a rectified camera from one scan: camera z (depth along the
+    optical axis), nearest point per pixel. (monodepth2's Eigen maps:
+    :mod:`geoprep.geometry.legacy_eigen`.)
 
     Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
     """
-    pixel, depth = sparse_depth_points(points_velo, T_cam_velo, K, size, min_depth, kind)
+    pixel, depth = sparse_depth_points(points_velo, T_cam_velo, K, size, min_depth)
     return scatter(pixel, depth, (size[1], size[0]))
 
 
@@ -168,8 +156,7 @@ def scatter(pixel: np.ndarray, values: np.ndarray, shape: tuple[int, int]) -> np
     return out.reshape(shape)
 
 
-def nearest_points(pixel: np.ndarray, depth: np.ndarray, values: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def nearest_points(pixel: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per distinct pixel, the point of smallest ``depth``.
 
     One sort of 64-bit keys ``pixel << 32 | bits(depth)`` (positive float32 bit
@@ -177,32 +164,22 @@ def nearest_points(pixel: np.ndarray, depth: np.ndarray, values: np.ndarray | No
     Python loop and no reliance on the order of repeated fancy assignments.
 
     Shape: (M,) int pixels, (M,) depths > 0 -> (P,) int64 ascending distinct pixels and
-    (P,) float32 winners' depth, or their ``values`` (M,) if given.
+    (P,) float32 winners' depth.
     """
     bits = np.ascontiguousarray(depth, dtype=np.float32).view(np.uint32)
     keys = (np.asarray(pixel).astype(np.int64) << 32) | bits.astype(np.int64)
-    if values is None:
-        keys.sort()
-        winner_keys = keys
-    else:
-        order = np.argsort(keys)
-        winner_keys = keys[order]
-    pix = winner_keys >> 32
+    keys.sort()
+    pix = keys >> 32
     first = np.ones(pix.size, dtype=bool)
     first[1:] = pix[1:] != pix[:-1]
-    if values is None:
-        won = (winner_keys[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
-    else:
-        won = np.asarray(values, dtype=np.float32)[order[first]]
-    return pix[first], won
+    return pix[first], (keys[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
 
 
-def nearest_per_pixel(pixel: np.ndarray, depth: np.ndarray, shape: tuple[int, int],
-                      values: np.ndarray | None = None) -> np.ndarray:
+def nearest_per_pixel(pixel: np.ndarray, depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Scatter to flat pixel indices, keeping per pixel the point of smallest ``depth``
     (:func:`nearest_points`).
 
     Shape: (M,) int pixels, (M,) depths > 0 -> ``shape`` float32 holding the winners'
-    depth, or their ``values`` (M,) if given; 0 = empty.
+    depth; 0 = empty.
     """
-    return scatter(*nearest_points(pixel, depth, values), shape)
+    return scatter(*nearest_points(pixel, depth), shape)

@@ -18,7 +18,6 @@ from geoprep.geometry.deskew import (
     velodyne_twist,
 )
 from geoprep.geometry.projection import (
-    DepthKind,
     border_planes,
     frustum_mask,
     scatter,
@@ -86,8 +85,8 @@ def near_views(points_velo: np.ndarray, cameras: Sequence[CameraCalib], margin: 
 
 
 def scan_depths_points(points_velo: np.ndarray, cameras: Sequence[CameraCalib],
-                       motion: ScanMotion | None = None, min_depth: float = 0.1,
-                       kind: DepthKind = "camera_z") -> list[tuple[np.ndarray, np.ndarray]]:
+                       motion: ScanMotion | None = None, min_depth: float = 0.1
+                       ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per camera, the pixels of :func:`scan_depth` that hold a point, without the dense
     map; the scan is compensated once for all of ``cameras``.
 
@@ -105,28 +104,27 @@ def scan_depths_points(points_velo: np.ndarray, cameras: Sequence[CameraCalib],
         near = near_views(points_velo, cameras, margin)
         # np.take: boolean row indexing of (N, 4) is ~5x slower in numpy here
         points_velo = compensate(np.take(points_velo, np.flatnonzero(near), axis=0), motion)
-    return [sparse_depth_points(points_velo, c.T_cam_velo, c.K, c.S_rect, min_depth, kind)
+    return [sparse_depth_points(points_velo, c.T_cam_velo, c.K, c.S_rect, min_depth)
             for c in cameras]
 
 
 def scan_depths(points_velo: np.ndarray, cameras: Sequence[CameraCalib],
-                motion: ScanMotion | None = None, min_depth: float = 0.1,
-                kind: DepthKind = "camera_z") -> list[np.ndarray]:
+                motion: ScanMotion | None = None, min_depth: float = 0.1
+                ) -> list[np.ndarray]:
     """Sparse depth map of each of ``cameras`` at its native ``S_rect`` size from one raw
     scan (:func:`scan_depths_points`). Without ``motion`` the raw points are projected.
-    ``kind`` as in :func:`geoprep.geometry.projection.sparse_depth`.
 
     Shape: (N, >=3) Velodyne points -> per camera (height, width) float32 metres,
     0 = no point.
     """
     return [scatter(pixel, depth, (c.S_rect[1], c.S_rect[0])) for c, (pixel, depth) in
-            zip(cameras, scan_depths_points(points_velo, cameras, motion, min_depth, kind))]
+            zip(cameras, scan_depths_points(points_velo, cameras, motion, min_depth))]
 
 
 def scan_depth(points_velo: np.ndarray, camera: CameraCalib, motion: ScanMotion | None = None,
-               min_depth: float = 0.1, kind: DepthKind = "camera_z") -> np.ndarray:
+               min_depth: float = 0.1) -> np.ndarray:
     """:func:`scan_depths` of one camera.
 
     Shape: (N, >=3) Velodyne points -> (height, width) float32 metres, 0 = no point.
     """
-    return scan_depths(points_velo, (camera,), motion, min_depth, kind)[0]
+    return scan_depths(points_velo, (camera,), motion, min_depth)[0]

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Skipped
-from geoprep.geometry.projection import DepthKind
+from geoprep.geometry.legacy_eigen import legacy_eigen_depth, legacy_projection
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
@@ -35,6 +35,8 @@ from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
 
 DEPTH_DIR = "depth"
+EVAL_FORMATS = ("geoprep", "monodepth2")
+"""``--eval-format`` choices of :func:`export_eval`."""
 PREVIEW_DIR = "previews/depth"
 
 
@@ -52,9 +54,10 @@ class DepthOptions:
     on_error: OnError = "fail"
 
     @property
-    def kind(self) -> DepthKind:
-        """``lidar_x`` for the historical Eigen ground truth, else ``camera_z``."""
-        return "lidar_x" if self.legacy_eigen else "camera_z"
+    def kind(self) -> str:
+        """``monodepth2_eigen`` for ``--legacy-eigen`` (:mod:`geoprep.geometry.legacy_eigen`),
+        else ``camera_z``."""
+        return "monodepth2_eigen" if self.legacy_eigen else "camera_z"
 
     @property
     def compensate(self) -> bool:
@@ -67,7 +70,8 @@ class DepthOptions:
 
     def fingerprint(self) -> dict:
         """What determines the bytes of a depth PNG (checked when resuming)."""
-        return {"kind": self.kind, "deskew": self.compensate, "min_depth": self.min_depth,
+        return {"kind": self.kind, "deskew": self.compensate,
+                "min_depth": None if self.legacy_eigen else self.min_depth,
                 "geoprep_version": __version__}
 
 
@@ -90,7 +94,8 @@ class FrameJob:
     outputs: tuple[str, ...]
     motion: ScanMotion | None
     min_depth: float
-    kind: DepthKind
+    legacy: tuple[np.ndarray, ...] | None = None
+    """Per camera, monodepth2's (3, 4) Velodyne -> image matrix (``--legacy-eigen``)."""
 
 
 @dataclass(frozen=True)
@@ -105,8 +110,19 @@ class FrameResult:
 
 def frame_depths(job: FrameJob) -> list[np.ndarray]:
     """Depth maps of every camera of ``job`` (raises GeoprepError on a bad scan)."""
-    return scan_depths(load_velodyne(job.scan), job.cameras, job.motion, job.min_depth,
-                       job.kind)
+    points = load_velodyne(job.scan)
+    if job.legacy is not None:
+        return [legacy_eigen_depth(points, P, c.S_rect) for c, P in zip(job.cameras, job.legacy)]
+    return scan_depths(points, job.cameras, job.motion, job.min_depth)
+
+
+def legacy_matrices(options: DepthOptions, calib: Calibration, cameras: tuple[int, ...]
+                    ) -> tuple[np.ndarray, ...] | None:
+    """monodepth2's projection of each of ``cameras`` under ``--legacy-eigen``, else None."""
+    if not options.legacy_eigen:
+        return None
+    return tuple(legacy_projection(calib.camera(c).P_rect, calib.R_rect_00, calib.T_cam0unrect_velo)
+                 for c in cameras)
 
 
 def run_frame(job: FrameJob) -> FrameResult:
@@ -197,7 +213,8 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
                 drive=drive.name, frame=frame,
                 scan=str(drive.sensor_file("velodyne_points", frame)),
                 cameras=tuple(calib.camera(c) for c in cams), outputs=outputs,
-                motion=job_motion, min_depth=options.min_depth, kind=options.kind))
+                motion=job_motion, min_depth=options.min_depth,
+                legacy=legacy_matrices(options, calib, cams)))
         if uncompensated:
             plan.warnings.append(f"{drive.name}: {uncompensated} frame(s) have no OXTS packet "
                                  "and are written without motion compensation")
@@ -361,12 +378,15 @@ def _previews(raw_root: Path, workdir: Path, options: DepthOptions, plan: Plan,
 
 
 def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOptions,
-                progress: bool = True) -> tuple[int, list[Skipped]]:
-    """Evaluation ground truth of a split as one compressed, pickle-free ``.npz``.
+                fmt: str = "geoprep", progress: bool = True) -> tuple[int, list[Skipped]]:
+    """Evaluation ground truth of a split as one compressed ``.npz``.
 
-    Keys: ``samples`` (the split lines, unicode) and ``depth_00000`` ... one float32
-    (H, W) map per sample at its native size (never resized). Depth is computed from the
-    raw scans with the projection core (``--legacy-eigen``: LiDAR x, no compensation).
+    ``fmt`` ``geoprep`` (pickle-free): keys ``samples`` (the split lines, unicode) and
+    ``depth_00000`` ... one float32 (H, W) map per sample at its native size (never
+    resized). ``monodepth2``: what its ``export_gt_depth.py`` writes, key ``data``, an
+    (N,) object array of those maps in split order (pickled; every sample must export,
+    so ``skip`` is refused). Depth is computed from the raw scans with the projection
+    core (``--legacy-eigen``: :mod:`geoprep.geometry.legacy_eigen`).
 
     Returns:
         The number of samples written and those skipped (under ``skip``).
@@ -374,6 +394,11 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
     Raises:
         GeoprepError: a sample's drive, scan or calibration is missing or bad (``fail``).
     """
+    if fmt not in EVAL_FORMATS:
+        raise ValueError(f"unknown eval format {fmt!r}; choose one of {', '.join(EVAL_FORMATS)}")
+    if fmt == "monodepth2" and options.on_error != "fail":
+        raise GeoprepError("--eval-format monodepth2 has no sample names, so a skipped split "
+                           "line would misalign every later map; use --on-error fail", out)
     drives = {(d.date, d.name): d for d in find_drives(raw_root)}
     calibs: dict[Path, Calibration] = {}
     motions: dict[str, DriveMotion] = {}
@@ -398,7 +423,8 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
                            scan=str(drive.sensor_file("velodyne_points", sample.frame)),
                            cameras=(calib.camera(sample.camera),), outputs=(),
                            motion=motions[drive.name].motion(sample.frame, calib),
-                           min_depth=options.min_depth, kind=options.kind)
+                           min_depth=options.min_depth,
+                           legacy=legacy_matrices(options, calib, (sample.camera,)))
             (depth,) = frame_depths(job)
         except GeoprepError as error:
             if options.on_error == "fail":
@@ -411,7 +437,13 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
         raise GeoprepError("no sample of the split could be exported; nothing written", out)
     with atomic_path(out) as tmp:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, samples=np.array(kept), **arrays)
+            if fmt == "monodepth2":
+                data = np.empty(len(kept), dtype=object)
+                for i, depth in enumerate(arrays.values()):  # (N,) of maps, whatever their sizes
+                    data[i] = depth
+                np.savez_compressed(f, data=data)  # pickled object array: this format's contract
+            else:
+                np.savez_compressed(f, samples=np.array(kept), **arrays)
     return len(kept), skipped
 
 
