@@ -25,8 +25,9 @@ from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.geometry.legacy_eigen import legacy_eigen_depth, legacy_projection
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths
 from geoprep.stages.summary_lines import tail_lines
-from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
+from geoprep.io.eval_npz import check_eval_format, write_eval_npz
 from geoprep.io.preview import read_color_image, write_png
 from geoprep.kitti.calib import CameraCalib, Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
@@ -35,8 +36,6 @@ from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
 
 DEPTH_DIR = "depth"
-EVAL_FORMATS = ("geoprep", "monodepth2")
-"""``--eval-format`` choices of :func:`export_eval`."""
 PREVIEW_DIR = "previews/depth"
 
 
@@ -394,15 +393,14 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
     Raises:
         GeoprepError: a sample's drive, scan or calibration is missing or bad (``fail``).
     """
-    if fmt not in EVAL_FORMATS:
-        raise ValueError(f"unknown eval format {fmt!r}; choose one of {', '.join(EVAL_FORMATS)}")
+    check_eval_format(fmt)
     if fmt == "monodepth2" and options.on_error != "fail":
         raise GeoprepError("--eval-format monodepth2 has no sample names, so a skipped split "
                            "line would misalign every later map; use --on-error fail", out)
     drives = {(d.date, d.name): d for d in find_drives(raw_root)}
     calibs: dict[Path, Calibration] = {}
     motions: dict[str, DriveMotion] = {}
-    arrays: dict[str, np.ndarray] = {}
+    maps: list[np.ndarray] = []
     kept: list[str] = []
     skipped: list[Skipped] = []
     for sample in tqdm(split, disable=not progress, desc="export-eval", unit="sample"):
@@ -431,19 +429,11 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
                 raise
             skipped.append(Skipped.from_error(error))
             continue
-        arrays[f"depth_{len(kept):05d}"] = depth
+        maps.append(depth)
         kept.append(sample.line())
     if not kept:
         raise GeoprepError("no sample of the split could be exported; nothing written", out)
-    with atomic_path(out) as tmp:
-        with open(tmp, "wb") as f:
-            if fmt == "monodepth2":
-                data = np.empty(len(kept), dtype=object)
-                for i, depth in enumerate(arrays.values()):  # (N,) of maps, whatever their sizes
-                    data[i] = depth
-                np.savez_compressed(f, data=data)  # pickled object array: this format's contract
-            else:
-                np.savez_compressed(f, samples=np.array(kept), **arrays)
+    write_eval_npz(out, kept, maps, fmt)
     return len(kept), skipped
 
 
