@@ -25,6 +25,11 @@ class CropChoice(str, Enum):
     none = "none"
 
 
+class PredKind(str, Enum):
+    disparity = "disparity"
+    depth = "depth"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -128,7 +133,9 @@ def train(
 @app.command()
 @handles_errors
 def evaluate(
-    target: Annotated[Path, typer.Argument(help="A run folder (its checkpoints/last.pt) or a checkpoint file.")],
+    target: Annotated[Path | None, typer.Argument(
+        help="A run folder (its checkpoints/last.pt) or a checkpoint file; omit with "
+             "--predictions.", show_default=False)] = None,
     shards: ShardsArg = None,
     split: Annotated[str, typer.Option(help="Manifest split to evaluate.")] = "test",
     cap: Annotated[list[float] | None, typer.Option(
@@ -143,6 +150,25 @@ def evaluate(
     batch_size: Annotated[int, typer.Option(min=1)] = 4,
     pictures: Annotated[int, typer.Option(min=0, help="Qualitative pictures to write.")] = 4,
     device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
+    predictions: Annotated[Path | None, typer.Option(
+        help="Score predictions made elsewhere instead of a run: an (N, h, w) .npy in split "
+             "order, as monodepth2's --save_pred_disps writes it (needs --ground-truth).",
+        show_default=False)] = None,
+    ground_truth: Annotated[Path | None, typer.Option(
+        help="Ground truth of --predictions: a KITTI data_depth_annotated tree "
+             "(<train|val>/<drive>/proj_depth/groundtruth/image_0X/<frame>.png; needs "
+             "--split-file) or geoprep's npz (`geoprep depth --export-eval`; its lines are the "
+             "split unless --split-file is given). monodepth2's pickled gt_depths.npz is "
+             "not loaded.", show_default=False)] = None,
+    split_file: Annotated[Path | None, typer.Option(
+        help="The split file whose lines --predictions follows (e.g. "
+             "eigen_benchmark/test_files.txt).", show_default=False)] = None,
+    pred_kind: Annotated[PredKind, typer.Option(
+        help="What --predictions holds: disparity (monodepth2's; depth = 1 / disparity after "
+             "resizing) or depth.")] = PredKind.disparity,
+    pred_scale: Annotated[float | None, typer.Option(
+        help="Multiply predicted depth by S (monodepth2's stereo models: 5.4); turns median "
+             "scaling off unless --median-scaling is given.", show_default=False)] = None,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -159,10 +185,43 @@ def evaluate(
         geoprep evaluate runs/stereo-sigl-seed0 --cap 80 --cap 50
 
         geoprep evaluate runs/mono-seed0/checkpoints/epoch_003.pt --split val --crop none
+
+        geoprep evaluate --predictions disps_eigen_benchmark_split.npy --ground-truth
+        data_depth_annotated --split-file eigen_benchmark/test_files.txt --crop none
+
+    With --predictions, each map is resized (bilinear) to its ground truth, a disparity
+    inverted, multiplied by --pred-scale, then scored as above; median scaling is on
+    unless --pred-scale is given (monodepth2's mono / stereo evaluations). eval.json
+    goes to `<workdir>/evaluate/<predictions name>/` unless --out says otherwise.
     """
+    if predictions is not None:
+        _evaluate_predictions(predictions, ground_truth, split_file, pred_kind.value, pred_scale,
+                              median_scaling, tuple(cap or (80.0,)), crop.value, out, workdir, quiet)
+        return
+    if target is None:
+        raise typer.BadParameter("give a run folder or checkpoint, or --predictions P.npy with "
+                                 "--ground-truth", param_hint="TARGET")
     from geoprep.stages.evaluate import run_evaluate
 
     summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
                            pictures=pictures, device=device.value, progress=not quiet)
+    typer.echo("\n".join(summary.lines()))
+
+
+def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_file: Path | None,
+                          kind: str, pred_scale: float | None, median_scaling: bool | None,
+                          caps: tuple[float, ...], crop: str, out: Path | None,
+                          workdir: Path | None, quiet: bool) -> None:
+    from geoprep.stages.evaluate_predictions import run_evaluate_predictions
+    from geoprep.workdir import workdir_path
+
+    if ground_truth is None:
+        raise typer.BadParameter("--predictions needs --ground-truth (an annotated tree or an "
+                                 "npz from `geoprep depth --export-eval`)", param_hint="--ground-truth")
+    if pred_scale is not None and not pred_scale > 0:
+        raise typer.BadParameter(f"must be positive, got {pred_scale:g}", param_hint="--pred-scale")
+    out = out or workdir_path(workdir) / "evaluate" / predictions.stem / "eval.json"
+    summary = run_evaluate_predictions(predictions, ground_truth, out, split_file, kind, pred_scale,
+                                       median_scaling, caps, crop, progress=not quiet)
     typer.echo("\n".join(summary.lines()))
