@@ -23,7 +23,7 @@ from geoprep.cli import app
 from geoprep.geometry.legacy_eigen import legacy_eigen_depth
 from geoprep.io.depth_png import depth_to_uint16, read_depth_png
 from geoprep.kitti.discovery import find_drives
-from geoprep.stages.depth import depth_png_path
+from geoprep.workdir import depth_png_path
 from geoprep.stages.synth import run_synth
 from tests.conftest import DATE, DRIVE
 
