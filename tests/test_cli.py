@@ -36,7 +36,7 @@ def test_the_command_line_puts_arrow_on_the_system_allocator():
 def test_demo_runs_the_chain_and_checks_truth(tmp_path):
     workdir = tmp_path / "work"
     result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "2",
-                                      "--steps", "2"])
+                                      "--steps", "4"])
     assert result.exit_code == 0, result.output
     assert "truth check" in result.output and "(bound 95%)" in result.output
     assert result.output.rstrip().endswith("PASS")
@@ -53,6 +53,9 @@ def test_demo_runs_the_chain_and_checks_truth(tmp_path):
                 if line.startswith("picture: ")]
     assert len(pictures) == 2 and all(Path(p).is_file() for p in pictures)
     assert "AbsRel" in result.output
+    # 4 epochs of one batch: last.pt and the newest 2 epoch checkpoints are kept
+    assert sorted(p.name for p in (workdir / "runs" / "demo" / "checkpoints").iterdir()) == [
+        "epoch_003.pt", "epoch_004.pt", "last.pt"]
 
 
 def test_demo_at_another_size_reports_the_masks_unbounded(tmp_path):

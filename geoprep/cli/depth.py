@@ -23,7 +23,8 @@ def depth(
     raw: RawArg = None,
     camera: Annotated[CameraChoice, typer.Option(
         help="Rectified camera(s) to project into: 2 (left colour, image_02), 3 (right, "
-             "image_03) or both.")] = CameraChoice.left,
+             "image_03) or both (as `segment` and `build-shards --mode both`).")
+    ] = CameraChoice.both,
     split: Annotated[Path | None, typer.Option(
         help="Only the samples of a split file (`2011_09_26/2011_09_26_drive_0002_sync "
              "0000000069 l` lines; l = image_02, r = image_03); --camera is then ignored "
