@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from geoprep.shards.allocator import reuse_freed_memory
-from geoprep.shards.shard_job import ShardJob, write_shard
+from geoprep.errors import Policy
+from geoprep.shards.shard_job import ShardJob, shard_task
 
 STAGES: tuple[tuple[str, str, str], ...] = (
     ("depth (window_depths)", "geoprep.shards.shard_job", "window_depths"),
@@ -85,7 +86,7 @@ def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
     with _instrumented(totals):
         start = np.array([time.perf_counter(), time.process_time()])  # CPU of all threads
         for job in shards:
-            write_shard(job)
+            shard_task(job, Policy("fail"))
         totals["total"] = np.array([time.perf_counter(), time.process_time()]) - start
     return {label: 1e3 * seconds / samples for label, seconds in totals.items()}
 

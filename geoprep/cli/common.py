@@ -35,6 +35,12 @@ RawArg = Annotated[Path | None, typer.Argument(
     help="KITTI raw root: a folder of date folders (2011_09_26/), one date folder, or one "
          "drive folder. Default: the root recorded in the workdir.", show_default=False)]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    metavar="ADDRESS", help="Run the stage's tasks on a Dask distributed cluster, e.g. "
+                            "tcp://host:8786 (pip install 'geoprep[dask]'; recipe in "
+                            "docs/scale-out.md). Workers must see the raw root and the "
+                            "workdir at the same paths (a shared file system).",
+    show_default=False)]
 
 
 class OnErrorChoice(str, Enum):

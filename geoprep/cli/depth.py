@@ -7,9 +7,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
-                            cameras_of,
-                            handles_errors)
+from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, SchedulerOpt,
+                                WorkdirOpt, app, cameras_of, handles_errors)
 
 @app.command()
 @handles_errors
@@ -42,7 +41,9 @@ def depth(
         min=0, help="Write N colour-mapped depth-over-image previews per drive and camera "
                     "to `<workdir>/previews/depth/`.")] = 0,
     workers: Annotated[int, typer.Option(
-        min=0, help="Processes projecting frames in parallel; 0 = one per CPU core.")] = 0,
+        min=0, help="Processes projecting frames in parallel (tasks of up to 16 frames of "
+                    "one drive); 0 = one per CPU core; 1 = in this process.")] = 0,
+    scheduler: SchedulerOpt = None,
     force: Annotated[bool, typer.Option(
         "--force", help="Rewrite frames already written (default: resume, skipping "
                         "them).")] = False,
@@ -76,7 +77,7 @@ def depth(
     if split is not None or export_eval is not None:
         cameras = (2, 3)
     options = DepthOptions(cameras=cameras, deskew=deskew, legacy_eigen=legacy_eigen,
-                           min_depth=min_depth, preview=preview, workers=workers,
+                           min_depth=min_depth, preview=preview, workers=workers, scheduler=scheduler,
                            force=force, on_error=on_error.value)
     if export_eval is not None:
         split_file, out = export_eval

@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors
+from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, SchedulerOpt, WorkdirOpt, app,
+                                handles_errors)
 
 class MethodChoice(str, Enum):
     attitude = "attitude"
@@ -36,7 +37,10 @@ def gravity(
         help="fail: stop at the first bad packet, timestamp, scan or drive, writing nothing. "
              "skip: leave it out and record it in gravity.report.json and the summary.")
     ] = OnErrorChoice.fail,
-    workers: Annotated[int, typer.Option(min=1, help="Threads for the LiDAR check.")] = 2,
+    workers: Annotated[int, typer.Option(
+        min=0, help="Processes for the LiDAR check (chunks of scans); 0 = one per CPU "
+                    "core.")] = 0,
+    scheduler: SchedulerOpt = None,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -51,6 +55,6 @@ def gravity(
 
     wd = workdir_path(workdir)
     options = GravityOptions(method=method.value, lidar_stride=lidar_stride, preview=preview,
-                             on_error=on_error.value, workers=workers)
+                             on_error=on_error.value, workers=workers, scheduler=scheduler)
     summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=not quiet)
     typer.echo(format_summary(summary))

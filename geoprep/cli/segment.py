@@ -9,9 +9,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app,
-                            cameras_of,
-                            handles_errors)
+from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, SchedulerOpt,
+                                WorkdirOpt, app, cameras_of, handles_errors)
 
 class FixedModeChoice(str, Enum):
     slide = "slide"
@@ -91,6 +90,12 @@ def segment(
     ] = OnErrorChoice.fail,
     io_workers: Annotated[int, typer.Option(
         min=1, help="Threads decoding images and encoding masks beside the model.")] = 2,
+    workers: Annotated[int, typer.Option(
+        min=0, help="Processes segmenting in parallel (tasks of up to 32 frames of one drive "
+                    "and camera), each opening the model once; 1 = in this process; 0 = "
+                    "one per CPU core (then set --threads so that workers x threads fit "
+                    "the cores).")] = 1,
+    scheduler: SchedulerOpt = None,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -115,7 +120,8 @@ def segment(
         batch=batch, threads=threads,
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
         overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
-        preview=preview, force=force, on_error=on_error.value, io_workers=io_workers)
+        preview=preview, force=force, on_error=on_error.value, io_workers=io_workers,
+        workers=workers, scheduler=scheduler)
     summary = run_segment(root, wd, options, progress=not quiet)
     record_raw_root(wd, root)
     typer.echo(format_summary(summary))

@@ -8,8 +8,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors,
-                            parse_size)
+from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, SchedulerOpt, WorkdirOpt, app,
+                                handles_errors, parse_size)
 
 
 class FormatChoice(str, Enum):
@@ -73,11 +73,7 @@ def build_shards(
     workers: Annotated[int, typer.Option(
         min=0, help="Processes writing shards in parallel (one shard each at a time); 0 = "
                     "one per CPU core.")] = 0,
-    scheduler: Annotated[str | None, typer.Option(
-        metavar="ADDRESS", help="Run the shard tasks on a Dask distributed cluster, e.g. "
-                                "tcp://host:8786 (pip install 'geoprep[dask]'). Workers must "
-                                "see the raw root and the workdir at the same paths.",
-        show_default=False)] = None,
+    scheduler: SchedulerOpt = None,
     on_error: Annotated[OnErrorChoice, typer.Option(
         help="fail: stop at the first bad sample (corrupt PNG, truncated scan, missing "
              "mask or gravity row, a split line naming a missing frame); shards finished "

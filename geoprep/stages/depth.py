@@ -4,16 +4,18 @@ Writes ``<workdir>/depth/<drive>/proj_depth/velodyne_raw/image_0X/<frame>.png`` 
 depth * 256, 0 = none; ``velodyne_raw_legacy_eigen`` for ``--legacy-eigen``), a report
 ``<workdir>/depth/report.json``, optional previews, and with ``--export-eval`` one
 pickle-free ``.npz`` of evaluation ground truth for a split file. Frames run in a
-process pool; finished frames are skipped on re-run unless ``--force``.
+stage runner's tasks (chunks of frames of one drive: inline, process pool or Dask);
+finished chunks and frames are skipped on re-run unless ``--force``, and the report
+covers every frame of the plan, those of earlier, interrupted runs included.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
-from concurrent.futures import FIRST_EXCEPTION, Executor, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -21,12 +23,13 @@ import numpy as np
 from tqdm import tqdm
 
 from geoprep import __version__
-from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.geometry.projection import DepthKind
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
+from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
 from geoprep.io.preview import read_color_image, write_png
 from geoprep.geometry.camera import CameraCalib
 from geoprep.kitti.calib import Calibration, load_calibration
@@ -38,11 +41,16 @@ from geoprep.workdir import (
     DEPTH_DIR,
     check_options_record,
     depth_fingerprint,
+    depth_folder,
     depth_options_path,
     depth_png_path,
     preview_dir,
     report_path,
 )
+
+CHUNK_FRAMES = 16
+"""Frames of one drive per runner task (frame numbers in blocks of this many)."""
+
 
 @dataclass(frozen=True)
 class DepthOptions:
@@ -54,6 +62,8 @@ class DepthOptions:
     min_depth: float = 0.1
     preview: int = 0
     workers: int = 0
+    scheduler: str | None = None
+    chunk: int = CHUNK_FRAMES
     force: bool = False
     on_error: OnError = "fail"
 
@@ -86,32 +96,45 @@ class FrameJob:
     kind: DepthKind
 
 
-@dataclass(frozen=True)
-class FrameResult:
-    """Valid pixels per camera of a written frame, or the error that stopped it."""
-
-    drive: str
-    frame: int
-    valid: tuple[int, ...] = ()
-    error: Skipped | None = None
-
-
 def frame_depths(job: FrameJob) -> list[np.ndarray]:
     """Depth maps of every camera of ``job`` (raises GeoprepError on a bad scan)."""
     return scan_depths(load_velodyne(job.scan), job.cameras, job.motion, job.min_depth,
                        job.kind)
 
 
-def run_frame(job: FrameJob) -> FrameResult:
-    """Project one scan for each camera and write the PNGs atomically (worker entry)."""
-    try:
-        depths = frame_depths(job)
-    except GeoprepError as error:
-        return FrameResult(job.drive, job.frame, error=Skipped.from_error(error))
-    for depth, output in zip(depths, job.outputs):
-        atomic_write_bytes(output, encode_depth_png(depth))
-    return FrameResult(job.drive, job.frame, valid=tuple(int(np.count_nonzero(d))
-                                                        for d in depths))
+@dataclass(frozen=True)
+class DepthChunk:
+    """A runner task's payload: frames of one drive; ``force``: rewrite finished ones."""
+
+    frames: tuple[FrameJob, ...]
+    force: bool = False
+
+
+def depth_task(chunk: DepthChunk, policy: Policy) -> dict:
+    """Project each frame's scan for its cameras and write the PNGs atomically (a frame
+    whose PNGs exist is read instead, unless ``force``); bad scans go to ``policy``.
+
+    Returns:
+        ``{"written": n, "existing": m, "valid": [[frame, camera, valid pixels], ...]}``.
+    """
+    valid, written, existing = [], 0, 0
+    for job in chunk.frames:
+        cameras = [c.index for c in job.cameras]
+        if not chunk.force and all(os.path.exists(o) for o in job.outputs):
+            counts = [int(np.count_nonzero(read_depth_png(o))) for o in job.outputs]
+            existing += 1
+        else:
+            try:
+                depths = frame_depths(job)
+            except GeoprepError as error:
+                policy.reject(error)
+                continue
+            for depth, output in zip(depths, job.outputs):
+                atomic_write_bytes(output, encode_depth_png(depth))
+            counts = [int(np.count_nonzero(d)) for d in depths]
+            written += 1
+        valid += [[job.frame, c, n] for c, n in zip(cameras, counts)]
+    return {"written": written, "existing": existing, "valid": valid}
 
 
 def parse_frames(spec: str) -> set[int]:
@@ -127,10 +150,9 @@ def parse_frames(spec: str) -> set[int]:
 
 @dataclass
 class Plan:
-    """The frames to project, grouped for the pool, and what was set aside."""
+    """The frames to project, and what was set aside."""
 
     jobs: list[FrameJob] = field(default_factory=list)
-    existing: int = 0
     warnings: list[str] = field(default_factory=list)
     skipped: list[Skipped] = field(default_factory=list)
     missing_samples: int = 0
@@ -153,7 +175,7 @@ def _wanted(drive: DriveRef, frames: set[int] | None, samples: list[Sample] | No
 
 def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
                frames: set[int] | None = None, samples: list[Sample] | None = None) -> Plan:
-    """Decide the work: every (drive, frame) with a scan, filtered, minus finished ones."""
+    """Decide the work: every (drive, frame) with a scan, filtered."""
     plan = Plan()
     drives = find_drives(raw_root)
     calibs: dict[Path, Calibration] = {}
@@ -170,20 +192,16 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
         motion = drive_motion(drive, options.compensate, options.on_error)
         if motion.warning:
             plan.warnings.append(motion.warning)
-        info = {"frames": len(wanted), "deskew": motion.oxts is not None, "existing": 0}
+        info = {"frames": len(wanted), "deskew": motion.oxts is not None}
         for frame in sorted(motion.lost_frames & wanted.keys()):
-            plan.skipped.append(Skipped(path=str(drive.sensor_file("oxts", frame)), line=None,
-                                        reason="OXTS packet unusable, so the scan cannot be "
-                                               "motion-compensated; frame not written"))
+            plan.skipped.append(Skipped(str(drive.sensor_file("oxts", frame)), None,
+                                        "OXTS packet unusable, so the scan cannot be "
+                                        "motion-compensated; frame not written"))
             del wanted[frame]
         uncompensated = 0
         for frame, cams in wanted.items():
             outputs = tuple(str(depth_png_path(workdir, drive.name, c, frame,
                                                options.legacy_eigen)) for c in cams)
-            if not options.force and all(os.path.exists(o) for o in outputs):
-                plan.existing += 1
-                info["existing"] += 1
-                continue
             job_motion = motion.motion(frame, calib)
             uncompensated += motion.oxts is not None and job_motion is None
             plan.jobs.append(FrameJob(
@@ -198,45 +216,24 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
     return plan
 
 
-def _execute(jobs: list[FrameJob], workers: int, on_error: OnError, progress: bool
-             ) -> tuple[list[FrameResult], list[Skipped]]:
-    """Run the jobs (inline for one worker, else a process pool), applying the policy."""
-    results: list[FrameResult] = []
-    skipped: list[Skipped] = []
-    bar = tqdm(total=len(jobs), disable=not progress, desc="depth", unit="frame")
-
-    def collect(result: FrameResult) -> None:
-        bar.update()
-        if result.error is None:
-            results.append(result)
-            return
-        if on_error == "fail":
-            e = result.error
-            raise GeoprepError(e.reason, e.path, e.line)
-        skipped.append(result.error)
-
-    try:
-        if workers <= 1 or len(jobs) <= 1:
-            for job in jobs:
-                collect(run_frame(job))
-        else:
-            with ProcessPoolExecutor(workers) as pool:
-                _collect_pool(pool, jobs, collect)
-    finally:
-        bar.close()
-    return results, skipped
+def depth_tasks(plan: Plan, options: DepthOptions) -> list[Task]:
+    """The plan's frames as runner tasks: blocks of ``options.chunk`` frame numbers of one
+    drive; fingerprinted by the options and the block's frames and cameras."""
+    blocks: dict[tuple[str, int], list[FrameJob]] = {}
+    for job in plan.jobs:
+        blocks.setdefault((job.drive, job.frame // max(1, options.chunk)), []).append(job)
+    tasks = []
+    for (drive, block), jobs in blocks.items():
+        content = [options.fingerprint(), [(j.frame, [c.index for c in j.cameras], j.outputs)
+                                           for j in jobs]]
+        tasks.append(Task(key=f"{drive}-{block:06d}", units=len(jobs),
+                          payload=DepthChunk(tuple(jobs), options.force),
+                          fingerprint=hashlib.sha256(json.dumps(content).encode()).hexdigest()))
+    return tasks
 
 
-def _collect_pool(pool: Executor, jobs: list[FrameJob], collect) -> None:
-    futures = [pool.submit(run_frame, job) for job in jobs]
-    try:
-        for future in futures:
-            collect(future.result())
-    except BaseException:
-        for future in futures:
-            future.cancel()
-        wait(futures, return_when=FIRST_EXCEPTION)
-        raise
+def _outputs_exist(task: Task, record: dict) -> bool:
+    return all(os.path.exists(o) for job in task.payload.frames for o in job.outputs)
 
 
 @dataclass(frozen=True)
@@ -265,19 +262,27 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
             error stay (each is atomic) and a re-run resumes after them.
     """
     started = time.perf_counter()
+    remove_temp_files(workdir / DEPTH_DIR)  # of a killed run
     check_options_record(depth_options_path(workdir, options.legacy_eigen),
                          options.fingerprint(), options.force, "depth maps")
     plan = plan_depth(raw_root, workdir, options, frames, samples)
-    workers = options.workers or os.cpu_count() or 1
-    results, failed = _execute(plan.jobs, workers, options.on_error, progress)
-    skipped = plan.skipped + failed
+    records = TaskRecords(workdir / DEPTH_DIR / ".tasks" / depth_folder(options.legacy_eigen),
+                          valid=_outputs_exist, reuse_skips=False)
+    results = run_tasks(depth_task, depth_tasks(plan, options), options.on_error,
+                        Backend(options.workers, options.scheduler), records=records,
+                        resume=not options.force, progress=progress, desc="depth",
+                        unit="frame")
+    skipped = plan.skipped + [s for r in results for s in r.skipped]
+    written = sum(r.value.get("written", 0) for r in results if not r.reused)
+    existing = sum(r.value.get("existing", 0) + r.value.get("written", 0) * r.reused
+                   for r in results)
     valid = _valid_stats(results, options.cameras)
     previews = _previews(raw_root, workdir, options, plan, progress)
     report = report_path(workdir, DEPTH_DIR)
     summary = DepthSummary(
-        root=workdir / DEPTH_DIR, written=len(results), existing=plan.existing,
+        root=workdir / DEPTH_DIR, written=written, existing=existing,
         seconds=time.perf_counter() - started, valid_pixels=valid,
-        skipped=[asdict(s) for s in skipped], warnings=plan.warnings,
+        skipped=[s.to_json() for s in skipped], warnings=plan.warnings,
         missing_samples=plan.missing_samples, previews=previews, report=report)
     atomic_write_text(report, json.dumps({
         "geoprep_version": __version__, "raw_root": str(raw_root),
@@ -288,11 +293,14 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
     return summary
 
 
-def _valid_stats(results: list[FrameResult], cameras: tuple[int, ...]) -> dict[str, dict]:
-    """Valid-pixel count statistics per camera over the frames written now."""
+def _valid_stats(results: list[TaskResult], cameras: tuple[int, ...]) -> dict[str, dict]:
+    """Valid-pixel count statistics per camera over every frame of the plan (those of
+    earlier runs included: the report merges across resumed runs)."""
+    rows = np.array([row for r in results for row in r.value.get("valid", [])],
+                    dtype=np.int64).reshape(-1, 3)
     stats = {}
-    for i, camera in enumerate(cameras):
-        counts = np.array([r.valid[i] for r in results if len(r.valid) > i])
+    for camera in cameras:
+        counts = rows[rows[:, 1] == camera, 2]
         if counts.size:
             stats[f"image_0{camera}"] = {"frames": int(counts.size),
                                          "median": float(np.median(counts)),
@@ -362,7 +370,7 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
     motions: dict[str, DriveMotion] = {}
     arrays: dict[str, np.ndarray] = {}
     kept: list[str] = []
-    skipped: list[Skipped] = []
+    policy = Policy(options.on_error)
     for sample in tqdm(split, disable=not progress, desc="export-eval", unit="sample"):
         try:
             drive = drives.get((sample.date, sample.drive))
@@ -384,9 +392,7 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
                            min_depth=options.min_depth, kind=options.kind)
             (depth,) = frame_depths(job)
         except GeoprepError as error:
-            if options.on_error == "fail":
-                raise
-            skipped.append(Skipped.from_error(error))
+            policy.reject(error)
             continue
         arrays[f"depth_{len(kept):05d}"] = depth
         kept.append(sample.line())
@@ -395,7 +401,7 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
     with atomic_path(out) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, samples=np.array(kept), **arrays)
-    return len(kept), skipped
+    return len(kept), policy.skipped
 
 
 def format_summary(summary: DepthSummary) -> str:

@@ -3,15 +3,15 @@
 For every drive under the raw root: parse the OXTS packets, compute gravity by both
 methods (attitude; accelerations), check it against the LiDAR road plane where a scan
 exists, write ``<workdir>/gravity.parquet`` (schema ``schemas/gravity.schema.json``)
-and ``<workdir>/gravity.report.json``, and optionally horizon previews.
+and ``<workdir>/gravity.report.json``, and optionally horizon previews. The LiDAR check
+runs as stage-runner tasks (chunks of scans of one drive: inline, process pool or Dask).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from geoprep import __version__
-from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.geometry.gravity import (
     gravity_imu_from_accel,
     gravity_imu_from_accel_minimal,
@@ -31,6 +31,7 @@ from geoprep.geometry.gravity import (
 from geoprep.geometry.horizon import horizon_line, line_in_image
 from geoprep.geometry.road import road_plane_cam
 from geoprep.geometry.rotations import angle_between_deg
+from geoprep.geometry.scan_depth import ScanMotion
 from geoprep.stages.summary_lines import skipped_lines
 from geoprep.io.atomic import atomic_path, atomic_write_text
 from geoprep.io.preview import draw_caption, draw_segment, read_color_image, write_png
@@ -39,6 +40,7 @@ from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.oxts import OxtsTable, read_oxts
 from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.velodyne import load_velodyne
+from geoprep.runner import Backend, Task, chunked, remove_temp_files, run_tasks
 from geoprep.schemas import validate_table
 from geoprep.workdir import gravity_path, gravity_report_path, preview_dir, record_raw_root
 
@@ -54,7 +56,8 @@ class GravityOptions:
     lidar_stride: int = 1
     preview: int = 0
     on_error: OnError = "fail"
-    workers: int = 2
+    workers: int = 0
+    scheduler: str | None = None
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,10 @@ def compute_gravity(oxts: OxtsTable, calib: Calibration) -> DriveGravity:
         posmode=oxts.column("posmode").astype(np.int8))
 
 
+CHUNK_SCANS = 32
+"""Scans of one drive per LiDAR-check task."""
+
+
 @dataclass(frozen=True)
 class DriveResult:
     """Everything the stage produced for one drive."""
@@ -119,42 +126,59 @@ class GravitySummary:
     skipped: list[dict]
 
 
-def _lidar_angles(drive: DriveRef, calib: Calibration, gravity: np.ndarray, oxts: OxtsTable,
-                  options: GravityOptions, progress: bool) -> tuple[np.ndarray, list[Skipped]]:
-    """(F,) road-plane vs gravity angle (deg, NaN where not checked) per packet; each
-    scan is motion-compensated with its frame's packet before the fit."""
-    frames = oxts.frames
-    angles = np.full(frames.size, np.nan)
-    if options.lidar_stride <= 0:
-        return angles, []
-    with_scan = np.flatnonzero(np.isin(frames, drive.frames("velodyne_points")))
-    with_scan = with_scan[::options.lidar_stride]
-    T_cam_velo = calib.camera(2).T_cam_velo
-    motions = DriveMotion.of(drive, oxts)
+@dataclass(frozen=True)
+class LidarChunk:
+    """A LiDAR-check task's payload: scans of one drive, each with the gravity (3,) of its
+    frame's packet and the motion compensating it to that packet's time."""
 
-    def check(i: int) -> float | GeoprepError:
+    scans: tuple[str, ...]
+    gravity: tuple[tuple[float, float, float], ...]
+    motions: tuple[ScanMotion | None, ...]
+    T_cam_velo: np.ndarray
+
+
+def lidar_task(chunk: LidarChunk, policy: Policy) -> dict:
+    """Road-plane normal vs gravity angle (deg; NaN: no plane found) of each scan; a bad
+    scan goes to ``policy`` (NaN under skip).
+
+    Returns:
+        ``{"angles": [deg, ...]}`` in the chunk's order.
+    """
+    angles = []
+    for scan, gravity, motion in zip(chunk.scans, chunk.gravity, chunk.motions):
         try:
-            points = load_velodyne(drive.sensor_file("velodyne_points", int(frames[i])))
+            points = load_velodyne(scan)
         except GeoprepError as error:
-            return error
-        plane = road_plane_cam(points, T_cam_velo, motion=motions.motion(
-            int(frames[i]), calib, at_packet_time=True))
-        if plane is None:
-            return float("nan")
-        return float(angle_between_deg(plane.normal[None], gravity[i][None])[0])
+            policy.reject(error)
+            angles.append(float("nan"))
+            continue
+        plane = road_plane_cam(points, chunk.T_cam_velo, motion=motion)
+        angles.append(float("nan") if plane is None else
+                      float(angle_between_deg(plane.normal[None], np.array(gravity)[None])[0]))
+    return {"angles": angles}
 
-    skipped = []
-    with ThreadPoolExecutor(max(1, options.workers)) as pool:
-        results = pool.map(check, with_scan)
-        for i, result in zip(with_scan, tqdm(results, total=with_scan.size, disable=not progress,
-                                             desc=f"lidar check {drive.name}", unit="scan")):
-            if isinstance(result, GeoprepError):
-                if options.on_error == "fail":
-                    raise result
-                skipped.append(Skipped.from_error(result))
-            else:
-                angles[i] = result
-    return angles, skipped
+
+def lidar_tasks(drive: DriveRef, calib: Calibration, gravity: np.ndarray, oxts: OxtsTable,
+                stride: int) -> list[tuple[Task, np.ndarray]]:
+    """Runner tasks of the LiDAR check of one drive, each with the (k,) packet indices it
+    covers (every ``stride``-th packet that has a scan; none for ``stride`` <= 0); each
+    scan is motion-compensated with its frame's packet before the fit."""
+    if stride <= 0:
+        return []
+    frames = oxts.frames
+    with_scan = np.flatnonzero(np.isin(frames, drive.frames("velodyne_points")))[::stride]
+    motions = DriveMotion.of(drive, oxts)
+    out = []
+    for number, part in enumerate(chunked(with_scan.tolist(), CHUNK_SCANS)):
+        chunk = LidarChunk(
+            scans=tuple(str(drive.sensor_file("velodyne_points", int(frames[i]))) for i in part),
+            gravity=tuple(tuple(map(float, gravity[i])) for i in part),
+            motions=tuple(motions.motion(int(frames[i]), calib, at_packet_time=True)
+                          for i in part),
+            T_cam_velo=calib.camera(2).T_cam_velo)
+        out.append((Task(key=f"{drive.name}-{number:06d}", units=len(part), payload=chunk),
+                    np.array(part, dtype=np.int64)))
+    return out
 
 
 def _previews(drive: DriveRef, calib: Calibration, gravity: DriveGravity, method: Method,
@@ -183,17 +207,6 @@ def _previews(drive: DriveRef, calib: Calibration, gravity: DriveGravity, method
         write_png(path, image)
         written.append(str(path))
     return tuple(written)
-
-
-def process_drive(drive: DriveRef, calib: Calibration, options: GravityOptions,
-                  progress: bool) -> DriveResult:
-    """Read, compute and check one drive (raises GeoprepError on bad input under ``fail``)."""
-    oxts = read_oxts(drive.path, on_error=options.on_error)
-    gravity = compute_gravity(oxts, calib)
-    lidar, lidar_skips = _lidar_angles(drive, calib, gravity.chosen(options.method), oxts,
-                                       options, progress)
-    return DriveResult(drive=drive, gravity=gravity, lidar_plane_deg=lidar,
-                       inventory=drive.inventory(), skipped=oxts.skipped + tuple(lidar_skips))
 
 
 def _fixed3(vectors: np.ndarray) -> pa.FixedSizeListArray:
@@ -258,20 +271,40 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
     if options.method not in METHODS:
         raise GeoprepError(f"unknown method {options.method!r}; choose one of {', '.join(METHODS)}")
     started = time.perf_counter()
+    remove_temp_files(preview_dir(workdir, "gravity"))  # of a killed run
+    for name in (gravity_path(workdir).name, gravity_report_path(workdir).name):
+        for stale in workdir.glob(f".{name}.*.tmp"):
+            stale.unlink()
     drives = find_drives(raw_root)
     calibs: dict[Path, Calibration] = {}
-    results: list[DriveResult] = []
-    skipped: list[Skipped] = []
+    read: list[tuple[DriveRef, OxtsTable, DriveGravity]] = []
+    policy = Policy(options.on_error)
     for drive in tqdm(drives, disable=not progress or len(drives) < 2, desc="drives", unit="drive"):
         try:
             if drive.date_dir not in calibs:
                 calibs[drive.date_dir] = load_calibration(drive.date_dir)
-            results.append(process_drive(drive, calibs[drive.date_dir], options, progress))
+            oxts = read_oxts(drive.path, on_error=options.on_error)
+            read.append((drive, oxts, compute_gravity(oxts, calibs[drive.date_dir])))
         except GeoprepError as error:
-            if options.on_error == "fail":
-                raise
-            skipped.append(Skipped(path=str(error.path), line=error.line,
-                                   reason=f"drive {drive.name} skipped: {error.reason}"))
+            policy.reject(error, skip_reason=f"drive {drive.name} skipped: {error.reason}")
+    checks = [lidar_tasks(drive, calibs[drive.date_dir], gravity.chosen(options.method), oxts,
+                          options.lidar_stride) for drive, oxts, gravity in read]
+    outcomes = iter(run_tasks(lidar_task, [task for tasks in checks for task, _ in tasks],
+                              options.on_error, Backend(options.workers, options.scheduler),
+                              progress=progress, desc="lidar check", unit="scan"))
+    results: list[DriveResult] = []
+    for (drive, oxts, gravity), tasks in zip(read, checks):
+        angles = np.full(gravity.frames.size, np.nan)
+        lidar_skips: list[Skipped] = []
+        for _, indices in tasks:
+            outcome = next(outcomes)
+            lidar_skips += outcome.skipped
+            if "angles" in outcome.value:
+                angles[indices] = outcome.value["angles"]
+        results.append(DriveResult(drive=drive, gravity=gravity, lidar_plane_deg=angles,
+                                   inventory=drive.inventory(),
+                                   skipped=oxts.skipped + tuple(lidar_skips)))
+    skipped = policy.skipped
     if not results:
         raise GeoprepError("no drive could be processed; nothing written", raw_root)
     table = build_table(results, options.method)
@@ -283,7 +316,7 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
                                         options.method, r.lidar_plane_deg, options.preview,
                                         preview_dir(workdir, "gravity"), progress) for r in results}
     drives_report = [drive_report(r, previews[r.drive.name]) for r in results]
-    skipped_report = [asdict(s) for s in all_skipped]
+    skipped_report = [s.to_json() for s in all_skipped]
     atomic_write_text(report, json.dumps({
         "geoprep_version": __version__, "raw_root": str(raw_root), "method": options.method,
         "rows": table.num_rows, "drives": drives_report, "skipped": skipped_report,

@@ -2,12 +2,17 @@
 
 Writes ``<workdir>/masks/<drive>/image_0X/<frame>.png`` (uint8 category ids in the map's
 order, 255 = void), with ``--save-classes`` also ``image_0X_classes/`` (raw class ids),
-``<workdir>/masks/report.json`` and optional colour previews. Images are decoded and
-masks encoded in worker threads while ``session.run`` works on the current batch.
+``<workdir>/masks/report.json`` and optional colour previews. The stage runner's tasks
+are chunks of frames of one drive and camera (inline, process pool or Dask); each
+process opens the model once (:mod:`geoprep.segment.sessions`). Within a task, images
+are decoded and masks encoded in threads while ``session.run`` works on the current
+batch. Finished masks are kept on re-run unless ``--force``; the report covers every
+frame of the plan, those of earlier, interrupted runs included.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections import deque
@@ -17,22 +22,25 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from geoprep import __version__
-from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.errors import GeoprepError, OnError, Policy
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.kitti.discovery import find_drives
 from geoprep.segment.categories import VOID, CategoryMap
 from geoprep.segment.inference import FixedMode, classes_from_logits, predict_coarse
-from geoprep.segment.model import SegModel, load_model
+from geoprep.segment.model import SegModel
+from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
 from geoprep.segment.preprocess import to_input
+from geoprep.segment.sessions import ModelSpec, cached_model
 from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_options_path,
                              preview_dir, report_path)
 
 STAGES = ("decode", "preprocess", "run", "postprocess", "encode")
+CHUNK_FRAMES = 32
+"""Frames of one drive and camera per runner task."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,13 @@ class SegmentOptions:
     force: bool = False
     on_error: OnError = "fail"
     io_workers: int = 2
+    workers: int = 1
+    scheduler: str | None = None
+    chunk: int = CHUNK_FRAMES
+
+    @property
+    def spec(self) -> ModelSpec:
+        return ModelSpec.of(self.model, self.providers, self.threads, self.overrides)
 
 
 @dataclass(frozen=True)
@@ -110,9 +125,9 @@ def finish(item: Item, logits: np.ndarray, padded: tuple[int, int], size: tuple[
     return counts, encoded - start, time.perf_counter() - encoded
 
 
-def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> tuple[list[Item], int]:
-    """Every image of the chosen cameras without a finished mask; and the count done."""
-    items, done = [], 0
+def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> list[Item]:
+    """Every image of the chosen cameras."""
+    items = []
     for drive in find_drives(raw_root):
         for camera in options.cameras:
             for frame in drive.frames(f"image_0{camera}").tolist():
@@ -121,12 +136,8 @@ def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> tuple[
                             mask=mask_path(workdir, drive.name, camera, frame),
                             classes=mask_path(workdir, drive.name, camera, frame, True)
                             if options.save_classes else None)
-                outputs = [p for p in (item.mask, item.classes) if p is not None]
-                if not options.force and all(p.exists() for p in outputs):
-                    done += 1
-                else:
-                    items.append(item)
-    return items, done
+                items.append(item)
+    return items
 
 
 def _same_size_runs(loaded: list[tuple[Item, np.ndarray]]):
@@ -141,28 +152,72 @@ def _same_size_runs(loaded: list[tuple[Item, np.ndarray]]):
         yield run
 
 
-def process(items: list[Item], model: SegModel, options: SegmentOptions, progress: bool
-            ) -> tuple[Tally, list[Skipped]]:
+@dataclass(frozen=True)
+class SegmentChunk:
+    """A runner task's payload: frames of one drive and camera, and how to segment them
+    (``sha256``: the model's, checked where the task runs)."""
+
+    items: tuple[Item, ...]
+    model: ModelSpec
+    sha256: str
+    batch: int
+    fixed_mode: FixedMode
+    io_workers: int
+    force: bool
+
+
+def _mask_counts(item: Item) -> np.ndarray | None:
+    """(256,) category pixel counts of a finished mask (None: unreadable, redo it)."""
+    mask = cv2.imread(str(item.mask), cv2.IMREAD_UNCHANGED)
+    return None if mask is None or mask.ndim != 2 else np.bincount(mask.ravel(), minlength=256)
+
+
+def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
+    """Segment a chunk's frames with this process's session (finished masks are read for
+    their counts, unless ``force``); bad images go to ``policy``.
+
+    Returns:
+        ``{"written": n, "existing": m, "pixels": {drive: (256,) counts}, "seconds":
+        {stage: s}}``.
+    """
+    model = cached_model(chunk.model)
+    if model.sha256 != chunk.sha256:
+        raise GeoprepError("the model file changed during the run", model.path)
+    todo, pixels, existing = [], {}, 0
+    for item in chunk.items:
+        counts = None
+        if not chunk.force and (item.classes is None or item.classes.exists()):
+            counts = _mask_counts(item) if item.mask.exists() else None
+        if counts is None:
+            todo.append(item)
+        else:
+            pixels[item.drive] = pixels.get(item.drive, 0) + counts
+            existing += 1
+    tally = process(todo, model, chunk, policy)
+    for drive, counts in tally.pixels.items():
+        pixels[drive] = pixels.get(drive, 0) + counts
+    return {"written": tally.frames, "existing": existing, "seconds": tally.seconds,
+            "pixels": {d: c.tolist() for d, c in pixels.items()}}
+
+
+def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy) -> Tally:
     """Decode + preprocess (threads, two batches ahead) -> run (this thread) ->
     argmax + encode (threads), so that ``session.run`` is never kept waiting."""
-    tally, skipped = Tally(), []
-    chunks = [items[i:i + options.batch] for i in range(0, len(items), options.batch)]
-    bar = tqdm(total=len(items), disable=not progress, desc="segment", unit="frame")
-    with ThreadPoolExecutor(max(1, options.io_workers)) as pool:
+    tally = Tally()
+    chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
+    with ThreadPoolExecutor(max(1, chunk.io_workers)) as pool:
         pending: deque[list[Future]] = deque(
             [pool.submit(load_input, item, model) for item in chunk] for chunk in chunks[:2])
         finishing: list[tuple[str, Future]] = []
-        for index, chunk in enumerate(chunks):
+        for index, batch_items in enumerate(chunks):
             results = [f.result() for f in pending.popleft()]
             if index + 2 < len(chunks):
                 pending.append([pool.submit(load_input, item, model)
                                 for item in chunks[index + 2]])
             loaded = []
-            for item, result in zip(chunk, results):
+            for item, result in zip(batch_items, results):
                 if isinstance(result, GeoprepError):
-                    if options.on_error == "fail":
-                        raise result
-                    skipped.append(Skipped.from_error(result))
+                    policy.reject(result)
                     continue
                 loaded.append((item, result[0]))
                 tally.seconds["decode"] += result[1]
@@ -170,20 +225,18 @@ def process(items: list[Item], model: SegModel, options: SegmentOptions, progres
             for run in _same_size_runs(loaded):
                 start = time.perf_counter()
                 batch = np.stack([t for _, t in run])
-                logits, padded = predict_coarse(model, batch, options.fixed_mode)
+                logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
                 tally.add("run", start)
                 finishing += [(item.drive, pool.submit(finish, item, logit, padded,
                                                        batch.shape[2:], model.categories))
                               for (item, _), logit in zip(run, logits)]
                 tally.frames += len(run)
-            bar.update(len(chunk))
         for drive, future in finishing:
             counts, post, encode = future.result()
             tally.pixels[drive] = tally.pixels.get(drive, 0) + counts
             tally.seconds["postprocess"] += post
             tally.seconds["encode"] += encode
-    bar.close()
-    return tally, skipped
+    return tally
 
 
 PALETTE = np.array([[128, 64, 128], [60, 20, 220], [142, 0, 0], [70, 70, 70],
@@ -241,14 +294,43 @@ class SegmentSummary:
     report: Path
 
 
-def fractions(pixels: dict[str, np.ndarray], categories: CategoryMap) -> dict[str, dict]:
-    """Per drive: the fraction of pixels in each category (and void)."""
+def fractions(results: list[TaskResult], categories: CategoryMap) -> dict[str, dict]:
+    """Per drive: the fraction of pixels in each category (and void), over every frame of
+    the plan (the report merges across resumed runs)."""
+    pixels: dict[str, np.ndarray] = {}
+    for result in results:
+        for drive, counts in result.value.get("pixels", {}).items():
+            pixels[drive] = pixels.get(drive, 0) + np.asarray(counts, dtype=np.int64)
     out = {}
     for drive, counts in pixels.items():
         total = max(int(counts.sum()), 1)
         out[drive] = {name: float(counts[i]) / total for i, name in enumerate(categories.categories)}
         out[drive]["void"] = float(counts[VOID]) / total
     return out
+
+
+def segment_tasks(items: list[Item], model: SegModel, options: SegmentOptions) -> list[Task]:
+    """The items as runner tasks: blocks of ``options.chunk`` frames of one drive and
+    camera, fingerprinted by the model, the options and the block's frames."""
+    groups: dict[tuple[str, int, int], list[Item]] = {}
+    for item in items:
+        block = item.frame // max(1, options.chunk)
+        groups.setdefault((item.drive, item.camera, block), []).append(item)
+    tasks = []
+    for (drive, camera, block), group in groups.items():
+        content = [model.sha256, options.fixed_mode, options.save_classes, asdict(model.preprocess),
+                   [(i.frame, str(i.mask)) for i in group]]
+        tasks.append(Task(
+            key=f"{drive}-image_0{camera}-{block:06d}", units=len(group),
+            payload=SegmentChunk(tuple(group), options.spec, model.sha256, options.batch,
+                                 options.fixed_mode, options.io_workers, options.force),
+            fingerprint=hashlib.sha256(json.dumps(content).encode()).hexdigest()))
+    return tasks
+
+
+def _outputs_exist(task: Task, record: dict) -> bool:
+    return all(i.mask.exists() and (i.classes is None or i.classes.exists())
+               for i in task.payload.items)
 
 
 def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True
@@ -260,31 +342,42 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
             written before the error stay and a re-run resumes after them.
     """
     started = time.perf_counter()
-    model = load_model(options.model, list(options.providers) if options.providers else None,
-                       options.threads, options.overrides)
+    model = cached_model(options.spec)
+    remove_temp_files(workdir / MASK_DIR)  # of a killed run
     check_options_record(masks_options_path(workdir), {
         "model_sha256": model.sha256, "category_map": model.categories.name,
         "preprocess": asdict(model.preprocess), "fixed_mode": options.fixed_mode},
         options.force, "masks (another model or options)")
-    items, existing = plan_items(raw_root, workdir, options)
+    items = plan_items(raw_root, workdir, options)
     pipeline_start = time.perf_counter()
-    tally, skipped = process(items, model, options, progress)
+    records = TaskRecords(workdir / MASK_DIR / ".tasks", valid=_outputs_exist,
+                          reuse_skips=False)
+    results = run_tasks(segment_task, segment_tasks(items, model, options), options.on_error,
+                        Backend(options.workers, options.scheduler), records=records,
+                        resume=not options.force, progress=progress, desc="segment",
+                        unit="frame")
     pipeline_seconds = time.perf_counter() - pipeline_start
-    written = [i for i in items if i.mask.exists()]
-    previews = _previews(written, workdir, options.preview) if options.preview else []
+    fresh = [r for r in results if not r.reused]
+    seconds = {stage: sum(r.value.get("seconds", {}).get(stage, 0.0) for r in fresh)
+               for stage in STAGES}
+    written = sum(r.value.get("written", 0) for r in fresh)
+    existing = sum(r.value.get("existing", 0) + r.value.get("written", 0) * r.reused
+                   for r in results)
+    done = [i for i in items if i.mask.exists()]
+    previews = _previews(done, workdir, options.preview) if options.preview else []
+    skipped = [s.to_json() for r in results for s in r.skipped]
     summary = SegmentSummary(
-        root=workdir / MASK_DIR, written=tally.frames, existing=existing,
+        root=workdir / MASK_DIR, written=written, existing=existing,
         seconds=time.perf_counter() - started, pipeline_seconds=pipeline_seconds,
-        stage_seconds=tally.seconds,
-        fractions=fractions(tally.pixels, model.categories),
-        skipped=[asdict(s) for s in skipped], previews=previews, providers=model.providers,
+        stage_seconds=seconds, fractions=fractions(results, model.categories),
+        skipped=skipped, previews=previews, providers=model.providers,
         report=report_path(workdir, MASK_DIR))
     atomic_write_text(summary.report, json.dumps({
         "geoprep_version": __version__, "raw_root": str(raw_root), "model": str(model.path),
         "model_sha256": model.sha256, "providers": model.providers,
         "category_map": model.categories.name, "categories": list(model.categories.categories),
         "preprocess": asdict(model.preprocess), "written": summary.written,
-        "existing": existing, "stage_seconds": tally.seconds,
+        "existing": existing, "stage_seconds": seconds,
         "category_fractions": summary.fractions, "skipped": summary.skipped}, indent=2) + "\n")
     return summary
 

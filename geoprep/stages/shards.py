@@ -3,9 +3,9 @@ shards (Parquet and/or HDF5), with a manifest written last.
 
 Planning runs in the main process (split selection, leakage guard, drive interleaving,
 shard packing, and the per-sample values that need whole-drive context: intrinsics,
-gravity rows, OXTS poses, scan motion). Each shard is then one task for a process pool
-or a Dask cluster (:mod:`geoprep.shards.shard_job`); a finished shard is skipped on
-re-run, so an interrupted build resumes to the same bytes.
+gravity rows, OXTS poses, scan motion). Each shard is then one stage-runner task
+(:mod:`geoprep.shards.shard_job`: inline, process pool or Dask); a finished shard is
+skipped on re-run, so an interrupted build resumes to the same bytes.
 """
 
 from __future__ import annotations
@@ -17,17 +17,14 @@ import re
 import shlex
 import sys
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from geoprep import __version__
-from geoprep.errors import GeoprepError, OnError
+from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
@@ -49,7 +46,8 @@ from geoprep.shards.plan import (
 )
 from geoprep.shards.records import Encoding, SampleJob, Source, relative
 from geoprep.shards.schema import SCHEMA_NAME, SCHEMA_VERSION, Codec, Mode
-from geoprep.shards.shard_job import ShardJob, ShardResult, SkippedSample, write_shard
+from geoprep.runner import Backend, Task, TaskResult, remove_temp_files, run_tasks
+from geoprep.shards.shard_job import ShardJob, shard_records, shard_task
 from geoprep.stages.summary_lines import skipped_lines
 from geoprep.workdir import (
     depth_fingerprint,
@@ -143,7 +141,7 @@ class BuildPlan:
     """The shards to write and what planning set aside."""
 
     shards: list[ShardJob] = field(default_factory=list)
-    skipped: list[SkippedSample] = field(default_factory=list)
+    skipped: list[Skipped] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     leaked: dict[str, int] = field(default_factory=dict)
     split_files: list[SplitFile] = field(default_factory=list)
@@ -253,6 +251,8 @@ class _Planner:
                  contexts: dict[str, DriveContext], plan: BuildPlan):
         self.raw_root, self.workdir, self.options = raw_root, workdir, options
         self.contexts, self.plan = contexts, plan
+        self.policy = Policy(options.on_error)
+        self.policy.skipped = plan.skipped
         self.gravity, self.gravity_method = read_gravity(workdir)
         self.checked_masks: set[tuple[str, int]] = set()
         self.motions: dict[tuple[str, int], ScanMotion | None] = {}  # both sides share one
@@ -261,10 +261,7 @@ class _Planner:
     def reject(self, split: str, sample: Sample, path: Path | str, line: int | None,
                reason: str) -> None:
         """Raise under ``fail``; record under ``skip``."""
-        if self.options.on_error == "fail":
-            raise GeoprepError(f"sample {sample.line()!r} ({split}): {reason}", path, line)
-        self.plan.skipped.append(SkippedSample(split=split, sample=sample.line(),
-                                               path=str(path), line=line, reason=reason))
+        self.policy.reject(GeoprepError(reason, path, line), split, sample.line())
 
     def _source(self, ctx: DriveContext, side: str, frame: int) -> Source:
         key = (ctx.drive.name, side, frame)  # an image is read by up to four samples
@@ -414,104 +411,27 @@ def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPla
             plan.shards.append(ShardJob(
                 folder=str(folder), split=split, name=name, samples=shard,
                 formats=options.formats, encoding=encoding, mode=options.mode,
-                on_error=options.on_error, batch_rows=options.batch_rows,
+                batch_rows=options.batch_rows,
                 fingerprint=key.hexdigest()))
     plan.gravity_method = planner.gravity_method
     return plan
 
 
-def _bounded(submit: Callable[[ShardJob], Future], jobs: list[ShardJob], window: int,
-             collect: Callable[[ShardResult], None]) -> None:
-    """Keep at most ``window`` shard tasks in flight; on an error let those finish (their
-    shards are kept) and re-raise."""
-    pending: set[Future] = set()
-    queue: Iterator[ShardJob] = iter(jobs)
-    try:
-        for job in queue:
-            pending.add(submit(job))
-            if len(pending) >= window:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    collect(future.result())
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                collect(future.result())
-    except BaseException:
-        wait(pending)
-        raise
-
-
-def _run_dask(address: str, jobs: list[ShardJob], collect: Callable[[ShardResult], None]
-              ) -> None:
-    """Run the shard tasks on a Dask distributed cluster (workers must see the same
-    paths: a shared filesystem)."""
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise GeoprepError("--scheduler needs Dask distributed: pip install 'geoprep[dask]'") \
-            from None
-    with Client(address) as client:
-        futures = client.map(write_shard, jobs, pure=False)
-        try:
-            for future in as_completed(futures):
-                collect(future.result())
-        except BaseException:
-            client.cancel(futures)
-            raise
-
-
-def execute(jobs: list[ShardJob], options: ShardOptions, progress: bool) -> list[ShardResult]:
-    """Write every shard (inline, process pool or Dask); stop at the first ``fail`` error.
+def execute(jobs: list[ShardJob], options: ShardOptions, progress: bool) -> list[TaskResult]:
+    """Write every shard not finished before (inline, process pool or Dask); stop at the
+    first ``fail`` error. The results, reused ones included, in plan order.
 
     Inline and in the pool's workers, freed memory is kept for reuse
     (:func:`~geoprep.shards.allocator.reuse_freed_memory`); Dask workers are left as the
     cluster configured them.
     """
-    results: list[ShardResult] = []
-    errors: list[SkippedSample] = []
-    bar = tqdm(total=sum(len(j.samples) for j in jobs), disable=not progress,
-               desc="build-shards", unit="sample")
-
-    def collect(result: ShardResult) -> None:
-        bar.update(result.samples + len(result.skipped))
-        if result.error is not None:
-            errors.append(result.error)
-        else:
-            results.append(result)
-
-    workers = options.workers or os.cpu_count() or 1
-    try:
-        if options.scheduler:
-            _run_dask(options.scheduler, jobs, collect)
-        elif workers <= 1 or len(jobs) <= 1:
-            reuse_freed_memory()
-            for job in jobs:
-                collect(write_shard(job))
-                if errors:
-                    break
-        else:
-            with ProcessPoolExecutor(workers, initializer=reuse_freed_memory) as pool:
-                def submit(job: ShardJob) -> Future:
-                    if errors:
-                        raise _Abort
-                    return pool.submit(write_shard, job)
-                try:
-                    _bounded(submit, jobs, 2 * workers, collect)
-                except _Abort:
-                    pass
-    finally:
-        bar.close()
-    if errors:
-        first = min(errors, key=lambda e: (e.split, e.sample))
-        raise GeoprepError(f"sample {first.sample!r} ({first.split}): {first.reason}; shards "
-                           "finished so far are kept and a re-run resumes after them",
-                           first.path, first.line)
-    return sorted(results, key=lambda r: r.name)
-
-
-class _Abort(Exception):
-    """Stop submitting shard tasks after a ``fail`` error."""
+    tasks = [Task(key=j.name, units=len(j.samples), payload=j, fingerprint=j.fingerprint)
+             for j in jobs]
+    folder = Path(jobs[0].folder) if jobs else Path()
+    return run_tasks(shard_task, tasks, options.on_error,
+                     Backend(options.workers, options.scheduler),
+                     records=shard_records(folder) if jobs else None, progress=progress,
+                     desc="build-shards", unit="sample", initializer=reuse_freed_memory)
 
 
 @dataclass(frozen=True)
@@ -536,18 +456,18 @@ def _segmentation(workdir: Path) -> tuple[str | None, str | None]:
     return record.get("model_sha256"), record.get("category_map")
 
 
-def manifest_document(plan: BuildPlan, results: list[ShardResult], options: ShardOptions,
+def manifest_document(plan: BuildPlan, results: list[TaskResult], options: ShardOptions,
                       raw_root: Path, workdir: Path, command: str) -> dict:
     """The manifest (``schemas/manifest.json``): shards, totals, skips, provenance."""
     splits: dict[str, dict] = {}
-    for r in results:
-        entry = splits.setdefault(r.split, {"samples": 0, "bytes": 0, "shards": [],
-                                            "drives": plan.drives.get(r.split, [])})
-        entry["samples"] += r.samples
-        entry["bytes"] += sum(f["bytes"] for f in r.files)
-        entry["shards"] += list(r.files)
-    skipped = sorted((asdict(s) for s in plan.skipped + [s for r in results for s in r.skipped]),
-                     key=lambda s: (s["split"], s["sample"], s["path"]))
+    for r in (r.value for r in results if "split" in r.value):
+        entry = splits.setdefault(r["split"], {"samples": 0, "bytes": 0, "shards": [],
+                                               "drives": plan.drives.get(r["split"], [])})
+        entry["samples"] += r["samples"]
+        entry["bytes"] += sum(f["bytes"] for f in r["files"])
+        entry["shards"] += list(r["files"])
+    skipped = sorted((s.to_json() for s in plan.skipped + [s for r in results for s in r.skipped]),
+                     key=lambda s: (s.get("split") or "", s.get("sample") or "", s["path"]))
     model, categories = _segmentation(workdir)
     return {
         "manifest_version": MANIFEST_VERSION, "schema": SCHEMA_NAME,
@@ -597,6 +517,7 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     plan = plan_build(raw_root, workdir, options)
     folder = shards_dir(workdir)
     (folder / MANIFEST).unlink(missing_ok=True)
+    remove_temp_files(folder)  # of a killed run
     remove_stale(folder, plan.shards)
     results = execute(plan.shards, options, progress)
     command = shlex.join(sys.argv) if command is None else command

@@ -1,0 +1,48 @@
+"""One onnxruntime session per process, opened on first use and kept: a pool or Dask
+worker loads the model once for all the tasks it runs (providers are chosen in the
+worker, so each uses the CUDA/TensorRT it has)."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from geoprep.segment.model import SegModel, load_model
+
+_SESSIONS: dict[ModelSpec, SegModel] = {}
+_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """How to open a model (picklable, hashable: the cache key).
+
+    Attributes:
+        path: the ONNX file. providers: onnxruntime providers (None: the fastest this
+        process has). threads: intra-op threads (0 = all cores). overrides: sorted
+        (name, value) preprocessing overrides.
+    """
+
+    path: str
+    providers: tuple[str, ...] | None = None
+    threads: int = 0
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @classmethod
+    def of(cls, path: str | Path, providers: tuple[str, ...] | None, threads: int,
+           overrides: dict[str, Any]) -> ModelSpec:
+        return cls(str(Path(path).resolve()), providers, threads, tuple(sorted(
+            (k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items())))
+
+
+def cached_model(spec: ModelSpec) -> SegModel:
+    """This process's session for ``spec``, loaded (and checked) on the first call."""
+    with _LOCK:
+        model = _SESSIONS.get(spec)
+        if model is None:
+            model = _SESSIONS[spec] = load_model(
+                spec.path, list(spec.providers) if spec.providers else None, spec.threads,
+                dict(spec.overrides))
+    return model
