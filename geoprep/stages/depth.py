@@ -24,11 +24,12 @@ from tqdm import tqdm
 
 from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Policy, Skipped
-from geoprep.geometry.projection import DepthKind
+from geoprep.geometry.legacy_eigen import legacy_eigen_depth, legacy_projection
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths
 from geoprep.stages.summary_lines import tail_lines
-from geoprep.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.depth_png import encode_depth_png, read_depth_png
+from geoprep.io.eval_npz import check_eval_format, write_eval_npz
 from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
 from geoprep.io.preview import read_color_image, write_png
 from geoprep.geometry.camera import CameraCalib
@@ -68,11 +69,6 @@ class DepthOptions:
     on_error: OnError = "fail"
 
     @property
-    def kind(self) -> DepthKind:
-        """``lidar_x`` for the historical Eigen ground truth, else ``camera_z``."""
-        return "lidar_x" if self.legacy_eigen else "camera_z"
-
-    @property
     def compensate(self) -> bool:
         """Motion compensation requested (``--legacy-eigen`` implies none)."""
         return self.deskew and not self.legacy_eigen
@@ -93,13 +89,25 @@ class FrameJob:
     outputs: tuple[str, ...]
     motion: ScanMotion | None
     min_depth: float
-    kind: DepthKind
+    legacy: tuple[np.ndarray, ...] | None = None
+    """Per camera, monodepth2's (3, 4) Velodyne -> image matrix (``--legacy-eigen``)."""
 
 
 def frame_depths(job: FrameJob) -> list[np.ndarray]:
     """Depth maps of every camera of ``job`` (raises GeoprepError on a bad scan)."""
-    return scan_depths(load_velodyne(job.scan), job.cameras, job.motion, job.min_depth,
-                       job.kind)
+    points = load_velodyne(job.scan)
+    if job.legacy is not None:
+        return [legacy_eigen_depth(points, P, c.S_rect) for c, P in zip(job.cameras, job.legacy)]
+    return scan_depths(points, job.cameras, job.motion, job.min_depth)
+
+
+def legacy_matrices(options: DepthOptions, calib: Calibration, cameras: tuple[int, ...]
+                    ) -> tuple[np.ndarray, ...] | None:
+    """monodepth2's projection of each of ``cameras`` under ``--legacy-eigen``, else None."""
+    if not options.legacy_eigen:
+        return None
+    return tuple(legacy_projection(calib.camera(c).P_rect, calib.R_rect_00, calib.T_cam0unrect_velo)
+                 for c in cameras)
 
 
 @dataclass(frozen=True)
@@ -208,7 +216,8 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
                 drive=drive.name, frame=frame,
                 scan=str(drive.sensor_file("velodyne_points", frame)),
                 cameras=tuple(calib.camera(c) for c in cams), outputs=outputs,
-                motion=job_motion, min_depth=options.min_depth, kind=options.kind))
+                motion=job_motion, min_depth=options.min_depth,
+                legacy=legacy_matrices(options, calib, cams)))
         if uncompensated:
             plan.warnings.append(f"{drive.name}: {uncompensated} frame(s) have no OXTS packet "
                                  "and are written without motion compensation")
@@ -352,12 +361,15 @@ def _previews(raw_root: Path, workdir: Path, options: DepthOptions, plan: Plan,
 
 
 def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOptions,
-                progress: bool = True) -> tuple[int, list[Skipped]]:
-    """Evaluation ground truth of a split as one compressed, pickle-free ``.npz``.
+                fmt: str = "geoprep", progress: bool = True) -> tuple[int, list[Skipped]]:
+    """Evaluation ground truth of a split as one compressed ``.npz``.
 
-    Keys: ``samples`` (the split lines, unicode) and ``depth_00000`` ... one float32
-    (H, W) map per sample at its native size (never resized). Depth is computed from the
-    raw scans with the projection core (``--legacy-eigen``: LiDAR x, no compensation).
+    ``fmt`` ``geoprep`` (pickle-free): keys ``samples`` (the split lines, unicode) and
+    ``depth_00000`` ... one float32 (H, W) map per sample at its native size (never
+    resized). ``monodepth2``: what its ``export_gt_depth.py`` writes, key ``data``, an
+    (N,) object array of those maps in split order (pickled; every sample must export,
+    so ``skip`` is refused). Depth is computed from the raw scans with the projection
+    core (``--legacy-eigen``: :mod:`geoprep.geometry.legacy_eigen`).
 
     Returns:
         The number of samples written and those skipped (under ``skip``).
@@ -365,10 +377,14 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
     Raises:
         GeoprepError: a sample's drive, scan or calibration is missing or bad (``fail``).
     """
+    check_eval_format(fmt)
+    if fmt == "monodepth2" and options.on_error != "fail":
+        raise GeoprepError("--eval-format monodepth2 has no sample names, so a skipped split "
+                           "line would misalign every later map; use --on-error fail", out)
     drives = {(d.date, d.name): d for d in find_drives(raw_root)}
     calibs: dict[Path, Calibration] = {}
     motions: dict[str, DriveMotion] = {}
-    arrays: dict[str, np.ndarray] = {}
+    maps: list[np.ndarray] = []
     kept: list[str] = []
     policy = Policy(options.on_error)
     for sample in tqdm(split, disable=not progress, desc="export-eval", unit="sample"):
@@ -389,18 +405,17 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
                            scan=str(drive.sensor_file("velodyne_points", sample.frame)),
                            cameras=(calib.camera(sample.camera),), outputs=(),
                            motion=motions[drive.name].motion(sample.frame, calib),
-                           min_depth=options.min_depth, kind=options.kind)
+                           min_depth=options.min_depth,
+                           legacy=legacy_matrices(options, calib, (sample.camera,)))
             (depth,) = frame_depths(job)
         except GeoprepError as error:
             policy.reject(error)
             continue
-        arrays[f"depth_{len(kept):05d}"] = depth
+        maps.append(depth)
         kept.append(sample.line())
     if not kept:
         raise GeoprepError("no sample of the split could be exported; nothing written", out)
-    with atomic_path(out) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, samples=np.array(kept), **arrays)
+    write_eval_npz(out, kept, maps, fmt)
     return len(kept), policy.skipped
 
 
