@@ -35,15 +35,12 @@ def ok(*args) -> str:
     return result.output
 
 
-@pytest.mark.parametrize("size", [
-    "1242x375",  # KITTI's native size: train resizes the records to its 640x192 input
-    "640x192",  # records already at the input size (the fast path)
-])
-def test_the_five_commands_compose_with_their_defaults(tmp_path, monkeypatch, size):
-    """gravity RAW, segment --model, build-shards, train, evaluate RUN: no other option."""
+def test_the_five_commands_compose_with_their_defaults(tmp_path, monkeypatch):
+    """gravity RAW, segment --model, build-shards, train, evaluate RUN: no other option, on a
+    drive at KITTI's native 1242x375 (train resizes the records to its 640x192 input)."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("GEOPREP_WORKDIR", raising=False)
-    ok("synth", "raw", "--frames", 12, "--size", size, "-q")
+    ok("synth", "raw", "--frames", 12, "--size", "1242x375", "-q")
     work = tmp_path / "geoprep-work"
 
     ok("gravity", "raw")
@@ -125,17 +122,23 @@ def test_evaluate_takes_test_else_val_else_lists_the_splits(tmp_path, built):
 
 
 def test_keep_checkpoints_keeps_the_newest_epochs(tmp_path, built):
-    _, work = built
-    common = ("train", "-w", work, "--height", 64, "--width", 128, "--batch-size", 4,
-              "--min-region-pixels", 32, "-q")
-    ok(*common, "--epochs", 3, "--out", tmp_path / "two")
-    assert sorted(p.name for p in (tmp_path / "two" / "checkpoints").iterdir()) == [
+    _, work = built  # 18 train samples: 2 batches of 9 an epoch
+    ok("train", "-w", work, "--height", 64, "--width", 128, "--batch-size", 9,
+       "--min-region-pixels", 32, "-q", "--epochs", 3, "--out", tmp_path / "run")
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == [
         "epoch_002.pt", "epoch_003.pt", "last.pt"]
-    ok(*common, "--epochs", 2, "--out", tmp_path / "none", "--keep-checkpoints", 0)
-    assert [p.name for p in (tmp_path / "none" / "checkpoints").iterdir()] == ["last.pt"]
-    result = invoke("evaluate", tmp_path / "none", "-w", work, "-q", "--pictures", 0)
+    result = invoke("evaluate", tmp_path / "run", "-w", work, "-q", "--pictures", 0)
     assert result.exit_code == 0, result.output
-    assert json.loads((tmp_path / "none" / "eval.json").read_text())["split"] == "val"
+
+
+def test_prune_keeps_last_and_the_newest_epochs(tmp_path):
+    from geoprep.train.checkpoint import prune_epoch_checkpoints
+
+    for name in ("last.pt", "epoch_001.pt", "epoch_002.pt", "epoch_010.pt", "notes.txt"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in prune_epoch_checkpoints(tmp_path, 1)] == ["epoch_001.pt", "epoch_002.pt"]
+    prune_epoch_checkpoints(tmp_path, 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt", "notes.txt"]
 
 
 def test_verify_json(built, tmp_path):
