@@ -30,6 +30,11 @@ class PredKind(str, Enum):
     depth = "depth"
 
 
+class LoggerChoice(str, Enum):
+    jsonl = "jsonl"
+    tensorboard = "tensorboard"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -97,6 +102,12 @@ def train(
         help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     seed: Annotated[int, typer.Option(min=0)] = 0,
+    logger: Annotated[LoggerChoice, typer.Option(
+        help="jsonl: the run folder's steps.jsonl / epochs.jsonl (always written). "
+             "tensorboard: also TensorBoard event files in <run>/tensorboard/ (every loss term, "
+             "SIGL per category as sigl/<name>, learning rate, val/ metrics, the Fig. 3 panels, "
+             "the config as hparams; needs the tensorboard package): `tensorboard --logdir "
+             "runs`.")] = LoggerChoice.jsonl,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -130,7 +141,7 @@ def train(
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
     summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
-                        progress=not quiet)
+                        progress=not quiet, logger=logger.value)
     typer.echo("\n".join(summary.lines()))
 
 

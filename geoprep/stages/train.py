@@ -29,12 +29,14 @@ class TrainSummary:
     seconds: float
     samples_per_s: float
     validated: bool
+    tensorboard: bool = False
 
     def lines(self) -> list[str]:
         return [f"trained {self.steps} steps, last epoch loss {self.last_loss:.4f}, "
                 f"{self.samples_per_s:.1f} samples/s, {self.seconds:.1f} s",
                 f"run: {self.run} (config.json, steps.jsonl, epochs.jsonl, checkpoints/, "
-                f"loss_curve.png{', qualitative/' if self.validated else ''})"]
+                f"loss_curve.png{', qualitative/' if self.validated else ''}"
+                f"{', tensorboard/' if self.tensorboard else ''})"]
 
 
 def validation_batches(root: Path, batch_size: int, split: str = "val",
@@ -53,7 +55,7 @@ def validation_batches(root: Path, batch_size: int, split: str = "val",
 
 
 def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False, workers: int = 0,
-              progress: bool = True) -> TrainSummary:
+              progress: bool = True, logger: str = "jsonl") -> TrainSummary:
     """Train ``config`` on ``shards`` (a shards root) into run folder ``out``.
 
     Raises:
@@ -69,11 +71,12 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
                            f"{config.mode} needs --mode {config.mode} or both", shards)
     val = validation_batches(shards, config.batch_size, size=size)
     before = _steps_done(out) if resume else 0
-    result = train(config, source, out, resume=resume, val_batches=val, progress=progress)
+    result = train(config, source, out, resume=resume, val_batches=val, progress=progress,
+                   logger=logger)
     seconds = time.perf_counter() - started
     rate = (result.steps - before) * config.batch_size / seconds if seconds > 0 else 0.0
     return TrainSummary(run=out, steps=result.steps, last_loss=result.last_loss, seconds=seconds,
-                        samples_per_s=rate, validated=val is not None)
+                        samples_per_s=rate, validated=val is not None, tensorboard=logger == "tensorboard")
 
 
 def _steps_done(out: Path) -> int:

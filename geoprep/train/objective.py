@@ -105,7 +105,8 @@ def objective(disparities: list[torch.Tensor], batch: dict[str, torch.Tensor], w
 
     Returns:
         {"total", "photometric", "smoothness", ["lr_consistency"], ["automask"], ["sigl", "sigl/<id>"...]}
-        scalars; only ``total`` is meant for backward.
+        scalars; only ``total`` is meant for backward. (The trainer logs ``sigl/<id>`` by
+        its category's name, e.g. ``sigl/flat``.)
     """
     mono = disparities[0].shape[1] == 1
     sums: dict[str, torch.Tensor] = {}

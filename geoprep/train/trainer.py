@@ -36,6 +36,7 @@ from geoprep.train.objective import LossWeights, objective
 from geoprep.train.runlog import read_jsonl, write_jsonl
 from geoprep.train.sigl import SiglSpec
 from geoprep.train.sources import BatchSource
+from geoprep.train.tensorboard_log import TensorBoardLog
 
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every"})
 """Config fields a resumed run may change; any other difference is refused."""
@@ -169,15 +170,24 @@ def _ground_truth(batch: dict[str, torch.Tensor]) -> list[np.ndarray]:
 
 
 def write_qualitative(path: Path, model: DepthNet, batch: dict[str, torch.Tensor], device: torch.device,
-                      count: int = 4) -> None:
-    """Fig. 3-style rows for the first ``count`` samples of ``batch``."""
+                      count: int = 4) -> np.ndarray:
+    """Fig. 3-style rows for the first ``count`` samples of ``batch``, written to ``path``;
+    returns them, (H, W, 3) uint8 BGR."""
     depth = predict_depth(model, batch["image"][:count].to(device), batch["K"][:count].to(device),
                           batch["baseline_m"][:count].to(device))[:, 0].cpu().numpy()
     images = batch["image"][:count].permute(0, 2, 3, 1).numpy()
     size = images.shape[1:3]
     gts = ([resample_sparse(d, size) for d in _ground_truth(batch)[:count]] if "depth" in batch
            else [None] * len(images))
-    write_png(path, np.concatenate([qualitative_panel(im, d, gt) for im, d, gt in zip(images, depth, gts)], 0))
+    panel = np.concatenate([qualitative_panel(im, d, gt) for im, d, gt in zip(images, depth, gts)], 0)
+    write_png(path, panel)
+    return panel
+
+
+def term_name(key: str, categories: tuple[str, ...]) -> str:
+    """A loss term's log name: ``sigl/<id>`` becomes ``sigl/<category name>``."""
+    head, _, tail = key.partition("/")
+    return f"sigl/{categories[int(tail)]}" if head == "sigl" and tail.isdigit() else key
 
 
 def _plot(out: Path, steps: list[dict[str, Any]]) -> None:
@@ -187,7 +197,8 @@ def _plot(out: Path, steps: list[dict[str, Any]]) -> None:
 
 
 def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = False,
-          val_batches: list[dict[str, torch.Tensor]] | None = None, progress: bool = True) -> TrainResult:
+          val_batches: list[dict[str, torch.Tensor]] | None = None, progress: bool = True,
+          logger: str = "jsonl") -> TrainResult:
     """Train (or resume) a run in folder ``out``.
 
     Args:
@@ -196,6 +207,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             pictures (the first batch); None skips both.
         resume: continue from ``out/checkpoints/last.pt``; refused if the config differs
             beyond :data:`RESUMABLE_CHANGES`.
+        logger: ``jsonl`` (the run folder's logs, always written) or ``tensorboard``
+            (also event files, :mod:`geoprep.train.tensorboard_log`).
 
     Raises:
         GeoprepError: a bad config, batch or checkpoint; an existing run without
@@ -225,6 +238,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
     elif last.exists():
         raise GeoprepError("a run is already here; pass --resume to continue it or choose another --out", out)
     atomic_write_text(out / "config.json", config.to_json())
+    categories = category_map(config.category_map).categories
+    board = TensorBoardLog(out, asdict(config), step if resume else None) if logger == "tensorboard" else None
 
     def checkpoint(epoch: int, batch: int, *extra: Path) -> None:
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(),
@@ -234,6 +249,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         write_jsonl(out / "steps.jsonl", steps_log)
         write_jsonl(out / "epochs.jsonl", epochs_log)
         _plot(out, steps_log)
+        if board is not None:
+            board.flush()
 
     model.train()
     checked = False
@@ -263,7 +280,10 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             step += 1
             rate = batch["image"].shape[0] / (time.perf_counter() - tic)
             steps_log.append({"step": step, "epoch": epoch, "batch": position,
-                              **{k: v.item() for k, v in terms.items()}, "samples_per_s": rate})
+                              **{term_name(k, categories): v.item() for k, v in terms.items()},
+                              "samples_per_s": rate})
+            if board is not None:
+                board.step(step, steps_log[-1], optimizer.param_groups[0]["lr"])
             bar.update(1)
             bar.set_postfix(loss=f"{steps_log[-1]['total']:.4f}", samples_s=f"{rate:.1f}")
             if step % config.checkpoint_every == 0:
@@ -278,13 +298,19 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         for key in this_epoch[0] if this_epoch else ():
             if key not in ("step", "epoch", "batch"):
                 record[key] = float(np.mean([r[key] for r in this_epoch]))
+        panel = None
         if val_batches:
             record.update({f"val/{k}": v for k, v in
                            validation_metrics(model, val_batches, config.mode == "mono", device).items()})
-            write_qualitative(out / "qualitative" / f"epoch_{epoch + 1:03d}.png", model, val_batches[0], device)
+            panel = write_qualitative(out / "qualitative" / f"epoch_{epoch + 1:03d}.png", model, val_batches[0],
+                                      device)
         epochs_log.append(record)
+        if board is not None:
+            board.epoch(step, record, panel)
         checkpoint(epoch + 1, 0, ckpt_dir / f"epoch_{epoch + 1:03d}.pt")
     if stopped or not epochs_log or epochs_log[-1]["step"] != step:
         checkpoint(epoch, position)
+    if board is not None:
+        board.close()
     recent = [r["total"] for r in steps_log[-max(len(source), 1):]]
     return TrainResult(steps=step, last_loss=float(np.mean(recent)) if recent else float("nan"), checkpoint=last)
