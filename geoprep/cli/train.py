@@ -170,11 +170,13 @@ def evaluate(
              "order, as monodepth2's --save_pred_disps writes it (needs --ground-truth).",
         show_default=False)] = None,
     ground_truth: Annotated[Path | None, typer.Option(
-        help="Ground truth of --predictions: a KITTI data_depth_annotated tree "
-             "(<train|val>/<drive>/proj_depth/groundtruth/image_0X/<frame>.png; needs "
-             "--split-file) or geoprep's npz (`geoprep depth --export-eval`; its lines are the "
-             "split unless --split-file is given). monodepth2's pickled gt_depths.npz is "
-             "not loaded.", show_default=False)] = None,
+        help="Score against this ground truth instead of the shards' depth: a KITTI "
+             "data_depth_annotated tree (<train|val>/<drive>/proj_depth/groundtruth/image_0X/"
+             "<frame>.png) or geoprep's npz (`geoprep depth --export-eval`, with "
+             "--legacy-eigen for monodepth2's Eigen ground truth). A run's samples are found "
+             "in it by drive, frame and side; --predictions follow --split-file (or the npz's "
+             "own lines). monodepth2's pickled gt_depths.npz is not loaded.",
+        show_default=False)] = None,
     split_file: Annotated[Path | None, typer.Option(
         help="The split file whose lines --predictions follows (e.g. "
              "eigen_benchmark/test_files.txt).", show_default=False)] = None,
@@ -220,7 +222,8 @@ def evaluate(
 
     summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
-                           pictures=pictures, device=device.value, progress=not quiet)
+                           pictures=pictures, device=device.value, progress=not quiet,
+                           ground_truth=ground_truth)
     typer.echo("\n".join(summary.lines()))
 
 

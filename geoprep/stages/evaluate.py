@@ -25,7 +25,8 @@ from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_check
 from geoprep.train.figures import qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
-from geoprep.train.shard_batches import ShardBatches
+from geoprep.stages.evaluate_predictions import GroundTruthSource, batch_ground_truth
+from geoprep.train.shard_batches import ShardBatches, training_batch
 from geoprep.train.trainer import TrainConfig
 
 
@@ -62,10 +63,12 @@ def load_model(checkpoint: Path, device: torch.device) -> tuple[DepthNet, TrainC
 def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[float, ...] = (80.0,),
                  crop: str = "garg", median_scaling: bool | None = None, out: Path | None = None,
                  batch_size: int = 4, pictures: int = 4, device: str = "cpu", progress: bool = True,
-                 ) -> EvaluateSummary:
+                 ground_truth: Path | None = None) -> EvaluateSummary:
     """Evaluate the checkpoint of ``target`` (a run folder or a ``.pt``) on ``split``.
 
     median_scaling None means: on for mono-trained runs, off for stereo (metric) ones.
+    ground_truth: score against this annotated tree or npz (each sample's map, found by
+    date, drive, frame and side) instead of the shards' depth.
 
     Raises:
         GeoprepError: a bad checkpoint, shards of another schema version, an unknown or
@@ -81,10 +84,13 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
     out = out or run_dir / "eval.json"
     per_cap: dict[float, list] = {cap: [] for cap in caps}
     written: list[Path] = []
-    for batch in tqdm(data.batches(0), total=len(data), desc=f"evaluate {split}", disable=not progress):
+    source = GroundTruthSource(ground_truth) if ground_truth is not None else None
+    for raw in tqdm(data.dataset.batches(0), total=len(data), desc=f"evaluate {split}", disable=not progress):
+        batch = training_batch(raw)
         depth = predict_depth(model, batch["image"].to(device), batch["K"].to(device), batch["baseline_m"].to(device))
         depth = depth[:, 0].cpu().numpy()
-        gts = native_ground_truth(batch["depth"].numpy(), batch["depth_size"].numpy())
+        gts = (native_ground_truth(batch["depth"].numpy(), batch["depth_size"].numpy()) if source is None
+               else batch_ground_truth(source, raw))
         for cap in caps:
             per_cap[cap] += evaluate_batch(1.0 / depth, gts, options[cap], batch["mask"].numpy())
         for i, (pred, gt) in enumerate(zip(depth, gts)):
@@ -104,6 +110,7 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
         rows = [(name, "/", result.metrics)] + [("", names[c], m) for c, m in result.categories.items()]
         tables.append(format_table(rows, cap))
     report = {"checkpoint": str(checkpoint), "split": split, "crop": crop, "median_scaling": scaling,
+              "ground_truth": str(ground_truth) if ground_truth is not None else "shards",
               "config": json.loads(config.to_json()),
               "caps": {f"{cap:g}": {**asdict(r), "categories": {names[c]: m for c, m in r.categories.items()},
                                     "category_images": {names[c]: n for c, n in r.category_images.items()}}

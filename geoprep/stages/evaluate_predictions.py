@@ -23,7 +23,7 @@ from geoprep.io.atomic import atomic_write_text
 from geoprep.io.depth_png import read_depth_png
 from geoprep.io.eval_npz import read_eval_npz
 from geoprep.kitti.annotated import annotated_depth_path, expected_annotated_path
-from geoprep.kitti.splits import read_split
+from geoprep.kitti.splits import Sample, read_split
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,39 @@ def _line_numbers(split_file: Path) -> list[int]:
     return [i for i, line in enumerate(text.splitlines(), 1) if line.split()]
 
 
+class GroundTruthSource:
+    """Ground-truth maps by split line: a KITTI annotated tree or an evaluation npz.
+
+    Raises:
+        GeoprepError: a bad npz (on construction).
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.names: list[str] | None = None
+        self.maps: list[np.ndarray] = []
+        if not self.path.is_dir():
+            self.names, self.maps = read_eval_npz(self.path)
+        self._by_name = dict(zip(self.names or (), self.maps))
+
+    @property
+    def is_tree(self) -> bool:
+        return self.path.is_dir()
+
+    def get(self, sample: Sample) -> np.ndarray | None:
+        """The (H, W) float32 map of ``sample`` (metres, 0 = none), or None if absent."""
+        if self.is_tree:
+            path = annotated_depth_path(self.path, sample)
+            return None if path is None else read_depth_png(path)
+        return self._by_name.get(sample.line())
+
+    def missing(self, sample: Sample) -> str:
+        """Why ``sample`` has no map here (for messages)."""
+        where = (expected_annotated_path(self.path, sample) if self.is_tree
+                 else "its samples" if self.names is not None else "(no sample names)")
+        return f"no ground truth for {sample.line()!r} in {self.path}: expected {where}"
+
+
 def ground_truth_maps(ground_truth: Path, split_file: Path | None
                       ) -> tuple[list[str | None], list[np.ndarray]]:
     """The split's lines (None where unnamed) and their ground-truth maps, in order.
@@ -84,36 +117,44 @@ def ground_truth_maps(ground_truth: Path, split_file: Path | None
         GeoprepError: a split line without ground truth (names the split file and line),
             no split for a tree, a bad npz.
     """
-    samples = read_split(split_file) if split_file is not None else None
-    if ground_truth.is_dir():
-        if samples is None:
+    source = GroundTruthSource(ground_truth)
+    if split_file is None:
+        if source.is_tree:
             raise GeoprepError("--split-file is needed with a ground-truth tree (which lines, "
                                "in which order)", ground_truth)
-        maps = []
-        for sample, line in zip(samples, _line_numbers(split_file)):
-            path = annotated_depth_path(ground_truth, sample)
-            if path is None:
-                raise GeoprepError(f"no ground truth for {sample.line()!r}: expected "
-                                   f"{expected_annotated_path(ground_truth, sample)}",
-                                   split_file, line)
-            maps.append(read_depth_png(path))
-        return [s.line() for s in samples], maps
-    names, maps = read_eval_npz(ground_truth)
-    if samples is None:
-        return list(names) if names is not None else [None] * len(maps), maps
-    if names is None:
-        if len(maps) != len(samples):
-            raise GeoprepError(f"{ground_truth} holds {len(maps)} maps, the split has "
+        return list(source.names) if source.names is not None else [None] * len(source.maps), \
+            source.maps
+    samples = read_split(split_file)
+    if not source.is_tree and source.names is None:  # monodepth2's unnamed, ordered maps
+        if len(source.maps) != len(samples):
+            raise GeoprepError(f"{ground_truth} holds {len(source.maps)} maps, the split has "
                                f"{len(samples)} lines", split_file)
-        return [s.line() for s in samples], maps
-    by_name = dict(zip(names, maps))
-    out = []
+        return [s.line() for s in samples], source.maps
+    maps = []
     for sample, line in zip(samples, _line_numbers(split_file)):
-        if sample.line() not in by_name:
-            raise GeoprepError(f"no ground truth for {sample.line()!r} in {ground_truth}",
-                               split_file, line)
-        out.append(by_name[sample.line()])
-    return [s.line() for s in samples], out
+        depth = source.get(sample)
+        if depth is None:
+            raise GeoprepError(source.missing(sample), split_file, line)
+        maps.append(depth)
+    return [s.line() for s in samples], maps
+
+
+def batch_ground_truth(source: GroundTruthSource, batch: dict) -> list[np.ndarray]:
+    """The maps of a decoded shard batch's samples (its ``date``, ``drive``, ``frame``,
+    ``side``) from ``source``.
+
+    Raises:
+        GeoprepError: a sample without ground truth.
+    """
+    maps = []
+    for date, drive, frame, side in zip(batch["date"], batch["drive"], batch["frame"].tolist(),
+                                        batch["side"]):
+        sample = Sample(date=date, drive=drive, frame=int(frame), side=side)
+        depth = source.get(sample)
+        if depth is None:
+            raise GeoprepError(source.missing(sample) + " (a sample of the shards' split)")
+        maps.append(depth)
+    return maps
 
 
 def run_evaluate_predictions(predictions: Path, ground_truth: Path, out: Path,
