@@ -200,7 +200,7 @@ def test_corrupt_image_fails_or_is_skipped(drive, tmp_path):
     bad.write_bytes(b"\x89PNG broken")
     model = onnx_models.colour_classes(tmp_path / "c.onnx")
     failed = _segment(raw, tmp_path / "w", model)
-    assert failed.exit_code == 1 and f"{bad}: image missing, corrupt" in failed.output
+    assert failed.exit_code == 1 and f"{bad}: not a PNG file" in failed.output
     skipped = _segment(raw, tmp_path / "w", model, "--on-error", "skip")
     assert skipped.exit_code == 0 and "skipped 1 image(s)" in skipped.output
     report = json.loads((tmp_path / "w" / "masks" / "report.json").read_text())

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from geoprep.errors import GeoprepError
+from geoprep.io.staging import staging_path
 from geoprep.shards.manifest import read_manifest
 from geoprep.stages.gravity import GRAVITY_FILE
 from geoprep.stages.segment import mask_path
@@ -62,7 +63,7 @@ def test_sigkill_part_way_then_resume_is_byte_identical(fresh, tmp_path):
     assert _cli(raw, clean).wait(120) == 0
     expected = _files(clean / "shards")
     assert len([k for k in expected if k.endswith(".h5")]) >= 6
-    done = work / "shards" / ".done"
+    done = staging_path(work / "shards") / ".done"  # builds run in the staging folder
     for kill_after in (1, 3, 5):  # finished shards when the build is killed
         process = _cli(raw, work)
         deadline = time.monotonic() + 60
@@ -72,7 +73,8 @@ def test_sigkill_part_way_then_resume_is_byte_identical(fresh, tmp_path):
             time.sleep(0.005)
         os.killpg(process.pid, signal.SIGKILL)
         process.wait(30)
-        assert not (work / "shards" / "manifest.json").exists()  # the manifest comes last
+        assert not (work / "shards").exists()  # published only when complete
+        assert not (done.parent / "manifest.json").exists()  # the manifest comes last
     assert _cli(raw, work).wait(120) == 0
     assert not list((work / "shards").rglob("*.tmp"))
     # the command line differs only in the workdir argument
@@ -192,7 +194,8 @@ def test_worker_errors_fail_and_finished_shards_stay(fresh):
     with pytest.raises(GeoprepError, match="not a multiple of 16") as info:
         run_build_shards(raw, work, OPTIONS, progress=False)
     assert str(scan) in str(info.value)
-    written = list((work / "shards").glob("*/*.parquet"))
+    assert not (work / "shards").exists()  # nothing published by a failed build
+    written = list(staging_path(work / "shards").glob("*/*.parquet"))  # kept to resume
     assert written
     scan.write_bytes(original)
     png = drive / "image_02" / "data" / f"{2:010d}.png"

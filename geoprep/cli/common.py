@@ -6,6 +6,7 @@ Exit codes: 0 ok, 1 failed (bad input or a failed stage), 2 bad usage.
 from __future__ import annotations
 
 import functools
+import os
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Callable, TypeVar
@@ -13,6 +14,7 @@ from typing import Annotated, Callable, TypeVar
 import typer
 
 from geoprep.errors import GeoprepError
+from geoprep.io.atomic import storage_errno
 
 app = typer.Typer(
     name="geoprep",
@@ -54,13 +56,21 @@ def _group() -> None:
 
 
 def handles_errors(command: F) -> F:
-    """Print a GeoprepError as one line on stderr and exit with status 1."""
+    """Print a GeoprepError, or a storage failure (disk full, quota, read-only), as one
+    line on stderr and exit with status 1."""
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
         try:
             return command(*args, **kwargs)
         except GeoprepError as error:
             typer.echo(f"error: {error}", err=True)
+            raise typer.Exit(1) from None
+        except OSError as exc:
+            code = storage_errno(exc)
+            if code is None:
+                raise
+            where = f"{exc.filename}: " if exc.filename else ""
+            typer.echo(f"error: {where}cannot write: {os.strerror(code).lower()}", err=True)
             raise typer.Exit(1) from None
     return wrapper  # type: ignore[return-value]
 

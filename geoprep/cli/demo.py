@@ -47,12 +47,15 @@ def demo(
     the defaults, about 1.5 CPU minutes of training, AbsRel is about 0.3).
     """
     from geoprep.stages.demo import format_summary, run_demo
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import workdir_path
 
     options = DemoOptions(frames=frames, size=parse_size(size), seed=seed,
                           resize=parse_size(resize), steps=steps, batch_size=batch_size,
                           lr=DEFAULTS.lr)
-    summary = run_demo(workdir_path(workdir), options, progress=not quiet)
+    wd = workdir_path(workdir)
+    with workdir_lock(wd, "demo"):
+        summary = run_demo(wd, options, progress=not quiet)
     typer.echo(format_summary(summary))
     if not summary.passed:
         raise GeoprepError("the outputs do not match the synthetic truth (see above)")

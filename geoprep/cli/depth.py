@@ -68,6 +68,7 @@ def depth(
     from geoprep.kitti.splits import read_split
     from geoprep.stages.depth import DepthOptions, export_eval as export, format_summary
     from geoprep.stages.depth import parse_frames, run_depth
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
 
     wd = workdir_path(workdir)
@@ -91,7 +92,8 @@ def depth(
         chosen = parse_frames(frames) if frames else None
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--frames") from None
-    summary = run_depth(root, wd, options, frames=chosen,
-                        samples=read_split(split) if split else None, progress=not quiet)
-    record_raw_root(wd, root)
+    with workdir_lock(wd, "depth"):
+        summary = run_depth(root, wd, options, frames=chosen,
+                            samples=read_split(split) if split else None, progress=not quiet)
+        record_raw_root(wd, root)
     typer.echo(format_summary(summary))

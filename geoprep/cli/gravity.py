@@ -47,10 +47,12 @@ def gravity(
     agreement, LiDAR road-plane check, skipped inputs), and records RAW in the workdir.
     """
     from geoprep.stages.gravity import GravityOptions, format_summary, run_gravity
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import resolve_raw_root, workdir_path
 
     wd = workdir_path(workdir)
     options = GravityOptions(method=method.value, lidar_stride=lidar_stride, preview=preview,
                              on_error=on_error.value, workers=workers)
-    summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=not quiet)
+    with workdir_lock(wd, "gravity"):
+        summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=not quiet)
     typer.echo(format_summary(summary))

@@ -102,6 +102,7 @@ def segment(
     metadata (written by geoprep's exporters); explicit flags override it.
     """
     from geoprep.stages.segment import SegmentOptions, format_summary, run_segment
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
 
     wd = workdir_path(workdir)
@@ -116,6 +117,7 @@ def segment(
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
         overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
         preview=preview, force=force, on_error=on_error.value, io_workers=io_workers)
-    summary = run_segment(root, wd, options, progress=not quiet)
-    record_raw_root(wd, root)
+    with workdir_lock(wd, "segment"):
+        summary = run_segment(root, wd, options, progress=not quiet)
+        record_raw_root(wd, root)
     typer.echo(format_summary(summary))

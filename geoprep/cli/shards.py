@@ -112,6 +112,7 @@ def build_shards(
         geoprep build-shards --scheduler tcp://scheduler:8786 --on-error skip
     """
     from geoprep.stages.shards import ShardOptions, format_summary, run_build_shards
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
 
     wd = workdir_path(workdir)
@@ -123,8 +124,9 @@ def build_shards(
         codec=image_codec.value if image_codec else None, val_fraction=val_fraction,
         workers=workers, scheduler=scheduler, on_error=on_error.value,
         allow_test_leakage=allow_test_leakage)
-    summary = run_build_shards(root, wd, options, progress=not quiet)
-    record_raw_root(wd, root)
+    with workdir_lock(wd, "build-shards"):
+        summary = run_build_shards(root, wd, options, progress=not quiet)
+        record_raw_root(wd, root)
     typer.echo(format_summary(summary))
 
 

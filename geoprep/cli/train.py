@@ -108,6 +108,7 @@ def train(
 
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
+    from geoprep.io.lock import workdir_lock
     from geoprep.stages.train import run_train
     from geoprep.train.trainer import TrainConfig
 
@@ -120,8 +121,9 @@ def train(
         min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
-    summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
-                        progress=not quiet)
+    with workdir_lock(run, "train"):  # the run folder: one trainer writes it at a time
+        summary = run_train(_shards(shards, workdir), config, run, resume=resume,
+                            workers=workers, progress=not quiet)
     typer.echo("\n".join(summary.lines()))
 
 

@@ -7,10 +7,13 @@ file (or none) in place, never a truncated one.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from geoprep.errors import GeoprepError
 
 
 @contextlib.contextmanager
@@ -24,8 +27,11 @@ def atomic_path(target: str | Path, durable: bool = True) -> Iterator[Path]:
     files whose loss or truncation their reader detects and recovers from.
     """
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:
+        raise _write_error(exc, target) or exc from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -35,9 +41,40 @@ def atomic_path(target: str | Path, durable: bool = True) -> Iterator[Path]:
                 os.fsync(f.fileno())
         os.chmod(tmp_path, 0o644)
         os.replace(tmp_path, target)
+    except OSError as exc:
+        tmp_path.unlink(missing_ok=True)
+        error = _write_error(exc, target)
+        if error is None:
+            raise
+        raise error from None
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS})
+"""Write failures that are the storage's, not the data's: disk full, quota, file too
+large, read-only filesystem."""
+
+
+def storage_errno(exc: BaseException) -> int | None:
+    """The :data:`STORAGE_ERRNOS` code of ``exc``, also where a library (pyarrow, h5py)
+    reports it only in its message; None for any other error."""
+    if not isinstance(exc, OSError):
+        return None
+    if exc.errno in STORAGE_ERRNOS:
+        return exc.errno
+    text = str(exc)
+    return next((code for code in sorted(STORAGE_ERRNOS) if os.strerror(code) in text), None)
+
+
+def _write_error(exc: OSError, target: Path) -> GeoprepError | None:
+    """A one-line error naming ``target`` for a storage failure (None for others)."""
+    code = storage_errno(exc)
+    if code is None:
+        return None
+    return GeoprepError(f"cannot write: {os.strerror(code).lower()} (free space or choose "
+                        "another --workdir, then re-run: finished files are kept)", target)
 
 
 def atomic_write_bytes(target: str | Path, data: bytes, durable: bool = True) -> None:

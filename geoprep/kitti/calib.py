@@ -26,8 +26,13 @@ def parse_calib_text(text: str, path: Path) -> dict[str, tuple[int, list[float]]
 
     Blank lines, trailing spaces and text-valued keys (``calib_time``) are tolerated;
     text values are kept out of the result (they are never needed numerically).
+
+    Raises:
+        GeoprepError: a line without ``key:``, a non-numeric value, or a key given twice
+            (names file and line).
     """
     out: dict[str, tuple[int, list[float]]] = {}
+    seen: dict[str, int] = {}
     for number, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if not line:
@@ -36,6 +41,10 @@ def parse_calib_text(text: str, path: Path) -> dict[str, tuple[int, list[float]]
         if not sep:
             raise GeoprepError(f"expected 'key: values', got {line[:60]!r}", path, number)
         key = key.strip()
+        if key in seen:
+            raise GeoprepError(f"key {key!r} given twice (first on line {seen[key]})", path,
+                               number)
+        seen[key] = number
         try:
             values = [float(v) for v in value.split()]
         except ValueError:
@@ -68,6 +77,23 @@ def _take(values: dict[str, tuple[int, list[float]]], key: str, shape: tuple[int
     if not all(map(math.isfinite, data)):
         raise GeoprepError(f"non-finite value for {key!r}", path, line)
     return np.array(data, dtype=np.float64).reshape(shape)
+
+
+ROTATION_TOLERANCE = 1e-5
+"""Largest ``|R R^T - I|`` entry and ``|det R - 1|`` accepted: KITTI prints 7 significant
+digits (rounding error <= 5e-7 an entry, ~1e-7 measured on the real calibrations)."""
+
+
+def _rotation(values: dict[str, tuple[int, list[float]]], key: str, path: Path) -> np.ndarray:
+    """``_take`` of a (3, 3) rotation, refused unless orthonormal with det +1."""
+    R = _take(values, key, (3, 3), path)
+    error = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if error > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        raise GeoprepError(f"{key!r} is not a rotation (|R R^T - I| = {error:.2g}, det "
+                           f"{det:.6g}; expected orthonormal with det +1 to "
+                           f"{ROTATION_TOLERANCE:g})", path, values[key][0])
+    return R
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -170,9 +196,9 @@ def load_calibration(date_dir: str | Path) -> Calibration:
     v2c = _read_calib_file(v2c_path)
     i2v = _read_calib_file(i2v_path)
 
-    R_rect_00 = _take(c2c, "R_rect_00", (3, 3), c2c_path)
-    T_cam0unrect_velo = rigid(_take(v2c, "R", (3, 3), v2c_path), _take(v2c, "T", (3,), v2c_path))
-    T_velo_imu = rigid(_take(i2v, "R", (3, 3), i2v_path), _take(i2v, "T", (3,), i2v_path))
+    R_rect_00 = _rotation(c2c, "R_rect_00", c2c_path)
+    T_cam0unrect_velo = rigid(_rotation(v2c, "R", v2c_path), _take(v2c, "T", (3,), v2c_path))
+    T_velo_imu = rigid(_rotation(i2v, "R", i2v_path), _take(i2v, "T", (3,), i2v_path))
     T_rect0_velo = rigid(R_rect_00, np.zeros(3)) @ T_cam0unrect_velo
 
     cameras = []

@@ -4,10 +4,11 @@ each frame and the spin period from ``velodyne_points/timestamps_{start,end}.txt
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from geoprep.errors import GeoprepError, OnError
+from geoprep.errors import OnError
 from geoprep.geometry.scan_depth import NOMINAL_SPIN_PERIOD, ScanMotion
 from geoprep.kitti.calib import Calibration
 from geoprep.kitti.discovery import DriveRef
@@ -15,11 +16,15 @@ from geoprep.kitti.oxts import OxtsTable, read_oxts
 from geoprep.kitti.timestamps import MISSING, read_timestamps
 
 
-def _timestamps_or_empty(path) -> np.ndarray:
-    try:
-        return read_timestamps(path).ns
-    except GeoprepError:
+def _timestamps_or_empty(path: Path) -> np.ndarray:
+    """(F,) ns of an optional Velodyne timestamps file; none if the file is absent.
+
+    Raises:
+        GeoprepError: the file exists but is malformed (never silently uncompensated).
+    """
+    if not path.exists():
         return np.zeros(0, dtype=np.int64)
+    return read_timestamps(path).ns
 
 
 def spin_periods(drive: DriveRef) -> np.ndarray:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geoprep.errors import GeoprepError
+from geoprep.io.confine import plain_name
 
 SIDES = {"l": 2, "r": 3}
 """Split side letter -> camera number."""
@@ -34,13 +35,19 @@ def read_split(path: str | Path) -> list[Sample]:
     """Parse a split file; blank lines are ignored.
 
     Raises:
-        GeoprepError: missing file or a malformed line (names file and line).
+        GeoprepError: missing file, a malformed line, or a date or drive that is not a
+            plain folder name (``..``, ``/``: it would leave the raw root; names file and
+            line).
     """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise GeoprepError("split file missing", path) from None
+    except UnicodeDecodeError:
+        raise GeoprepError("split file is not UTF-8 text", path) from None
+    except OSError as exc:
+        raise GeoprepError(f"split file unreadable: {exc.strerror}", path) from None
     samples = []
     for number, line in enumerate(text.splitlines(), start=1):
         fields = line.split()
@@ -51,7 +58,8 @@ def read_split(path: str | Path) -> list[Sample]:
             raise GeoprepError("expected 'DATE/DRIVE FRAME l|r', e.g. "
                                f"'2011_09_26/2011_09_26_drive_0002_sync 0000000069 l', got "
                                f"{line.strip()[:80]!r}", path, number)
-        date, drive = fields[0].split("/")
+        date, drive = (plain_name(n, what, path, number)
+                       for n, what in zip(fields[0].split("/"), ("date folder", "drive")))
         samples.append(Sample(date=date, drive=drive, frame=int(fields[1]), side=fields[2]))
     if not samples:
         raise GeoprepError("split file has no samples", path)

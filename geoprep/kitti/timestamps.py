@@ -87,8 +87,31 @@ def parse_timestamp_lines(lines: list[str], path: Path) -> np.ndarray:
     return ns
 
 
+def check_increasing(ns: np.ndarray, path: Path) -> None:
+    """Refuse (F,) timestamps that repeat or go back in time (blank lines ignored).
+
+    Raises:
+        GeoprepError: naming the file and the line of the first offending timestamp.
+    """
+    lines = np.flatnonzero(ns != MISSING)
+    if lines.size < 2:
+        return
+    values = ns[lines]
+    bad = np.flatnonzero(values[1:] <= values[:-1])
+    if bad.size:
+        i = int(bad[0])
+        what = "repeats" if values[i + 1] == values[i] else "goes back in time from"
+        raise GeoprepError(f"timestamp {what} the one on line {int(lines[i]) + 1} "
+                           "(timestamps must increase strictly)", path, int(lines[i + 1]) + 1)
+
+
 def read_timestamps(path: str | Path) -> Timestamps:
-    """Read one ``timestamps.txt``; a single trailing newline adds no frame."""
+    """Read one ``timestamps.txt``; a single trailing newline adds no frame.
+
+    Raises:
+        GeoprepError: missing or not text, a malformed line, or timestamps that do not
+            increase strictly (names file and line).
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="ascii")
@@ -96,10 +119,14 @@ def read_timestamps(path: str | Path) -> Timestamps:
         raise GeoprepError("timestamps file missing", path) from None
     except UnicodeDecodeError:
         raise GeoprepError("timestamps file is not ASCII text", path) from None
+    except OSError as exc:
+        raise GeoprepError(f"timestamps file unreadable: {exc.strerror}", path) from None
     lines = text.split("\n")
     if lines and lines[-1].strip() == "":
         lines.pop()
-    return Timestamps(path=path, ns=parse_timestamp_lines(lines, path))
+    ns = parse_timestamp_lines(lines, path)
+    check_increasing(ns, path)
+    return Timestamps(path=path, ns=ns)
 
 
 def format_timestamp(ns: int) -> str:

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from geoprep.errors import GeoprepError
+from geoprep.io.depth_png import MAX_DEPTH
+
+
+MAX_POINT_RANGE_M = MAX_DEPTH
+"""Farthest point accepted (255.996 m, the most a KITTI depth PNG holds; the HDL-64E
+reaches 120 m): a farther one is corrupt data, refused rather than clipped."""
 
 
 def load_velodyne(path: str | Path) -> np.ndarray:
@@ -16,19 +23,31 @@ def load_velodyne(path: str | Path) -> np.ndarray:
         (N, 4) float32: x, y, z (m, Velodyne frame: x forward, y left, z up), reflectance.
 
     Raises:
-        GeoprepError: missing file, size not a multiple of 16 bytes, empty, or non-finite.
+        GeoprepError: missing file, size not a multiple of 16 bytes, empty, non-finite
+            values, or a point farther than :data:`MAX_POINT_RANGE_M` (names the point).
     """
     path = Path(path)
     try:
-        raw = np.fromfile(path, dtype="<f4")
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            raw = np.fromfile(f, dtype="<f4")
     except FileNotFoundError:
         raise GeoprepError("Velodyne scan missing", path) from None
-    if raw.size == 0:
+    except OSError as exc:
+        raise GeoprepError(f"Velodyne scan unreadable: {exc.strerror}", path) from None
+    if size == 0:
         raise GeoprepError("Velodyne scan is empty", path)
-    if raw.size % 4:
-        raise GeoprepError(f"size {raw.size * 4} bytes is not a multiple of 16 "
+    if size % 16 or raw.size * 4 != size:
+        raise GeoprepError(f"size {size} bytes is not a multiple of 16 "
                            "(float32 x, y, z, reflectance)", path)
     points = raw.reshape(-1, 4)
-    if not np.isfinite(points).all():
-        raise GeoprepError("Velodyne scan has non-finite values", path)
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        raise GeoprepError(f"Velodyne scan has non-finite values (point "
+                           f"{int(np.argmin(finite))})", path)
+    far = np.einsum("ij,ij->i", points[:, :3], points[:, :3]) > MAX_POINT_RANGE_M ** 2
+    if far.any():
+        i = int(np.argmax(far))
+        raise GeoprepError(f"point {i} is {float(np.linalg.norm(points[i, :3].astype(np.float64))):.3g} m away, "
+                           f"beyond {MAX_POINT_RANGE_M:.3f} m (corrupt scan)", path)
     return points

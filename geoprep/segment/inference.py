@@ -43,6 +43,9 @@ def _as_logits(output: np.ndarray, model: SegModel) -> np.ndarray:
                            model.path)
     check_class_count(output.shape[1], model.categories, model.path)
     output = output.astype(np.float32, copy=False)
+    if not np.isfinite(output).all():
+        raise GeoprepError(f"model output holds NaN or inf ({int(np.sum(~np.isfinite(output)))} "
+                           "of its values): no mask is written from it", model.path)
     if model.preprocess.output == "probabilities":
         return np.log(np.maximum(output, 1e-12))
     return output

@@ -103,6 +103,8 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
     if kind != "tensor(float)":
         raise GeoprepError(f"input {inputs[0].name!r} must be float32, is {kind}", path)
     out_shape = outputs[0].shape
+    if not out_shape:  # rank unknown to onnxruntime (e.g. declared rank 4, graph rank 3)
+        out_shape = [None] * 4  # the run checks the shape it produces (names it)
     if len(out_shape) != 4:
         raise GeoprepError(f"output {outputs[0].name!r} must be (N, C, h, w), has shape "
                            f"{out_shape}", path)

@@ -24,11 +24,10 @@ from geoprep.shards.schema import (
     record_schema,
     validate_hdf5,
 )
-from geoprep.shards.manifest import sha256_file
+from geoprep.shards.manifest import SUFFIX, sha256_file
 
 Format = Literal["parquet", "hdf5"]
 FORMATS: tuple[str, ...] = ("parquet", "hdf5")
-SUFFIX = {"parquet": ".parquet", "hdf5": ".h5"}
 IDENTITY = ("date", "drive", "frame", "side", "split")
 HDF5_CHUNK_ROWS = 16
 

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_text
+from geoprep.io.confine import plain_name, relative_parts
 from geoprep.schemas import load_schema
 
 MANIFEST = "manifest.json"
@@ -59,16 +61,57 @@ def schema_errors(value: Any, spec: dict, where: str = "") -> list[str]:
     return errors
 
 
+SUFFIX = {"parquet": ".parquet", "hdf5": ".h5"}
+"""Shard file suffix of each format."""
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def entry_errors(doc: dict, where: str | Path) -> list[str]:
+    """What the schema cannot say about the shard entries: each ``file`` is a plain
+    relative path ``<split>/<name><suffix of its format>`` (confined to the manifest's
+    folder), listed once; counts are non-negative and checksums are sha256 hex."""
+    errors: list[str] = []
+    seen: set[str] = set()
+    for split, entry in doc["splits"].items():
+        try:
+            plain_name(split, "split name", where)
+        except GeoprepError as error:
+            errors.append(f"/splits: {error.reason}")
+        for i, shard in enumerate(entry["shards"]):
+            at, file = f"/splits/{split}/shards/{i}", shard["file"]
+            try:
+                parts = relative_parts(file, "file", where)
+            except GeoprepError as error:
+                errors.append(f"{at}/file: {error.reason}")
+                continue
+            if len(parts) != 2 or parts[0] != split:
+                errors.append(f"{at}/file: {file!r} is not in the split's folder {split}/")
+            if not file.endswith(SUFFIX[shard["format"]]):
+                errors.append(f"{at}/file: {file!r} does not end in "
+                              f"{SUFFIX[shard['format']]} (format {shard['format']})")
+            if file in seen:
+                errors.append(f"{at}/file: {file!r} listed twice")
+            seen.add(file)
+            if shard["samples"] < 0 or shard["bytes"] < 0:
+                errors.append(f"{at}: negative samples or bytes")
+            if not _SHA256.fullmatch(shard["sha256"]):
+                errors.append(f"{at}/sha256: not 64 lower-case hex digits")
+    return errors
+
+
 def validate_manifest(doc: Any, path: str | Path) -> dict:
-    """Check a manifest against ``schemas/manifest.json``.
+    """Check a manifest against ``schemas/manifest.json`` and :func:`entry_errors`.
 
     Raises:
         GeoprepError: naming ``path`` and the first few problems.
     """
     errors = schema_errors(doc, load_schema("manifest")["schema"])
+    what = "does not match schemas/manifest.json"
+    if not errors:
+        errors, what = entry_errors(doc, path), "lists shard files wrongly"
     if errors:
         more = f" (and {len(errors) - 3} more)" if len(errors) > 3 else ""
-        raise GeoprepError(f"manifest does not match schemas/manifest.json: "
+        raise GeoprepError(f"manifest {what}: "
                            f"{'; '.join(errors[:3])}{more}", path)
     return doc
 
@@ -112,4 +155,6 @@ def read_manifest(folder: Path) -> dict:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise no_manifest(path) from None
+    except (UnicodeDecodeError, OSError) as exc:
+        raise GeoprepError(f"manifest unreadable: {exc}", path) from None
     return parse_manifest(text, path)

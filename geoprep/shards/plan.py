@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from geoprep.errors import GeoprepError
+from geoprep.io.confine import plain_name
 from geoprep.kitti.splits import Sample, read_split
 
 VAL_BLOCK = 10
@@ -50,7 +51,9 @@ def read_split_args(specs: Sequence[str]) -> list[SplitFile]:
 
     Raises:
         GeoprepError: a missing path, a folder with no split file, a malformed file,
-            or two files claiming the same split name.
+            a split name that is not a plain name (it names the shard folder and files,
+            so ``../x`` or ``/tmp/x`` would write outside the workdir), or two files
+            claiming the same split name.
     """
     out: dict[str, SplitFile] = {}
     for spec in specs:
@@ -64,6 +67,7 @@ def read_split_args(specs: Sequence[str]) -> list[SplitFile]:
         else:
             pairs = [(name if sep else split_name(path), path)]
         for split, file in pairs:
+            plain_name(split, "split name", file)
             if split in out:
                 raise GeoprepError(f"split {split!r} given twice ({out[split].path} and {file}); "
                                    "name one with NAME=FILE", file)

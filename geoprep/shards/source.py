@@ -17,6 +17,7 @@ from typing import Any
 import pyarrow.fs as pafs
 
 from geoprep.errors import GeoprepError
+from geoprep.io.confine import inside
 from geoprep.shards.formats import SUFFIX, Format
 from geoprep.shards.manifest import MANIFEST, no_manifest, parse_manifest
 
@@ -89,6 +90,8 @@ def read_manifest_at(fs: pafs.FileSystem, root: str, name: str) -> dict[str, Any
             text = stream.read().decode("utf-8")
     except FileNotFoundError:
         raise no_manifest(where) from None
+    except (UnicodeDecodeError, OSError) as exc:
+        raise GeoprepError(f"manifest unreadable: {exc}", where) from None
     return parse_manifest(text, where)
 
 
@@ -118,8 +121,11 @@ def manifest_shards(fs: pafs.FileSystem, root: str, name: str,
     if chosen not in formats:
         raise GeoprepError(f"the shards were built as {formats}, not {chosen!r}", name)
     out = []
+    local = isinstance(fs, pafs.LocalFileSystem)
     for split_name in _wanted(list(doc["splits"]), split, name):
         for entry in doc["splits"][split_name]["shards"]:
+            if local:  # entries are plain relative paths (validated); symlinks stay in
+                inside(root, entry["file"], "shard file", posixpath.join(name, MANIFEST))
             if entry["format"] == chosen:
                 out.append(ShardFile(fs, posixpath.join(root, entry["file"]),
                                      posixpath.join(name, entry["file"]), chosen,

@@ -30,6 +30,7 @@ from geoprep.io.depth_png import encode_depth_png, read_depth_png
 from geoprep.io.preview import read_color_image, write_png
 from geoprep.kitti.calib import CameraCalib, Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
+from geoprep.kitti.images import check_calibrated_size
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
@@ -174,6 +175,8 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
         if drive.date_dir not in calibs:
             calibs[drive.date_dir] = load_calibration(drive.date_dir)
         calib = calibs[drive.date_dir]
+        for camera in options.cameras:
+            check_calibrated_size(drive, calib, camera)
         motion = drive_motion(drive, options.compensate, options.on_error)
         if motion.warning:
             plan.warnings.append(motion.warning)

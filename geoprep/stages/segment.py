@@ -24,7 +24,9 @@ from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
+from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import find_drives
+from geoprep.kitti.images import read_camera_image
 from geoprep.segment.categories import VOID, CategoryMap
 from geoprep.segment.inference import FixedMode, classes_from_logits, predict_coarse
 from geoprep.segment.model import SegModel, load_model
@@ -69,6 +71,8 @@ class Item:
     image: Path
     mask: Path
     classes: Path | None
+    size: tuple[int, int]
+    """(W, H) the image must have: ``S_rect`` of its camera."""
 
 
 @dataclass
@@ -87,9 +91,10 @@ def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] |
     """Decode and preprocess one image (worker thread): (3, H, W) float32 model input,
     decode and preprocess seconds; or the error naming the file."""
     start = time.perf_counter()
-    image = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
-    if image is None:
-        return GeoprepError("image missing, corrupt or not a PNG", item.image)
+    try:
+        image = read_camera_image(item.image, item.size, item.camera)
+    except GeoprepError as error:
+        return error
     decoded = time.perf_counter()
     tensor = to_input(image[None], model.preprocess)[0]
     return tensor, decoded - start, time.perf_counter() - decoded
@@ -119,14 +124,18 @@ def finish(item: Item, logits: np.ndarray, padded: tuple[int, int], size: tuple[
 def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> tuple[list[Item], int]:
     """Every image of the chosen cameras without a finished mask; and the count done."""
     items, done = [], 0
+    calibs: dict[Path, Calibration] = {}
     for drive in find_drives(raw_root):
+        if drive.date_dir not in calibs:
+            calibs[drive.date_dir] = load_calibration(drive.date_dir)
         for camera in options.cameras:
+            size = calibs[drive.date_dir].camera(camera).S_rect
             for frame in drive.frames(f"image_0{camera}").tolist():
                 item = Item(drive=drive.name, camera=camera, frame=frame,
                             image=drive.sensor_file(f"image_0{camera}", frame),
                             mask=mask_path(workdir, drive.name, camera, frame),
                             classes=mask_path(workdir, drive.name, camera, frame, True)
-                            if options.save_classes else None)
+                            if options.save_classes else None, size=size)
                 outputs = [p for p in (item.mask, item.classes) if p is not None]
                 if not options.force and all(p.exists() for p in outputs):
                     done += 1

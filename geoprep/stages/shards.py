@@ -31,6 +31,7 @@ from geoprep.errors import GeoprepError, OnError
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
+from geoprep.io.staging import open_staging, publish, staging_path
 from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import DriveRef, find_drives
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
@@ -371,8 +372,10 @@ def _select(split_files: list[SplitFile], contexts: dict[str, DriveContext],
     return selected
 
 
-def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPlan:
-    """Decide every shard and its samples (raises or records what is missing)."""
+def plan_build(raw_root: Path, workdir: Path, options: ShardOptions,
+               folder: Path | None = None) -> BuildPlan:
+    """Decide every shard and its samples (raises or records what is missing); shards go
+    to ``folder`` (default ``<workdir>/shards``)."""
     options.validate()
     plan = BuildPlan(split_files=read_split_args(options.splits))
     drives = {d.name: d for d in find_drives(raw_root)}
@@ -388,7 +391,7 @@ def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPla
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
     selected = _select(plan.split_files, contexts, options, plan)
-    folder = workdir / SHARDS_DIR
+    folder = folder or workdir / SHARDS_DIR
     encoding = Encoding(resize=options.resize, codec=options.image_codec)
     shard_bytes = int((options.shard_mb or DEFAULT_SHARD_MB) * 2 ** 20)
     digest = hashlib.sha256(json.dumps([options.fingerprint(), str(raw_root)]).encode())
@@ -414,6 +417,11 @@ def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPla
                 on_error=options.on_error, batch_rows=options.batch_rows,
                 fingerprint=key.hexdigest()))
     plan.gravity_method = planner.gravity_method
+    if not plan.shards:
+        why = (f"{len(plan.skipped)} sample(s) skipped, e.g. {plan.skipped[0].reason}"
+               if plan.skipped else "no drive has images and scans for the chosen splits")
+        raise GeoprepError(f"nothing to build: no sample is buildable ({why}); an empty "
+                           "dataset is not written", raw_root)
     return plan
 
 
@@ -589,19 +597,27 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
                      progress: bool = True, command: str | None = None) -> BuildSummary:
     """Plan, write every shard (resuming finished ones), then the manifest.
 
+    The build runs in a staging folder (:mod:`geoprep.io.staging`) seeded with the
+    published shards; only a complete build, manifest included, replaces
+    ``<workdir>/shards`` (one atomic swap). A failed one leaves the published dataset
+    as it was, and its re-run resumes in the staging folder.
+
     Raises:
         GeoprepError: missing stage outputs (names the command to run), leakage, bad
             options, or (``fail``) a bad sample; shards finished before stay.
     """
     started = time.perf_counter()
-    plan = plan_build(raw_root, workdir, options)
     folder = workdir / SHARDS_DIR
-    (folder / MANIFEST).unlink(missing_ok=True)
-    remove_stale(folder, plan.shards)
+    stage = staging_path(folder)
+    plan = plan_build(raw_root, workdir, options, stage)
+    open_staging(folder, keep=lambda path: path.name != MANIFEST)
+    remove_stale(stage, plan.shards)
     results = execute(plan.shards, options, progress)
     command = shlex.join(sys.argv) if command is None else command
     doc = manifest_document(plan, results, options, raw_root, workdir, command)
-    manifest = write_manifest(folder, doc)
+    write_manifest(stage, doc)
+    publish(folder, stage)
+    manifest = folder / MANIFEST
     return BuildSummary(
         folder=folder, manifest=manifest, splits={k: {"samples": v["samples"],
                                                       "shards": len(v["shards"]),

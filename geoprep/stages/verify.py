@@ -19,7 +19,8 @@ import pyarrow.parquet as pq
 from geoprep.errors import GeoprepError
 from geoprep.shards.codec import decode_image, decode_mask
 from geoprep.shards.formats import read_hdf5_table
-from geoprep.shards.manifest import read_manifest, sha256_file
+from geoprep.io.confine import inside
+from geoprep.shards.manifest import MANIFEST, read_manifest, sha256_file
 from geoprep.shards.schema import IMAGE_FIELDS, Codec, validate_table
 
 
@@ -38,9 +39,11 @@ class VerifyReport:
         return not self.problems
 
 
-def read_shard(path: Path) -> pa.Table:
-    """The table of a Parquet or HDF5 shard (schema-checked)."""
-    table = read_hdf5_table(path) if path.suffix == ".h5" else pq.read_table(path)
+def read_shard(path: Path, fmt: str | None = None) -> pa.Table:
+    """The table of a Parquet or HDF5 shard (schema-checked); ``fmt`` (the manifest's
+    ``parquet``/``hdf5``) decides the reader, else the suffix does."""
+    hdf5 = fmt == "hdf5" if fmt else path.suffix == ".h5"
+    table = read_hdf5_table(path) if hdf5 else pq.read_table(path)
     validate_table(table, path)
     return table
 
@@ -69,7 +72,10 @@ def record_problems(record: dict, codec: Codec, where: str) -> list[str]:
 
 
 def _check_file(folder: Path, entry: dict, codec: Codec) -> tuple[int, list[str]]:
-    path = folder / entry["file"]
+    try:
+        path = inside(folder, entry["file"], "shard file", folder / MANIFEST)
+    except GeoprepError as error:
+        return 0, [f"{entry['file']}: {error.reason}"]
     if not path.is_file():
         return 0, [f"{entry['file']}: listed in the manifest but missing"]
     if path.stat().st_size != entry["bytes"]:
@@ -80,9 +86,9 @@ def _check_file(folder: Path, entry: dict, codec: Codec) -> tuple[int, list[str]
     else:
         problems = []
     try:
-        table = read_shard(path)
+        table = read_shard(path, entry["format"])
     except (GeoprepError, OSError, pa.ArrowException) as error:
-        return 0, problems + [f"{entry['file']}: unreadable: {error}"]
+        return 0, problems + [f"{entry['file']}: unreadable as {entry['format']}: {error}"]
     if table.num_rows != entry["samples"]:
         problems.append(f"{entry['file']}: {table.num_rows} records, manifest says "
                         f"{entry['samples']}")

@@ -40,8 +40,9 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     """Read and check a checkpoint.
 
     Raises:
-        GeoprepError: missing, not a torch file, not loadable as weights only (pickled
-            objects), not a dict, or lacking REQUIRED keys / the format tag.
+        GeoprepError: missing, empty, not a torch file, not loadable as weights only
+            (pickled objects), not a dict, lacking REQUIRED keys / the format tag, or
+            with non-finite weights.
     """
     path = Path(path)
     if not path.is_file():
@@ -49,8 +50,9 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises pickle, zip and runtime errors alike
+        first = (str(exc).splitlines() or ["empty or truncated file"])[0][:200]
         raise GeoprepError(f"not a loadable state-dict checkpoint ({type(exc).__name__}: "
-                           f"{str(exc).splitlines()[0][:200]})", path) from exc
+                           f"{first})", path) from None
     if not isinstance(state, dict):
         raise GeoprepError(f"checkpoint holds a {type(state).__name__}, not a state dict", path)
     missing = [k for k in REQUIRED if k not in state]
@@ -59,4 +61,9 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
                            f"missing {', '.join(missing) or 'nothing'})", path)
     if not isinstance(state["model"], dict) or not all(isinstance(v, torch.Tensor) for v in state["model"].values()):
         raise GeoprepError("checkpoint's model entry is not a state dict of tensors", path)
+    bad = next((k for k, v in state["model"].items()
+                if v.is_floating_point() and not bool(torch.isfinite(v).all())), None)
+    if bad is not None:
+        raise GeoprepError(f"checkpoint's weight {bad!r} holds NaN or inf (the run diverged: "
+                           "resume from an earlier checkpoint or lower the learning rate)", path)
     return state

@@ -1,0 +1,453 @@
+"""Issue 14's defects, one test each, on a tiny synthetic drive: bad input gives exit 1
+and one line naming the file (and line), nothing is written outside the workdir, and a
+failed rebuild keeps the last good dataset."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from geoprep.cli import app
+from geoprep.errors import GeoprepError
+from geoprep.io.atomic import storage_errno
+from geoprep.io.lock import LOCK_FILE, workdir_lock
+from geoprep.io.staging import staging_path
+from geoprep.kitti.calib import load_calibration
+from geoprep.shards.manifest import read_manifest
+from geoprep.shards.source import resolve_shards
+from geoprep.stages.oracle import synth_workdir
+from geoprep.train.checkpoint import load_checkpoint
+from tests import onnx_models
+
+FRAMES = 4
+BUILD = ["--samples-per-shard", "2", "--workers", "1", "--val-fraction", "0.3", "-q"]
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    return synth_workdir(tmp_path_factory.mktemp("hardening"), frames=FRAMES)
+
+
+@pytest.fixture
+def fresh(source, tmp_path):
+    """Private copies (raw root, workdir) of the synthetic drive and its stage outputs."""
+    raw, work = source
+    shutil.copytree(raw, tmp_path / "raw")
+    shutil.copytree(work, tmp_path / "work")
+    return tmp_path / "raw", tmp_path / "work"
+
+
+def drive_dir(raw: Path) -> Path:
+    return next(raw.glob("2011_*/2011_*_drive_*_sync"))
+
+
+def date_dir(raw: Path) -> Path:
+    return drive_dir(raw).parent
+
+
+def cli(*args: str):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def one_line_error(result, *fragments: str) -> str:
+    """Assert exit 1 and a single ``error:`` line holding every fragment; return it."""
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    assert "Traceback" not in result.output
+    for fragment in fragments:
+        assert fragment in lines[0], result.output
+    return lines[0]
+
+
+def build(raw: Path, work: Path, *extra: str):
+    return cli("build-shards", raw, "-w", work, *BUILD, *extra)
+
+
+def files_under(folder: Path) -> set[Path]:
+    return {p for p in folder.rglob("*") if p.is_file()}
+
+
+# 1. split names and split-file lines stay inside their roots ---------------------------
+
+def test_split_names_cannot_leave_the_workdir(fresh, tmp_path):
+    raw, work = fresh
+    name = drive_dir(raw).name
+    split = tmp_path / "files.txt"
+    split.write_text(f"{date_dir(raw).name}/{name} 0000000001 l\n")
+    before = files_under(tmp_path) - files_under(work)
+    for spec in (f"../../../../{tmp_path}/x/ESCAPE={split}", f"{tmp_path}/ABS={split}"):
+        one_line_error(build(raw, work, "--splits", spec), "split name", "not a plain name")
+    dotted = tmp_path / ".._files.txt"
+    dotted.write_text(split.read_text())
+    one_line_error(build(raw, work, "--splits", dotted), str(dotted), "'..'")
+    assert files_under(tmp_path) - files_under(work) == before | {dotted}
+    assert not (work / "shards").exists() and not staging_path(work / "shards").exists()
+
+
+def test_split_lines_naming_parent_folders_are_refused(fresh, tmp_path):
+    raw, work = fresh
+    split = tmp_path / "train_files.txt"
+    split.write_text(f"{date_dir(raw).name}/{drive_dir(raw).name} 0000000001 l\n"
+                     "../.. 0000000001 l\n")
+    one_line_error(build(raw, work, "--splits", split), f"{split}:2:", "date folder '..'")
+
+
+# 2. the workdir lock ---------------------------------------------------------------------
+
+HOLD = ("import sys, time; from geoprep.io.lock import workdir_lock\n"
+        "with workdir_lock(sys.argv[1], 'holder'):\n"
+        "    print('held', flush=True); time.sleep(60)\n")
+
+
+def _holder(work: Path) -> subprocess.Popen:
+    process = subprocess.Popen([sys.executable, "-c", HOLD, str(work)], stdout=subprocess.PIPE,
+                               text=True)
+    assert process.stdout.readline().strip() == "held"
+    return process
+
+
+def test_a_second_writer_is_refused_naming_the_holder(fresh):
+    raw, work = fresh
+    holder = _holder(work)
+    try:
+        for command in (["build-shards", raw, "-w", work, *BUILD], ["gravity", raw, "-w", work,
+                                                                     "-q"]):
+            one_line_error(cli(*command), "workdir is in use by `geoprep holder`",
+                           f"pid {holder.pid}")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not (work / "shards").exists()
+
+
+def test_a_dead_holders_lock_is_taken_over(fresh):
+    raw, work = fresh
+    holder = _holder(work)
+    os.kill(holder.pid, signal.SIGKILL)
+    holder.wait()
+    assert json.loads((work / LOCK_FILE).read_text())["pid"] == holder.pid  # stale record
+    with workdir_lock(work, "test"):
+        record = json.loads((work / LOCK_FILE).read_text())
+        assert record["pid"] == os.getpid() and record["command"] == "test"
+        with workdir_lock(work, "nested"):  # re-entrant in one process (demo's stages)
+            pass
+    assert build(raw, work).exit_code == 0
+
+
+# 3, 4. timestamps increase strictly; present Velodyne timestamp files must parse ----------
+
+def _replace_line(path: Path, index: int, text: str) -> None:
+    lines = path.read_text().split("\n")
+    lines[index] = text
+    path.write_text("\n".join(lines))
+
+
+def test_repeated_or_backward_oxts_timestamps_are_refused(fresh):
+    raw, work = fresh
+    stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
+    lines = stamps.read_text().split("\n")
+    _replace_line(stamps, 2, lines[1])
+    one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{stamps}:3:", "repeats")
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), f"{stamps}:3:")
+    _replace_line(stamps, 2, lines[0])
+    one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{stamps}:3:", "back in time")
+
+
+@pytest.mark.parametrize("name", ["timestamps.txt", "timestamps_start.txt"])
+def test_unreadable_velodyne_timestamps_are_not_dropped_silently(fresh, name):
+    raw, work = fresh
+    stamps = drive_dir(raw) / "velodyne_points" / name
+    _replace_line(stamps, 1, "garbage")
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), f"{stamps}:2:",
+                   "not a timestamp")
+
+
+def test_blank_timestamp_lines_stay_allowed(fresh):
+    raw, work = fresh
+    stamps = drive_dir(raw) / "velodyne_points" / "timestamps_start.txt"
+    _replace_line(stamps, 1, "")
+    assert cli("depth", raw, "-w", work, "-q", "--workers", "1").exit_code == 0
+
+
+# 5, 6. calibration: rotations are rotations, keys appear once, S_rect fits the images ----
+
+def test_a_rotation_that_is_not_one_is_refused(fresh):
+    raw, work = fresh
+    path = date_dir(raw) / "calib_velo_to_cam.txt"
+    text = path.read_text()
+    line = next(i for i, l in enumerate(text.split("\n"), 1) if l.startswith("R:"))
+    values = text.split("\n")[line - 1].split()
+    _replace_line(path, line - 1, " ".join(["R:", "5.0"] + values[2:]))
+    one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{path}:{line}:",
+                   "'R' is not a rotation")
+
+
+def test_the_real_calibration_passes_the_rotation_check(kitti_sample):
+    calib = load_calibration(kitti_sample / "2011_09_26")
+    assert abs(np.linalg.det(calib.R_cam_imu) - 1) < 1e-5
+
+
+def test_a_key_given_twice_is_refused(fresh):
+    raw, work = fresh
+    path = date_dir(raw) / "calib_imu_to_velo.txt"
+    path.write_text(path.read_text().rstrip("\n") + "\nT: 1 2 3\n")
+    count = len(path.read_text().rstrip("\n").split("\n"))
+    one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{path}:{count}:",
+                   "key 'T' given twice")
+
+
+def test_s_rect_disagreeing_with_the_images_is_refused(fresh):
+    raw, work = fresh
+    path = date_dir(raw) / "calib_cam_to_cam.txt"
+    lines = path.read_text().split("\n")
+    index = next(i for i, l in enumerate(lines) if l.startswith("S_rect_02:"))
+    _replace_line(path, index, "S_rect_02: 2.000000e+02 6.400000e+01")
+    image = drive_dir(raw) / "image_02" / "data" / "0000000000.png"
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), str(image),
+                   "expected 200x64", "S_rect_02")
+
+
+# 7, 20. segmentation models that break the contract; images that do --------------------
+
+def _nan_model(path: Path) -> Path:
+    from onnx import helper
+    nodes = [helper.make_node("Sub", ["image", "image"], ["zero"]),
+             helper.make_node("Div", ["zero", "zero"], ["logits"])]
+    return onnx_models.save(nodes, [onnx_models.tensor("image", onnx_models.DYNAMIC)],
+                            [onnx_models.tensor("logits", onnx_models.DYNAMIC)], path)
+
+
+def _rank_lie(path: Path) -> Path:
+    from onnx import TensorProto, helper
+    shape = helper.make_tensor("shape", TensorProto.INT64, [3], [0, 3, -1])
+    return onnx_models.save([helper.make_node("Reshape", ["image", "shape"], ["logits"])],
+                            [onnx_models.tensor("image", onnx_models.DYNAMIC)],
+                            [onnx_models.tensor("logits", onnx_models.DYNAMIC)], path, [shape])
+
+
+def _segment(raw: Path, work: Path, model: Path, *extra: str):
+    return cli("segment", raw, "--model", model, "-w", work, "-q", "--force", *extra)
+
+
+def test_a_model_that_outputs_nan_writes_no_mask(fresh, tmp_path):
+    raw, work = fresh
+    before = {p: p.read_bytes() for p in files_under(work / "masks")}
+    model = _nan_model(tmp_path / "nan.onnx")
+    one_line_error(_segment(raw, work / "new", model), str(model), "NaN or inf")
+    assert not list((work / "new" / "masks").rglob("*.png"))
+    assert {p: p.read_bytes() for p in files_under(work / "masks")} == before
+
+
+def test_a_model_lying_about_its_rank_is_named_by_the_shape_it_produces(fresh, tmp_path):
+    raw, work = fresh
+    model = _rank_lie(tmp_path / "lie.onnx")
+    line = one_line_error(_segment(raw, work / "new", model), str(model), "expected (N, C, h, w)")
+    assert "shape []" not in line and "has shape (" in line
+
+
+def test_segment_refuses_wrong_size_and_non_rgb_images(fresh, tmp_path):
+    import cv2
+    raw, work = fresh
+    model = onnx_models.colour_classes(tmp_path / "c.onnx")
+    image = drive_dir(raw) / "image_02" / "data" / "0000000001.png"
+    original = cv2.imread(str(image))
+    cv2.imwrite(str(image), original[:, :-2])
+    one_line_error(_segment(raw, work / "a", model), str(image), "158x64", "expected 160x64")
+    cv2.imwrite(str(image), cv2.cvtColor(original, cv2.COLOR_BGR2GRAY))
+    one_line_error(_segment(raw, work / "b", model), str(image), "1 channel(s)",
+                   "8-bit RGB")
+    skipped = _segment(raw, work / "b", model, "--on-error", "skip")
+    assert skipped.exit_code == 0 and "skipped 1 image(s)" in skipped.output
+
+
+# 8. an empty dataset is an error ---------------------------------------------------------
+
+def test_an_empty_dataset_is_not_a_success(fresh):
+    raw, work = fresh
+    shutil.rmtree(drive_dir(raw) / "image_02")
+    one_line_error(build(raw, work), "nothing to build")
+    assert not (work / "shards" / "manifest.json").exists()
+
+
+# 9, 10, 11. manifests: confined, consistent, no duplicates ------------------------------
+
+@pytest.fixture
+def built(fresh):
+    raw, work = fresh
+    assert build(raw, work).exit_code == 0
+    return raw, work, work / "shards"
+
+
+def _edit_manifest(folder: Path, edit) -> None:
+    path = folder / "manifest.json"
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+
+
+def _first(doc: dict) -> dict:
+    return doc["splits"]["train"]["shards"][0]
+
+
+@pytest.mark.parametrize("file", ["/etc/passwd", "../../../../etc/passwd", "train/../../x.parquet",
+                                  "train/.hidden.parquet"])
+def test_manifest_entries_cannot_leave_the_shards_folder(built, file):
+    _, _, folder = built
+    _edit_manifest(folder, lambda doc: _first(doc).update(file=file))
+    line = one_line_error(cli("verify", folder), "manifest.json", "lists shard files wrongly")
+    assert "root:" not in line  # /etc/passwd was never read
+    for read in (lambda: read_manifest(folder), lambda: resolve_shards(folder)):
+        with pytest.raises(GeoprepError, match="lists shard files wrongly"):
+            read()
+
+
+def test_a_symlinked_shard_pointing_outside_is_refused(built, tmp_path):
+    _, _, folder = built
+    shard = folder / _first(json.loads((folder / "manifest.json").read_text()))["file"]
+    outside = tmp_path / "outside.parquet"
+    shutil.move(shard, outside)
+    shard.symlink_to(outside)
+    result = cli("verify", folder)
+    assert result.exit_code == 1 and "resolves outside" in result.output
+    with pytest.raises(GeoprepError, match="resolves outside"):
+        resolve_shards(folder)
+
+
+def test_verify_catches_a_format_mismatch(built):
+    _, _, folder = built
+    _edit_manifest(folder, lambda doc: _first(doc).update(format="hdf5"))
+    one_line_error(cli("verify", folder), "does not end in .h5")
+    doc = json.loads((folder / "manifest.json").read_text())
+    entry = _first(doc)
+    renamed = entry["file"].replace(".parquet", ".h5")
+    (folder / entry["file"]).rename(folder / renamed)  # Parquet bytes under an HDF5 name
+    entry["file"] = renamed
+    (folder / "manifest.json").write_text(json.dumps(doc))
+    result = cli("verify", folder)
+    assert result.exit_code == 1 and "unreadable as hdf5" in result.output
+
+
+def test_a_duplicated_manifest_entry_is_refused(built):
+    _, _, folder = built
+    _edit_manifest(folder, lambda doc: doc["splits"]["train"]["shards"].append(_first(doc)))
+    one_line_error(cli("verify", folder), "listed twice")
+
+
+# 12. disk full ---------------------------------------------------------------------------
+
+def test_disk_full_is_one_line_naming_the_file(fresh, monkeypatch):
+    raw, work = fresh
+    real_fsync = os.fsync
+
+    def full(fd):  # the disk fills while a shard is written
+        if ".parquet." in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full)
+    line = one_line_error(build(raw, work), "no space left on device", ".parquet")
+    assert str(work / "shards") in line or str(staging_path(work / "shards")) in line
+    monkeypatch.undo()
+    assert not list(staging_path(work / "shards").rglob("*.tmp"))
+
+
+def test_storage_errors_reported_in_a_message_only_are_recognised():
+    assert storage_errno(OSError("IOError: [Errno 28] No space left on device")) == errno.ENOSPC
+    assert storage_errno(OSError(errno.EDQUOT, "quota")) == errno.EDQUOT
+    assert storage_errno(OSError(errno.EACCES, "denied")) is None
+
+
+# 13. Velodyne scans: exact size, finite, plausible range ---------------------------------
+
+@pytest.mark.parametrize("extra", [1, 2, 3])
+def test_a_scan_with_stray_bytes_is_refused_with_its_true_size(fresh, extra):
+    raw, work = fresh
+    scan = drive_dir(raw) / "velodyne_points" / "data" / "0000000001.bin"
+    size = scan.stat().st_size + extra
+    scan.write_bytes(scan.read_bytes() + b"\0" * extra)
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), str(scan),
+                   f"size {size} bytes")
+
+
+def test_a_point_at_1e30_m_is_refused_not_clipped(fresh):
+    raw, work = fresh
+    scan = drive_dir(raw) / "velodyne_points" / "data" / "0000000001.bin"
+    points = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    points[7, 0] = 1e30
+    points.tofile(scan)
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), str(scan),
+                   "point 7 is 1e+30 m away")
+
+
+# 14, 15. checkpoints: empty and diverged ----------------------------------------------
+
+def _checkpoint(path: Path, value: float) -> Path:
+    from geoprep.train.checkpoint import FORMAT
+    torch.save({"format": FORMAT, "model": {"w": torch.full((2,), value)}, "optimizer": {},
+                "rng": torch.zeros(1, dtype=torch.uint8), "epoch": 0, "batch": 0, "step": 0,
+                "config": "{}"}, path)
+    return path
+
+
+def test_empty_and_diverged_checkpoints_are_refused(tmp_path):
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    with pytest.raises(GeoprepError, match="not a loadable state-dict checkpoint"):
+        load_checkpoint(empty)
+    assert load_checkpoint(_checkpoint(tmp_path / "ok.pt", 1.0))["model"]["w"].sum() == 2
+    with pytest.raises(GeoprepError, match="'w' holds NaN or inf"):
+        load_checkpoint(_checkpoint(tmp_path / "nan.pt", float("nan")))
+
+
+def test_evaluate_of_an_empty_checkpoint_is_one_line(built, tmp_path):
+    _, work, folder = built
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.pt").write_bytes(b"")
+    result = cli("evaluate", run, folder, "--split", "train")
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "last.pt" in result.output and "IndexError" not in result.output
+
+
+# 19. a failed rebuild keeps the last good dataset ----------------------------------------
+
+def test_a_failed_rebuild_keeps_the_last_good_dataset(built):
+    raw, work, folder = built
+    good = {p.relative_to(folder): p.read_bytes() for p in files_under(folder)}
+    image = drive_dir(raw) / "image_02" / "data" / "0000000002.png"
+    intact = image.read_bytes()
+    image.write_bytes(intact[:200])
+    one_line_error(build(raw, work, "--samples-per-shard", "1"), str(image))
+    assert {p.relative_to(folder): p.read_bytes() for p in files_under(folder)} == good
+    verified = cli("verify", folder)
+    assert verified.exit_code == 0 and "OK" in verified.output
+    assert len(resolve_shards(folder)) == sum(len(s["shards"]) for s in
+                                              read_manifest(folder)["splits"].values())
+    image.write_bytes(intact)
+    assert build(raw, work, "--samples-per-shard", "1").exit_code == 0
+    assert not staging_path(folder).exists()
+    manifest = read_manifest(folder)
+    assert all(s["samples"] == 1 for split in manifest["splits"].values()
+               for s in split["shards"])
+    assert cli("verify", folder).exit_code == 0
+
+
+def test_an_interrupted_publish_is_recovered(built):
+    raw, work, folder = built
+    old = folder.parent / f".{folder.name}.old"
+    folder.rename(old)  # as if killed between the fallback's two renames
+    assert build(raw, work).exit_code == 0
+    assert not old.exists() and cli("verify", folder).exit_code == 0
