@@ -66,6 +66,10 @@ def _read_calib_file(path: Path) -> dict[str, tuple[int, list[float]]]:
     return parse_calib_text(text, path)
 
 
+ABSURD = 1e6
+"""Largest magnitude of a calibration value (pixels, metres): KITTI's stay below ~1.4e3."""
+
+
 def _take(values: dict[str, tuple[int, list[float]]], key: str, shape: tuple[int, ...],
           path: Path) -> np.ndarray:
     if key not in values:
@@ -76,6 +80,9 @@ def _take(values: dict[str, tuple[int, list[float]]], key: str, shape: tuple[int
         raise GeoprepError(f"key {key!r} has {len(data)} values, expected {size}", path, line)
     if not all(map(math.isfinite, data)):
         raise GeoprepError(f"non-finite value for {key!r}", path, line)
+    if max(map(abs, data)) > ABSURD:
+        raise GeoprepError(f"absurd value for {key!r}: {max(data, key=abs):.3g} (no KITTI "
+                           f"calibration value exceeds {ABSURD:g})", path, line)
     return np.array(data, dtype=np.float64).reshape(shape)
 
 

@@ -20,6 +20,8 @@ from geoprep.schemas import load_schema
 
 OXTS_FIELDS: tuple[str, ...] = tuple(f["name"] for f in load_schema("kitti_oxts")["fields"])
 N_FIELDS = len(OXTS_FIELDS)
+_RANGES = np.array([f["range"] for f in load_schema("kitti_oxts")["fields"]], dtype=np.float64)
+"""(30, 2) plausible [min, max] of each field (``range`` in the schema)."""
 _INDEX = {name: i for i, name in enumerate(OXTS_FIELDS)}
 
 
@@ -68,7 +70,17 @@ def _check_packet(content: bytes, path: str) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(values))
     if bad.size:
         raise GeoprepError(f"field {bad[0] + 1} ({OXTS_FIELDS[bad[0]]}) is not finite", path, 1)
+    bad = np.flatnonzero(~_plausible(values))
+    if bad.size:
+        lo, hi = _RANGES[bad[0]]
+        raise GeoprepError(f"field {bad[0] + 1} ({OXTS_FIELDS[bad[0]]}) = {values[bad[0]]:.6g} "
+                           f"is outside its plausible range [{lo:g}, {hi:g}]", path, 1)
     return values
+
+
+def _plausible(values: np.ndarray) -> np.ndarray:
+    """(..., 30) bool: each field inside its schema ``range``."""
+    return (values >= _RANGES[:, 0]) & (values <= _RANGES[:, 1])
 
 
 _SENTINEL = -7.0e300
@@ -83,7 +95,8 @@ def parse_packets(contents: list[bytes], paths: list[str]) -> np.ndarray:
     a value is off, each file is parsed strictly to name the first bad one.
 
     Raises:
-        GeoprepError: a packet has the wrong field count, non-numeric text or NaN/inf.
+        GeoprepError: a packet has the wrong field count, non-numeric text, NaN/inf or
+            a value outside its plausible range (``range`` in the schema).
     """
     count = len(contents)
     if not count:
@@ -97,7 +110,7 @@ def parse_packets(contents: list[bytes], paths: list[str]) -> np.ndarray:
     if flat.size == (N_FIELDS + 1) * count - 1:
         rows = np.append(flat, _SENTINEL).reshape(count, N_FIELDS + 1)
         values = rows[:, :N_FIELDS]
-        if (rows[:, N_FIELDS] == _SENTINEL).all() and np.isfinite(values).all():
+        if (rows[:, N_FIELDS] == _SENTINEL).all() and _plausible(values).all():
             return np.ascontiguousarray(values)
     return np.stack([_check_packet(c, p) for c, p in zip(contents, paths)])
 

@@ -276,6 +276,9 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
             skipped.append(Skipped(path=str(error.path), line=error.line,
                                    reason=f"drive {drive.name} skipped: {error.reason}"))
     if not results:
+        if skipped:  # name why: the first drive's error
+            raise GeoprepError(f"{skipped[0].reason}; no drive could be processed, nothing "
+                               "written", skipped[0].path, skipped[0].line)
         raise GeoprepError("no drive could be processed; nothing written", raw_root)
     table = build_table(results, options.method)
     all_skipped = skipped + [s for r in results for s in r.skipped]
