@@ -8,6 +8,7 @@ from pathlib import Path
 
 from geoprep.errors import GeoprepError
 from geoprep.io.confine import plain_name
+from geoprep.splits import shipped_names
 
 SIDES = {"l": 2, "r": 3}
 """Split side letter -> camera number."""
@@ -43,7 +44,8 @@ def read_split(path: str | Path) -> list[Sample]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise GeoprepError("split file missing", path) from None
+        raise GeoprepError("split file missing (geoprep ships these splits by name: "
+                           + ", ".join(shipped_names()) + ")", path) from None
     except UnicodeDecodeError:
         raise GeoprepError("split file is not UTF-8 text", path) from None
     except OSError as exc:
