@@ -175,6 +175,15 @@ def test_unreadable_velodyne_timestamps_are_not_dropped_silently(fresh, name):
                    "not a timestamp")
 
 
+def test_scans_left_without_a_time_are_warned_about(fresh):
+    raw, work = fresh
+    stamps = drive_dir(raw) / "velodyne_points" / "timestamps_start.txt"
+    stamps.write_text("\n".join(stamps.read_text().split("\n")[:2]) + "\n")
+    result = cli("depth", raw, "-w", work, "-q", "--workers", "1")
+    assert result.exit_code == 0
+    assert f"timestamps_start.txt ({FRAMES - 2} scan(s)) without a time" in result.output
+
+
 def test_blank_timestamp_lines_stay_allowed(fresh):
     raw, work = fresh
     stamps = drive_dir(raw) / "velodyne_points" / "timestamps_start.txt"

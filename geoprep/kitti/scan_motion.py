@@ -37,6 +37,31 @@ def spin_periods(drive: DriveRef) -> np.ndarray:
     return np.where(valid, (end[:n] - start[:n]) / 1e9, np.nan)
 
 
+VELODYNE_TIMESTAMPS = ("timestamps.txt", "timestamps_start.txt", "timestamps_end.txt")
+
+
+def _uncovered_warning(drive: DriveRef) -> str | None:
+    """A warning naming each present Velodyne timestamps file that leaves scans without a
+    time (a blank line, or the file ends before them): those scans fall back to the
+    packet time or the median spin period, which is said, not silent."""
+    scans = drive.frames("velodyne_points")
+    folder = drive.path / "velodyne_points"
+    gaps = []
+    for name in VELODYNE_TIMESTAMPS:
+        if not scans.size or not (folder / name).exists():
+            continue
+        ns = _timestamps_or_empty(folder / name)
+        inside = scans < ns.size
+        count = int((~inside).sum() + (ns[scans[inside]] == MISSING).sum())
+        if count:
+            gaps.append(f"{name} ({count} scan(s))")
+    if not gaps:
+        return None
+    return (f"{drive.name}: velodyne_points/ {', '.join(gaps)} without a time (blank line or "
+            "past the file's end): compensated with the OXTS packet time and the median "
+            "spin period")
+
+
 @dataclass
 class DriveMotion:
     """Per-frame scan motion of one drive, or why there is none.
@@ -58,9 +83,9 @@ class DriveMotion:
         """From packets already read and the drive's Velodyne timestamp files."""
         folder = drive.path / "velodyne_points"
         lost = frozenset(drive.frames("oxts").tolist()) - frozenset(oxts.frames.tolist())
-        return cls(oxts=oxts, periods=spin_periods(drive),
-                   triggers_ns=_timestamps_or_empty(folder / "timestamps.txt"),
-                   lost_frames=lost)
+        triggers = _timestamps_or_empty(folder / "timestamps.txt")
+        return cls(oxts=oxts, periods=spin_periods(drive), triggers_ns=triggers,
+                   lost_frames=lost, warning=_uncovered_warning(drive))
 
     def motion(self, frame: int, calib: Calibration, at_packet_time: bool = False
                ) -> ScanMotion | None:
