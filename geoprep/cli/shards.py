@@ -8,8 +8,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, WorkdirOpt, app, handles_errors,
-                            parse_size)
+from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, SchedulerOpt, WorkdirOpt, app,
+                                handles_errors, parse_size)
 
 
 class FormatChoice(str, Enum):
@@ -74,11 +74,7 @@ def build_shards(
     workers: Annotated[int, typer.Option(
         min=0, help="Processes writing shards in parallel (one shard each at a time); 0 = "
                     "one per CPU core.")] = 0,
-    scheduler: Annotated[str | None, typer.Option(
-        metavar="ADDRESS", help="Run the shard tasks on a Dask distributed cluster, e.g. "
-                                "tcp://host:8786 (pip install 'geoprep[dask]'). Workers must "
-                                "see the raw root and the workdir at the same paths.",
-        show_default=False)] = None,
+    scheduler: SchedulerOpt = None,
     on_error: Annotated[OnErrorChoice, typer.Option(
         help="fail: stop at the first bad sample (corrupt PNG, truncated scan, missing "
              "mask or gravity row, a split line naming a missing frame); shards finished "
@@ -113,6 +109,7 @@ def build_shards(
         geoprep build-shards --scheduler tcp://scheduler:8786 --on-error skip
     """
     from geoprep.stages.shards import ShardOptions, format_summary, run_build_shards
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
 
     wd = workdir_path(workdir)
@@ -124,8 +121,9 @@ def build_shards(
         codec=image_codec.value if image_codec else None, val_fraction=val_fraction,
         workers=workers, scheduler=scheduler, on_error=on_error.value,
         allow_test_leakage=allow_test_leakage)
-    summary = run_build_shards(root, wd, options, progress=not quiet)
-    record_raw_root(wd, root)
+    with workdir_lock(wd, "build-shards"):
+        summary = run_build_shards(root, wd, options, progress=not quiet)
+        record_raw_root(wd, root)
     typer.echo(format_summary(summary))
 
 
