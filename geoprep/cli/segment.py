@@ -109,6 +109,7 @@ def segment(
     """
     from geoprep.models import model_path
     from geoprep.stages.segment import SegmentOptions, format_summary, run_segment
+    from geoprep.io.lock import workdir_lock
     from geoprep.workdir import record_raw_root, resolve_raw_root, workdir_path
 
     wd = workdir_path(workdir)
@@ -124,6 +125,7 @@ def segment(
         overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
         preview=preview, force=force, on_error=on_error.value, io_workers=io_workers,
         workers=workers, scheduler=scheduler)
-    summary = run_segment(root, wd, options, progress=show_progress(quiet))
-    record_raw_root(wd, root)
+    with workdir_lock(wd, "segment"):
+        summary = run_segment(root, wd, options, progress=show_progress(quiet))
+        record_raw_root(wd, root)
     typer.echo(format_summary(summary))

@@ -31,6 +31,11 @@ class PredKind(str, Enum):
     depth = "depth"
 
 
+class LoggerChoice(str, Enum):
+    jsonl = "jsonl"
+    tensorboard = "tensorboard"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -102,6 +107,12 @@ def train(
                     "always kept.")] = 2,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     seed: Annotated[int, typer.Option(min=0)] = 0,
+    logger: Annotated[LoggerChoice, typer.Option(
+        help="jsonl: the run folder's steps.jsonl / epochs.jsonl (always written). "
+             "tensorboard: also TensorBoard event files in <run>/tensorboard/ (every loss term, "
+             "SIGL per category as sigl/<name>, learning rate, val/ metrics, the Fig. 3 panels, "
+             "the config as hparams; needs the tensorboard package): `tensorboard --logdir "
+             "runs`.")] = LoggerChoice.jsonl,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -124,6 +135,7 @@ def train(
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
     require_torch("train")
+    from geoprep.io.lock import workdir_lock
     from geoprep.stages.runs import RUNS_DIR, run_name
     from geoprep.stages.train import run_train
     from geoprep.train.trainer import TrainConfig
@@ -139,8 +151,9 @@ def train(
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
         keep_checkpoints=keep_checkpoints)
     run = out or workdir_path(workdir) / RUNS_DIR / run_name(mode.value, sigl, seed)
-    summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
-                        progress=show_progress(quiet))
+    with workdir_lock(run, "train"):  # the run folder: one trainer writes it at a time
+        summary = run_train(_shards(shards, workdir), config, run, resume=resume,
+                            workers=workers, progress=show_progress(quiet), logger=logger.value)
     typer.echo("\n".join(summary.lines()))
 
 
@@ -173,11 +186,13 @@ def evaluate(
              "order, as monodepth2's --save_pred_disps writes it (needs --ground-truth).",
         show_default=False)] = None,
     ground_truth: Annotated[Path | None, typer.Option(
-        help="Ground truth of --predictions: a KITTI data_depth_annotated tree "
-             "(<train|val>/<drive>/proj_depth/groundtruth/image_0X/<frame>.png; needs "
-             "--split-file) or geoprep's npz (`geoprep depth --export-eval`; its lines are the "
-             "split unless --split-file is given). monodepth2's pickled gt_depths.npz is "
-             "not loaded.", show_default=False)] = None,
+        help="Score against this ground truth instead of the shards' depth: a KITTI "
+             "data_depth_annotated tree (<train|val>/<drive>/proj_depth/groundtruth/image_0X/"
+             "<frame>.png) or geoprep's npz (`geoprep depth --export-eval`, with "
+             "--legacy-eigen for monodepth2's Eigen ground truth). A run's samples are found "
+             "in it by drive, frame and side; --predictions follow --split-file (or the npz's "
+             "own lines). monodepth2's pickled gt_depths.npz is not loaded.",
+        show_default=False)] = None,
     split_file: Annotated[Path | None, typer.Option(
         help="The split file whose lines --predictions follows (e.g. "
              "eigen_benchmark/test_files.txt).", show_default=False)] = None,
@@ -225,7 +240,8 @@ def evaluate(
 
     summary = run_evaluate(find_run(target, workdir_path(workdir)), _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
-                           pictures=pictures, device=device.value, progress=show_progress(quiet))
+                           pictures=pictures, device=device.value, progress=show_progress(quiet),
+                           ground_truth=ground_truth)
     typer.echo("\n".join(summary.lines()))
 
 
