@@ -421,14 +421,19 @@ def test_empty_and_diverged_checkpoints_are_refused(tmp_path):
         load_checkpoint(_checkpoint(tmp_path / "nan.pt", float("nan")))
 
 
-def test_evaluate_of_an_empty_checkpoint_is_one_line(built, tmp_path):
+@pytest.mark.parametrize("kind", ["empty", "diverged"])
+def test_evaluate_of_a_bad_checkpoint_is_one_line(built, tmp_path, kind):
     _, work, folder = built
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
-    (run / "checkpoints" / "last.pt").write_bytes(b"")
+    last = run / "checkpoints" / "last.pt"
+    if kind == "empty":
+        last.write_bytes(b"")
+    else:
+        _checkpoint(last, float("nan"))
     result = cli("evaluate", run, folder, "--split", "train")
-    assert result.exit_code == 1 and "Traceback" not in result.output
-    assert "last.pt" in result.output and "IndexError" not in result.output
+    line = one_line_error(result, str(last))
+    assert "IndexError" not in line and "depths must be positive" not in line
 
 
 # 19. a failed rebuild keeps the last good dataset ----------------------------------------

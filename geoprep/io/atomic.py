@@ -73,8 +73,8 @@ def _write_error(exc: OSError, target: Path) -> GeoprepError | None:
     code = storage_errno(exc)
     if code is None:
         return None
-    return GeoprepError(f"cannot write: {os.strerror(code).lower()} (free space or choose "
-                        "another --workdir, then re-run: finished files are kept)", target)
+    return GeoprepError(f"cannot write: {os.strerror(code).lower()} (free space or use "
+                        "another --workdir, then re-run)", target)
 
 
 def atomic_write_bytes(target: str | Path, data: bytes, durable: bool = True) -> None:
