@@ -25,13 +25,17 @@ def atomic_path(target: str | Path, durable: bool = True) -> Iterator[Path]:
     ``target`` is untouched. ``durable``: fsync the file before the rename, so that it
     survives a power loss too (a process kill needs no fsync); leave it False only for
     files whose loss or truncation their reader detects and recovers from.
+
+    Raises:
+        GeoprepError: the storage failed (disk full, quota, read-only; names ``target``).
     """
     target = Path(target)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:
-        raise _write_error(exc, target) or exc from None
+        _raise_storage_error(exc, target)
+        raise
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -43,10 +47,8 @@ def atomic_path(target: str | Path, durable: bool = True) -> Iterator[Path]:
         os.replace(tmp_path, target)
     except OSError as exc:
         tmp_path.unlink(missing_ok=True)
-        error = _write_error(exc, target)
-        if error is None:
-            raise
-        raise error from None
+        _raise_storage_error(exc, target)
+        raise
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
@@ -68,13 +70,12 @@ def storage_errno(exc: BaseException) -> int | None:
     return next((code for code in sorted(STORAGE_ERRNOS) if os.strerror(code) in text), None)
 
 
-def _write_error(exc: OSError, target: Path) -> GeoprepError | None:
-    """A one-line error naming ``target`` for a storage failure (None for others)."""
+def _raise_storage_error(exc: OSError, target: Path) -> None:
+    """Raise a one-line GeoprepError naming ``target`` if ``exc`` is a storage failure."""
     code = storage_errno(exc)
-    if code is None:
-        return None
-    return GeoprepError(f"cannot write: {os.strerror(code).lower()} (free space or use "
-                        "another --workdir, then re-run)", target)
+    if code is not None:
+        raise GeoprepError(f"cannot write: {os.strerror(code).lower()} (free space or use "
+                           "another --workdir, then re-run)", target) from None
 
 
 def atomic_write_bytes(target: str | Path, data: bytes, durable: bool = True) -> None:
