@@ -166,6 +166,20 @@ def test_repeated_or_backward_oxts_timestamps_are_refused(fresh):
     one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{stamps}:3:", "back in time")
 
 
+@pytest.mark.parametrize("stage", ["depth", "build-shards"])
+def test_a_frame_lost_to_its_oxts_timestamp_is_skipped_naming_that_file(fresh, stage):
+    raw, work = fresh
+    stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
+    stamps.write_text("\n".join(stamps.read_text().split("\n")[:FRAMES - 1]) + "\n")
+    extra = ["--workers", "1"] if stage == "depth" else [*BUILD, "--mode", "stereo"]
+    result = cli(stage, raw, "-w", work, "--on-error", "skip", *extra)
+    assert result.exit_code == 0, result.output
+    report = work / ("depth/report.json" if stage == "depth" else "shards/manifest.json")
+    skipped = json.loads(report.read_text())["skipped"]
+    assert any(s["path"] == str(stamps) and "no timestamp line" in s["reason"]
+               for s in skipped), skipped
+
+
 @pytest.mark.parametrize("name", ["timestamps.txt", "timestamps_start.txt"])
 def test_unreadable_velodyne_timestamps_are_not_dropped_silently(fresh, name):
     raw, work = fresh

@@ -35,6 +35,8 @@ class OxtsTable:
         values: (F, 30) float64 packet fields in ``OXTS_FIELDS`` order.
         timestamps_ns: (F,) int64 timestamps from ``oxts/timestamps.txt``.
         skipped: packets left out under the ``skip`` policy.
+        lost: frame -> the skip record of each packet left out (a bad packet or its
+            timestamp line).
     """
 
     drive_dir: Path
@@ -42,6 +44,7 @@ class OxtsTable:
     values: np.ndarray
     timestamps_ns: np.ndarray
     skipped: tuple[Skipped, ...] = field(default=())
+    lost: dict[int, Skipped] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.frames.size)
@@ -137,11 +140,12 @@ def read_oxts(drive_dir: str | Path, on_error: OnError = "fail") -> OxtsTable:
     try:
         values = parse_packets(contents, paths)
         keep = np.ones(len(paths), dtype=bool)
-        skipped: list[Skipped] = []
+        bad: dict[int, Skipped] = {}
     except GeoprepError:
         if on_error == "fail":
             raise
-        values, keep, skipped = _parse_skipping(contents, paths)
+        values, keep, bad = _parse_skipping(contents, paths)
+    lost = {int(frames[i]): record for i, record in bad.items()}
 
     in_range = frames < len(stamps)
     ts = np.full(frames.size, MISSING, dtype=np.int64)
@@ -154,20 +158,22 @@ def read_oxts(drive_dir: str | Path, on_error: OnError = "fail") -> OxtsTable:
         if on_error == "fail":
             raise error
         keep[i] = False
-        skipped.append(Skipped.from_error(error))
+        lost[int(frames[i])] = Skipped.from_error(error)
     return OxtsTable(drive_dir=drive_dir, frames=frames[keep], values=values[keep],
-                     timestamps_ns=ts[keep], skipped=tuple(skipped))
+                     timestamps_ns=ts[keep], skipped=tuple(lost[f] for f in sorted(lost)),
+                     lost=lost)
 
 
 def _parse_skipping(contents: list[bytes], paths: list[str]
-                    ) -> tuple[np.ndarray, np.ndarray, list[Skipped]]:
+                    ) -> tuple[np.ndarray, np.ndarray, dict[int, Skipped]]:
+    """Values, kept mask and index -> skip record of each bad packet."""
     values = np.full((len(paths), N_FIELDS), np.nan)
     keep = np.zeros(len(paths), dtype=bool)
-    skipped = []
+    skipped = {}
     for i, (content, path) in enumerate(zip(contents, paths)):
         try:
             values[i] = _check_packet(content, path)
             keep[i] = True
         except GeoprepError as error:
-            skipped.append(Skipped.from_error(error))
+            skipped[i] = Skipped.from_error(error)
     return values, keep, skipped

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geoprep.errors import OnError
+from geoprep.errors import OnError, Skipped
 from geoprep.geometry.scan_depth import NOMINAL_SPIN_PERIOD, ScanMotion
 from geoprep.kitti.calib import Calibration
 from geoprep.kitti.discovery import DriveRef
@@ -69,20 +69,20 @@ class DriveMotion:
     Attributes:
         oxts: the drive's packets (None: no compensation). periods: (F,) spin periods (s,
             NaN unknown). triggers_ns: (F,) scan trigger times (``MISSING`` unknown).
-        lost_frames: frames whose packet file exists but was skipped as bad.
+        lost_frames: frame -> why its packet (file or timestamp line) was skipped as bad.
     """
 
     oxts: OxtsTable | None
     periods: np.ndarray
     triggers_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     warning: str | None = None
-    lost_frames: frozenset[int] = frozenset()
+    lost_frames: dict[int, Skipped] = field(default_factory=dict)
 
     @classmethod
     def of(cls, drive: DriveRef, oxts: OxtsTable) -> DriveMotion:
         """From packets already read and the drive's Velodyne timestamp files."""
         folder = drive.path / "velodyne_points"
-        lost = frozenset(drive.frames("oxts").tolist()) - frozenset(oxts.frames.tolist())
+        lost = oxts.lost
         triggers = _timestamps_or_empty(folder / "timestamps.txt")
         return cls(oxts=oxts, periods=spin_periods(drive), triggers_ns=triggers,
                    lost_frames=lost, warning=_uncovered_warning(drive))

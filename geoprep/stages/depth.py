@@ -204,10 +204,11 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
         if motion.warning:
             plan.warnings.append(motion.warning)
         info = {"frames": len(wanted), "deskew": motion.oxts is not None}
-        for frame in sorted(motion.lost_frames & wanted.keys()):
-            plan.skipped.append(Skipped(str(drive.sensor_file("oxts", frame)), None,
-                                        "OXTS packet unusable, so the scan cannot be "
-                                        "motion-compensated; frame not written"))
+        for frame in sorted(motion.lost_frames.keys() & wanted.keys()):
+            why = motion.lost_frames[frame]
+            plan.skipped.append(Skipped(why.path, why.line, f"{why.reason}: the OXTS packet is "
+                                        "unusable, so the scan cannot be motion-compensated; "
+                                        "frame not written"))
             del wanted[frame]
         uncompensated = 0
         for frame, cams in wanted.items():
@@ -401,8 +402,9 @@ def export_eval(split: list[Sample], out: Path, raw_root: Path, options: DepthOp
             if drive.name not in motions:
                 motions[drive.name] = drive_motion(drive, options.compensate, options.on_error)
             if sample.frame in motions[drive.name].lost_frames:
-                raise GeoprepError("OXTS packet unusable, so the scan cannot be "
-                                   "motion-compensated", drive.sensor_file("oxts", sample.frame))
+                why = motions[drive.name].lost_frames[sample.frame]
+                raise GeoprepError(f"{why.reason}: the OXTS packet is unusable, so the scan "
+                                   "cannot be motion-compensated", why.path, why.line)
             calib = calibs[drive.date_dir]
             job = FrameJob(drive=drive.name, frame=sample.frame,
                            scan=str(drive.sensor_file("velodyne_points", sample.frame)),

@@ -305,8 +305,9 @@ class _Planner:
                         "`geoprep gravity` again (or the frame's OXTS packet is bad)")
             return None
         if sample.frame in ctx.motion.lost_frames:
-            self.reject(split, sample, ctx.drive.sensor_file("oxts", sample.frame), None,
-                        "OXTS packet unusable, so the scan cannot be motion-compensated")
+            why = ctx.motion.lost_frames[sample.frame]
+            self.reject(split, sample, why.path, why.line, f"{why.reason}: the OXTS packet is "
+                        "unusable, so the scan cannot be motion-compensated")
             return None
         return self._assemble(split, sample, ctx, camera, mask, gravity)
 
