@@ -170,3 +170,12 @@ def test_bad_inputs_give_one_line_errors(tree, tmp_path, case, message):
     assert message in " ".join(result.output.split()), result.output
     assert "Traceback" not in result.output
     assert not (tmp_path / "w" / "evaluate").exists()
+
+
+def test_split_file_may_name_a_shipped_split(tree, tmp_path):
+    root, _, _ = tree
+    np.save(tmp_path / "p.npy", _predictions("disparity"))
+    result = _evaluate("--predictions", tmp_path / "p.npy", "--ground-truth", root,
+                       "--split-file", "eigen_benchmark", "-w", tmp_path / "w")
+    assert result.exit_code == 1
+    assert "holds 3 predictions, the split has 652 lines" in " ".join(result.output.split())

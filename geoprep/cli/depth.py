@@ -62,9 +62,10 @@ def depth(
              "the summary.")] = OnErrorChoice.fail,
     export_eval: Annotated[tuple[Path, Path] | None, typer.Option(
         metavar="SPLIT_FILE OUT",
-        help="Instead of PNGs, write the evaluation ground truth of a split file as one "
-             "compressed .npz at OUT, float32 maps at native size in split order (see "
-             "--eval-format).", show_default=False)] = None,
+        help="Instead of PNGs, write the evaluation ground truth of a split file (a path, or "
+             "a split geoprep ships: eigen, eigen_benchmark) as one compressed .npz at OUT, "
+             "float32 maps at native size in split order (see --eval-format).",
+        show_default=False)] = None,
     eval_format: Annotated[EvalFormat, typer.Option(
         help="Format of --export-eval. geoprep: keys `samples` (the split lines) and "
              "`depth_00000`..., loadable with allow_pickle=False (what `geoprep evaluate "
@@ -83,6 +84,7 @@ def depth(
     below --min-depth are dropped; the nearest point wins a pixel.
     """
     from geoprep.kitti.splits import read_split
+    from geoprep.splits import split_file as shipped_split_file
     from geoprep.stages.depth import DepthOptions, export_eval as export, format_summary
     from geoprep.stages.depth import parse_frames, run_depth
     from geoprep.io.lock import workdir_lock
@@ -98,6 +100,7 @@ def depth(
                            force=force, on_error=on_error.value)
     if export_eval is not None:
         split_file, out = export_eval
+        split_file = shipped_split_file(split_file)
         count, skipped = export(read_split(split_file), out, root, options,
                                 fmt=eval_format.value, progress=not quiet)
         typer.echo(f"export-eval: {count} sample(s) of {split_file} -> {out}"

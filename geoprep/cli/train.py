@@ -180,8 +180,8 @@ def evaluate(
              "own lines). monodepth2's pickled gt_depths.npz is not loaded.",
         show_default=False)] = None,
     split_file: Annotated[Path | None, typer.Option(
-        help="The split file whose lines --predictions follows (e.g. "
-             "eigen_benchmark/test_files.txt).", show_default=False)] = None,
+        help="The split file whose lines --predictions follows: a path, or a split geoprep "
+             "ships (eigen, eigen_benchmark).", show_default=False)] = None,
     pred_kind: Annotated[PredKind, typer.Option(
         help="What --predictions holds: disparity (monodepth2's; depth = 1 / disparity after "
              "resizing) or depth.")] = PredKind.disparity,
@@ -233,6 +233,7 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
                           kind: str, pred_scale: float | None, median_scaling: bool | None,
                           caps: tuple[float, ...], crop: str, out: Path | None,
                           workdir: Path | None, quiet: bool) -> None:
+    from geoprep.splits import split_file as shipped_split_file
     from geoprep.stages.evaluate_predictions import run_evaluate_predictions
     from geoprep.workdir import workdir_path
 
@@ -242,6 +243,7 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
     if pred_scale is not None and not pred_scale > 0:
         raise typer.BadParameter(f"must be positive, got {pred_scale:g}", param_hint="--pred-scale")
     out = out or workdir_path(workdir) / "evaluate" / predictions.stem / "eval.json"
+    split_file = shipped_split_file(split_file) if split_file is not None else None
     summary = run_evaluate_predictions(predictions, ground_truth, out, split_file, kind, pred_scale,
                                        median_scaling, caps, crop, progress=not quiet)
     typer.echo("\n".join(summary.lines()))

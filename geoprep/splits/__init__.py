@@ -32,3 +32,17 @@ def shipped_split(name: str) -> Path | None:
         return None
     path = SPLITS_DIR.joinpath(*parts)
     return path if path.exists() else None
+
+
+def split_file(name: str | Path) -> Path:
+    """A split file given as a path, or as a shipped name: ``eigen_benchmark`` (its one
+    ``test_files.txt``) or ``eigen/test_files.txt``. A name that is neither is returned
+    as it is (its reader reports it missing)."""
+    path = Path(name)
+    if path.exists():
+        return path
+    shipped = shipped_split(str(name))
+    if shipped is not None and shipped.is_dir():
+        files = sorted(shipped.glob("*_files.txt"))
+        return files[0] if len(files) == 1 else path
+    return shipped or path

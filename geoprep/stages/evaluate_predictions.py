@@ -95,12 +95,17 @@ class GroundTruthSource:
     def is_tree(self) -> bool:
         return self.path.is_dir()
 
+    def find(self, sample: Sample) -> Path | np.ndarray | None:
+        """Where the map of ``sample`` is (a PNG of the tree, read by :func:`load`), the
+        map itself (an npz), or None if absent."""
+        if self.is_tree:
+            return annotated_depth_path(self.path, sample)
+        return self._by_name.get(sample.line())
+
     def get(self, sample: Sample) -> np.ndarray | None:
         """The (H, W) float32 map of ``sample`` (metres, 0 = none), or None if absent."""
-        if self.is_tree:
-            path = annotated_depth_path(self.path, sample)
-            return None if path is None else read_depth_png(path)
-        return self._by_name.get(sample.line())
+        found = self.find(sample)
+        return None if found is None else load(found)
 
     def missing(self, sample: Sample) -> str:
         """Why ``sample`` has no map here (for messages)."""
@@ -109,9 +114,15 @@ class GroundTruthSource:
         return f"no ground truth for {sample.line()!r} in {self.path}: expected {where}"
 
 
+def load(found: Path | np.ndarray) -> np.ndarray:
+    """A map found by :meth:`GroundTruthSource.find`, read if it is a PNG."""
+    return read_depth_png(found) if isinstance(found, Path) else found
+
+
 def ground_truth_maps(ground_truth: Path, split_file: Path | None
-                      ) -> tuple[list[str | None], list[np.ndarray]]:
-    """The split's lines (None where unnamed) and their ground-truth maps, in order.
+                      ) -> tuple[list[str | None], list[Path | np.ndarray]]:
+    """The split's lines (None where unnamed) and their ground-truth maps in order (a
+    tree's as PNG paths, all checked to exist, read one at a time by :func:`load`).
 
     Raises:
         GeoprepError: a split line without ground truth (names the split file and line),
@@ -132,10 +143,10 @@ def ground_truth_maps(ground_truth: Path, split_file: Path | None
         return [s.line() for s in samples], source.maps
     maps = []
     for sample, line in zip(samples, _line_numbers(split_file)):
-        depth = source.get(sample)
-        if depth is None:
+        found = source.find(sample)
+        if found is None:
             raise GeoprepError(source.missing(sample), split_file, line)
-        maps.append(depth)
+        maps.append(found)
     return [s.line() for s in samples], maps
 
 
@@ -174,6 +185,10 @@ def run_evaluate_predictions(predictions: Path, ground_truth: Path, out: Path,
             non-positive prediction, a split line without ground truth.
     """
     preds = load_predictions(predictions)
+    lines = len(read_split(split_file)) if split_file is not None else None
+    if lines is not None and preds.shape[0] != lines:
+        raise GeoprepError(f"holds {preds.shape[0]} predictions, the split has {lines} lines "
+                           f"({split_file})", predictions)
     names, gts = ground_truth_maps(ground_truth, split_file)
     if preds.shape[0] != len(gts):
         raise GeoprepError(f"holds {preds.shape[0]} predictions, the split has {len(gts)} lines "
@@ -182,7 +197,8 @@ def run_evaluate_predictions(predictions: Path, ground_truth: Path, out: Path,
     scale = 1.0 if pred_scale is None else float(pred_scale)
     options = {cap: EvalOptions(cap=cap, crop=crop, median_scaling=scaling) for cap in caps}
     per_cap: dict[float, list] = {cap: [] for cap in caps}
-    for i, (gt, name) in enumerate(tqdm(list(zip(gts, names)), desc="evaluate", disable=not progress)):
+    for i, (found, name) in enumerate(tqdm(list(zip(gts, names)), desc="evaluate", disable=not progress)):
+        gt = load(found)
         pred = np.asarray(preds[i], dtype=np.float64)
         problem = prediction_problem(pred)
         if problem:
