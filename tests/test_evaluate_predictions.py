@@ -179,3 +179,10 @@ def test_split_file_may_name_a_shipped_split(tree, tmp_path):
                        "--split-file", "eigen_benchmark", "-w", tmp_path / "w")
     assert result.exit_code == 1
     assert "holds 3 predictions, the split has 652 lines" in " ".join(result.output.split())
+
+
+def test_prediction_options_without_predictions_are_refused(tmp_path):
+    result = _evaluate(tmp_path, "--split-file", "eigen_benchmark", "-w", tmp_path / "w")
+    assert result.exit_code == 2 and "goes with --predictions" in result.output
+    result = _evaluate("-w", tmp_path / "w")
+    assert result.exit_code == 2 and "give a run folder or checkpoint" in " ".join(result.output.split())

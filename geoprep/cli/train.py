@@ -220,6 +220,9 @@ def evaluate(
     if target is None:
         raise typer.BadParameter("give a run folder or checkpoint, or --predictions P.npy with "
                                  "--ground-truth", param_hint="TARGET")
+    if split_file is not None or pred_scale is not None:
+        raise typer.BadParameter("goes with --predictions (a run is scored on its shards' split)",
+                                 param_hint="--split-file" if split_file is not None else "--pred-scale")
     from geoprep.stages.evaluate import run_evaluate
 
     summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
