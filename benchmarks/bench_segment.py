@@ -2,9 +2,11 @@
 
 The bare loop gets already-decoded, already-normalised, already-padded inputs and only
 calls ``session.run`` batch after batch: the floor for this model on this machine.
-geoprep also decodes PNGs, preprocesses, upsamples, takes the argmax, maps categories
-and encodes/writes masks (in threads, overlapped with the model). Prints frames/s of
-both, geoprep's overhead (goal <= 10%), and ms/frame per stage. Usage:
+geoprep also decodes PNGs, preprocesses, maps categories and encodes/writes masks (in
+threads, overlapped with the model); the upsampling and argmax run inside the graph
+(appended at load), and the frames go through the stage runner. Prints frames/s of both,
+geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine, <= 5% for
+PSPNet-50), and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx] [--frames 24] [--batch 4]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
 """
@@ -73,7 +75,8 @@ def main() -> None:
           f"{images[0].shape[1]}x{images[0].shape[0]}, batch {args.batch}")
     print(f"  bare session.run loop: {n / bare:7.2f} frames/s  ({1000 * bare / n:6.1f} ms/frame)")
     print(f"  geoprep segment:       {n / ours:7.2f} frames/s  ({1000 * ours / n:6.1f} ms/frame)")
-    print(f"  overhead: {100 * (ours / bare - 1):+.1f}%   (goal <= +10%)")
+    print(f"  overhead: {100 * (ours / bare - 1):+.1f}%   (goals: demo segmenter <= +25%, "
+          "PSPNet-50 <= +5%)")
     print("  geoprep ms/frame by stage (decode, preprocess, encode run in threads beside run):")
     for stage, seconds in summary.stage_seconds.items():
         print(f"    {stage:12s} {1000 * seconds / n:6.1f}")

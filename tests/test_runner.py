@@ -135,6 +135,12 @@ def _fails_on(payload: int, policy: Policy) -> dict:
     return {"value": payload}
 
 
+def _breaks(payload: int, policy: Policy) -> dict:
+    if payload == 1:
+        raise GeoprepError("model output has NaN or infinite values", "/m.onnx")
+    return {}
+
+
 def test_one_policy_for_every_backend(tmp_path):
     tasks = [Task(key=f"t{i}", units=1, payload=i, fingerprint="f") for i in range(4)]
     for backend in (Backend(workers=1), Backend(workers=2)):
@@ -145,6 +151,8 @@ def test_one_policy_for_every_backend(tmp_path):
         assert [r.value for r in results] == [{"value": i} for i in range(4)]
         assert [s.to_json() for r in results for s in r.skipped] == [
             {"path": "/data/x.bin", "line": 3, "reason": "bad input"}]
+        with pytest.raises(GeoprepError, match="NaN"):  # no policy skips a broken task
+            run_tasks(_breaks, tasks, "skip", backend, progress=False)
 
 
 def _count_runs(payload: str, policy: Policy) -> dict:

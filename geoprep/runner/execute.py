@@ -39,14 +39,16 @@ def run_tasks(fn: TaskFn, tasks: list[Task], on_error: OnError, backend: Backend
     """Run every task not finished before (``records`` of a matching earlier run, unless
     not ``resume``); all their results, reused ones included, in task order.
 
-    A task's error stops the run under ``fail`` (tasks in flight finish and keep their
-    outputs) and is raised as one GeoprepError; under ``skip`` it becomes the task's skip
-    record. ``initializer`` runs once in each local process (inline: this one); Dask
+    Bad inputs are the task function's to reject (``policy``: raised under ``fail``,
+    recorded under ``skip``); an error that escapes a task (under ``fail`` a rejected
+    input, under either policy what no policy skips: a broken model, a full disk) stops
+    the run: tasks in flight finish and keep their outputs, and the first error in task
+    order is raised as one GeoprepError. ``initializer`` runs once in each local process (inline: this one); Dask
     workers are left as their cluster configured them.
 
     Raises:
-        GeoprepError: the first failed task's error (in task order), under ``fail``; or
-            ``--scheduler`` without Dask installed.
+        GeoprepError: the first failed task's error (in task order); or ``--scheduler``
+            without Dask installed.
     """
     order = {task.key: i for i, task in enumerate(tasks)}
     by_key = {task.key: task for task in tasks}
@@ -67,7 +69,7 @@ def run_tasks(fn: TaskFn, tasks: list[Task], on_error: OnError, backend: Backend
         bar.update(result.units)
         if result.error is not None:
             failed.append(result)
-            return on_error != "fail"
+            return False
         if records is not None:
             records.save(by_key[result.key], result)
         results[result.key] = result
@@ -87,13 +89,11 @@ def run_tasks(fn: TaskFn, tasks: list[Task], on_error: OnError, backend: Backend
             _in_pool(backend.processes, task_fn, todo, collect, initializer)
     finally:
         bar.close()
-    if failed and on_error == "fail":
+    if failed:
         first = min(failed, key=lambda r: order[r.key]).error
         assert first is not None
         raise GeoprepError(first.reason + (RESUME_HINT if len(tasks) > 1 else ""),
                            first.path, first.line)
-    for result in failed:  # under skip: the task's error is its skip record
-        results[result.key] = TaskResult(result.key, result.units, skipped=(result.error,))
     return [results[t.key] for t in tasks if t.key in results]
 
 

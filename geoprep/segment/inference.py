@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
+from geoprep.segment.class_graph import CLASS_OUTPUT, NONFINITE_OUTPUT
 from geoprep.segment.model import SegModel, check_class_count
 from geoprep.segment.preprocess import pad_to_multiple
 
@@ -144,6 +145,25 @@ def predict_coarse(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "
     if fixed_mode == "slide":
         return slide(model, batch, model.fixed_size), batch.shape[2:]
     return resize_through(model, batch, model.fixed_size), batch.shape[2:]
+
+
+def predict_classes(model: SegModel, batch: np.ndarray) -> np.ndarray:
+    """Class ids from the graph (``model.class_ids``): (N, 3, H, W) float32 ->
+    (N, H', W') uint8 over the padded input (H', W' >= H, W; crop to the frame).
+
+    Raises:
+        GeoprepError: the model's output has NaN or infinite values.
+    """
+    padded = pad_to_multiple(batch, model.preprocess.pad_multiple)
+    step = model.fixed_batch or padded.shape[0]
+    parts = []
+    for i in range(0, padded.shape[0], step):
+        ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
+                                           {model.input_name: padded[i:i + step]})
+        if nonfinite:
+            raise GeoprepError("model output has NaN or infinite values", model.path)
+        parts.append(ids)
+    return np.concatenate(parts)
 
 
 def predict_logits(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "slide"

@@ -14,6 +14,7 @@ from typing import Any
 
 from geoprep.errors import GeoprepError
 from geoprep.segment.categories import CategoryMap, category_map
+from geoprep.segment.class_graph import with_class_ids
 from geoprep.segment.preprocess import Preprocess
 
 PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider",
@@ -27,8 +28,11 @@ class SegModel:
     Attributes:
         path, sha256: the file and its digest. session: the onnxruntime session.
         input_name, output_name: graph I/O. fixed_size: (H, W) of a fixed-size model,
-        else None. fixed_batch: N if the graph fixes it, else None. num_classes: C if the graph fixes it, else None (checked on first
-        run). preprocess, categories: what the input needs and how classes group.
+        else None. fixed_batch: N if the graph fixes it, else None. num_classes: C if the
+        graph fixes it, else None (checked on first run). preprocess, categories: what
+        the input needs and how classes group. class_ids: whether the session also
+        returns class ids at input size (:mod:`geoprep.segment.class_graph`; dynamic-size
+        models).
     """
 
     path: Path
@@ -41,6 +45,7 @@ class SegModel:
     num_classes: int | None
     preprocess: Preprocess
     categories: CategoryMap
+    class_ids: bool = False
 
     @property
     def providers(self) -> list[str]:
@@ -71,6 +76,9 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
         providers: onnxruntime execution providers (default: :func:`default_providers`).
         threads: intra-op threads (0 = onnxruntime's default, all cores).
         overrides: preprocessing values that win over the model's metadata (flags).
+
+    A dynamic-size model gets the upsampling and argmax appended to its graph
+    (:mod:`geoprep.segment.class_graph`), so that it returns class ids.
 
     Raises:
         GeoprepError: unreadable or not ONNX, wrong input rank/channels/type, output not
@@ -112,10 +120,16 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
     num_classes = out_shape[1] if isinstance(out_shape[1], int) else None
     check_class_count(num_classes, categories, path)
     fixed = (shape[2], shape[3]) if all(isinstance(d, int) for d in shape[2:]) else None
+    edited = None if fixed is not None else with_class_ids(
+        path, inputs[0].name, outputs[0].name, preprocess.output == "probabilities",
+        num_classes or categories.num_classes)
+    if edited is not None:
+        session = ort.InferenceSession(edited, options, providers=session.get_providers())
     return SegModel(path=path, sha256=file_sha256(path), session=session,
                     input_name=inputs[0].name, output_name=outputs[0].name, fixed_size=fixed,
                     fixed_batch=shape[0] if isinstance(shape[0], int) else None,
-                    num_classes=num_classes, preprocess=preprocess, categories=categories)
+                    num_classes=num_classes, preprocess=preprocess, categories=categories,
+                    class_ids=edited is not None)
 
 
 def check_class_count(num_classes: int | None, categories: CategoryMap, path: Path) -> None:

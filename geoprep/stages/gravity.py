@@ -299,8 +299,7 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
         for _, indices in tasks:
             outcome = next(outcomes)
             lidar_skips += outcome.skipped
-            if "angles" in outcome.value:
-                angles[indices] = outcome.value["angles"]
+            angles[indices] = outcome.value["angles"]
         results.append(DriveResult(drive=drive, gravity=gravity, lidar_plane_deg=angles,
                                    inventory=drive.inventory(),
                                    skipped=oxts.skipped + tuple(lidar_skips)))

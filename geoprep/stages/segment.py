@@ -30,7 +30,8 @@ from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.kitti.discovery import find_drives
 from geoprep.segment.categories import VOID, CategoryMap
-from geoprep.segment.inference import FixedMode, classes_from_logits, predict_coarse
+from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_classes,
+                                       predict_coarse)
 from geoprep.segment.model import SegModel
 from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
 from geoprep.segment.preprocess import to_input
@@ -104,15 +105,17 @@ def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] |
     return tensor, decoded - start, time.perf_counter() - decoded
 
 
-def finish(item: Item, logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int],
+def finish(item: Item, output: np.ndarray, padded: tuple[int, int], size: tuple[int, int],
            categories: CategoryMap) -> tuple[np.ndarray, float, float]:
-    """Upsampling, argmax, category lookup and atomic PNG writes of one frame (worker
-    thread); (C, h, w) ``logits`` cover the ``padded`` input of a (H, W) ``size`` frame.
+    """Upsampling and argmax (unless the graph did them), category lookup and atomic PNG
+    writes of one frame (worker thread). ``output``: (C, h, w) logits, or (H', W') uint8
+    class ids, over the ``padded`` input of a (H, W) ``size`` frame.
 
     Returns the (256,) category pixel counts, postprocess and encode seconds.
     """
     start = time.perf_counter()
-    classes = classes_from_logits(logits, padded, size)
+    classes = (np.ascontiguousarray(output[:size[0], :size[1]]) if output.ndim == 2
+               else classes_from_logits(output, padded, size))
     mask = categories.to_categories(classes)
     counts = np.bincount(mask.ravel(), minlength=256)
     encoded = time.perf_counter()
@@ -225,7 +228,11 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
             for run in _same_size_runs(loaded):
                 start = time.perf_counter()
                 batch = np.stack([t for _, t in run])
-                logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
+                if model.class_ids:
+                    logits = predict_classes(model, batch)
+                    padded = logits.shape[1:]
+                else:
+                    logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
                 tally.add("run", start)
                 finishing += [(item.drive, pool.submit(finish, item, logit, padded,
                                                        batch.shape[2:], model.categories))

@@ -460,7 +460,7 @@ def manifest_document(plan: BuildPlan, results: list[TaskResult], options: Shard
                       raw_root: Path, workdir: Path, command: str) -> dict:
     """The manifest (``schemas/manifest.json``): shards, totals, skips, provenance."""
     splits: dict[str, dict] = {}
-    for r in (r.value for r in results if "split" in r.value):
+    for r in (r.value for r in results):
         entry = splits.setdefault(r["split"], {"samples": 0, "bytes": 0, "shards": [],
                                                "drives": plan.drives.get(r["split"], [])})
         entry["samples"] += r["samples"]

@@ -1,0 +1,80 @@
+"""Class ids from the model's graph: bilinear upsampling to the input size and the argmax
+over channels appended at load, so that onnxruntime returns (N, H, W) uint8 class ids
+instead of (N, C, h, w) float logits (on a GPU the logits never leave the device).
+
+The appended nodes reproduce the CPU path of :mod:`geoprep.segment.inference`: for a
+probability output ``log(max(p, 1e-12))`` first, then ``Resize`` (linear, half-pixel
+centres, as ``cv2.resize(INTER_LINEAR)``), then ``ArgMax`` (first index on ties, as
+:func:`~geoprep.segment.inference.argmax_channels`), then a cast to uint8.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+CLASS_OUTPUT = "geoprep_class_ids"
+NONFINITE_OUTPUT = "geoprep_nonfinite"
+"""Scalar float32: 1 if any logit is NaN or infinite (a broken model), else 0."""
+MIN_OPSET = 13
+"""Resize with ``sizes``, ArgMax with ``select_last_index`` and Slice with tensor inputs."""
+
+
+def with_class_ids(path: Path, input_name: str, output_name: str, probabilities: bool,
+                   classes: int) -> bytes | None:
+    """The model at ``path`` with :data:`CLASS_OUTPUT` (N, H, W) uint8 and
+    :data:`NONFINITE_OUTPUT` appended, as serialized ONNX; None where the graph cannot take it (opset < 13, or more classes
+    than uint8 holds), so that the caller keeps the CPU path.
+
+    Shape: input (N, 3, H, W) float32 -> ``output_name`` (N, C, h, w) ->
+    :data:`CLASS_OUTPUT` (N, H, W).
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+    import numpy as np
+
+    model = onnx.load(str(path))
+    opset = max((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")),
+                default=0)
+    if opset < MIN_OPSET or classes > 256:
+        return None
+    graph = model.graph
+    names = {n for node in graph.node for n in node.output} | {i.name for i in graph.input}
+    prefix = "geoprep_post"
+    while any(n.startswith(prefix) for n in names):
+        prefix += "_"
+
+    def name(suffix: str) -> str:
+        return f"{prefix}_{suffix}"
+
+    graph.initializer.extend([
+        numpy_helper.from_array(np.array([0], np.int64), name("zero")),
+        numpy_helper.from_array(np.array([2], np.int64), name("two")),
+        numpy_helper.from_array(np.array([4], np.int64), name("four"))])
+    logits = output_name
+    nodes = [helper.make_node("IsNaN", [output_name], [name("nan")]),
+             helper.make_node("IsInf", [output_name], [name("inf")]),
+             helper.make_node("Or", [name("nan"), name("inf")], [name("bad")]),
+             helper.make_node("Cast", [name("bad")], [name("bad_f")], to=TensorProto.FLOAT),
+             helper.make_node("ReduceMax", [name("bad_f")], [NONFINITE_OUTPUT], keepdims=0)]
+    if probabilities:
+        graph.initializer.append(numpy_helper.from_array(np.array(1e-12, np.float32),
+                                                         name("floor")))
+        nodes += [helper.make_node("Max", [output_name, name("floor")], [name("clamped")]),
+                  helper.make_node("Log", [name("clamped")], [name("logits")])]
+        logits = name("logits")
+    nodes += [
+        helper.make_node("Shape", [input_name], [name("in_shape")]),
+        helper.make_node("Shape", [logits], [name("out_shape")]),
+        helper.make_node("Slice", [name("out_shape"), name("zero"), name("two")], [name("nc")]),
+        helper.make_node("Slice", [name("in_shape"), name("two"), name("four")], [name("hw")]),
+        helper.make_node("Concat", [name("nc"), name("hw")], [name("sizes")], axis=0),
+        helper.make_node("Resize", [logits, "", "", name("sizes")], [name("resized")],
+                         mode="linear", coordinate_transformation_mode="half_pixel"),
+        helper.make_node("ArgMax", [name("resized")], [name("ids")], axis=1, keepdims=0,
+                         select_last_index=0),
+        helper.make_node("Cast", [name("ids")], [CLASS_OUTPUT], to=TensorProto.UINT8)]
+    graph.node.extend(nodes)
+    graph.output.extend([
+        helper.make_tensor_value_info(CLASS_OUTPUT, TensorProto.UINT8, [None, None, None]),
+        helper.make_tensor_value_info(NONFINITE_OUTPUT, TensorProto.FLOAT, [])])
+    return model.SerializeToString()
