@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from geoprep import __version__
+from geoprep.datasets import Dataset, Drive
 from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.geometry.legacy_eigen import legacy_eigen_depth, legacy_projection
 from geoprep.geometry.scan_depth import ScanMotion, scan_depths
@@ -34,7 +35,8 @@ from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_f
 from geoprep.io.preview import read_color_image, write_png
 from geoprep.geometry.camera import CameraCalib
 from geoprep.kitti.calib import Calibration, load_calibration
-from geoprep.kitti.discovery import DriveRef, find_drives
+from geoprep.kitti.discovery import find_drives
+from geoprep.kitti.raw import KittiRaw
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
@@ -167,7 +169,7 @@ class Plan:
     drives: dict[str, dict] = field(default_factory=dict)
 
 
-def _wanted(drive: DriveRef, frames: set[int] | None, samples: list[Sample] | None,
+def _wanted(drive: Drive, frames: set[int] | None, samples: list[Sample] | None,
             cameras: tuple[int, ...]) -> dict[int, tuple[int, ...]]:
     """frame -> cameras to project for ``drive``."""
     scans = set(drive.frames("velodyne_points").tolist())
@@ -181,12 +183,11 @@ def _wanted(drive: DriveRef, frames: set[int] | None, samples: list[Sample] | No
     return {f: cameras for f in sorted(chosen)}
 
 
-def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
+def plan_depth(dataset: Dataset, workdir: Path, options: DepthOptions,
                frames: set[int] | None = None, samples: list[Sample] | None = None) -> Plan:
     """Decide the work: every (drive, frame) with a scan, filtered."""
     plan = Plan()
-    drives = find_drives(raw_root)
-    calibs: dict[Path, Calibration] = {}
+    drives = dataset.drives()
     present = {(d.name, f) for d in drives for f in d.frames("velodyne_points").tolist()}
     if samples is not None:
         plan.missing_samples = sum((s.drive, s.frame) not in present for s in samples)
@@ -194,10 +195,8 @@ def plan_depth(raw_root: Path, workdir: Path, options: DepthOptions,
         wanted = _wanted(drive, frames, samples, options.cameras)
         if not wanted:
             continue
-        if drive.date_dir not in calibs:
-            calibs[drive.date_dir] = load_calibration(drive.date_dir)
-        calib = calibs[drive.date_dir]
-        motion = drive_motion(drive, options.compensate, options.on_error)
+        calib = dataset.calibration(drive)
+        motion = dataset.motion(drive, options.compensate, options.on_error)
         if motion.warning:
             plan.warnings.append(motion.warning)
         info = {"frames": len(wanted), "deskew": motion.oxts is not None}
@@ -263,8 +262,10 @@ class DepthSummary:
 
 def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOptions(),
               frames: set[int] | None = None, samples: list[Sample] | None = None,
-              progress: bool = True) -> DepthSummary:
+              progress: bool = True, dataset: Dataset | None = None) -> DepthSummary:
     """Project every selected scan and write KITTI depth PNGs, a report and previews.
+
+    ``dataset``: where the drives come from (default: the KITTI raw tree at ``raw_root``).
 
     Raises:
         GeoprepError: bad input (names the file) under ``fail``; PNGs written before the
@@ -274,7 +275,8 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
     remove_temp_files(workdir / DEPTH_DIR)  # of a killed run
     check_options_record(depth_options_path(workdir, options.legacy_eigen),
                          options.fingerprint(), options.force, "depth maps")
-    plan = plan_depth(raw_root, workdir, options, frames, samples)
+    dataset = dataset or KittiRaw(raw_root)
+    plan = plan_depth(dataset, workdir, options, frames, samples)
     records = TaskRecords(workdir / DEPTH_DIR / ".tasks" / depth_folder(options.legacy_eigen),
                           valid=_outputs_exist, reuse_skips=False)
     results = run_tasks(depth_task, depth_tasks(plan, options), options.on_error,
@@ -286,7 +288,7 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
     existing = sum(r.value.get("existing", 0) + r.value.get("written", 0) * r.reused
                    for r in results)
     valid = _valid_stats(results, options.cameras)
-    previews = _previews(raw_root, workdir, options, plan, progress)
+    previews = _previews(dataset, workdir, options, plan, progress)
     report = report_path(workdir, DEPTH_DIR)
     summary = DepthSummary(
         root=workdir / DEPTH_DIR, written=written, existing=existing,
@@ -334,13 +336,13 @@ def overlay_depth(image: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return out
 
 
-def _previews(raw_root: Path, workdir: Path, options: DepthOptions, plan: Plan,
+def _previews(dataset: Dataset, workdir: Path, options: DepthOptions, plan: Plan,
               progress: bool) -> list[str]:
     """Overlay ``options.preview`` evenly spread frames per drive and camera."""
     if options.preview <= 0:
         return []
     written = []
-    for drive in find_drives(raw_root):
+    for drive in dataset.drives():
         if drive.name not in plan.drives:
             continue
         for camera in options.cameras:

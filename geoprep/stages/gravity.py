@@ -35,9 +35,10 @@ from geoprep.geometry.scan_depth import ScanMotion
 from geoprep.stages.summary_lines import skipped_lines
 from geoprep.io.atomic import atomic_path, atomic_write_text
 from geoprep.io.preview import draw_caption, draw_segment, read_color_image, write_png
-from geoprep.kitti.calib import Calibration, load_calibration
-from geoprep.kitti.discovery import DriveRef, find_drives
-from geoprep.kitti.oxts import OxtsTable, read_oxts
+from geoprep.datasets import Dataset, Drive
+from geoprep.kitti.calib import Calibration
+from geoprep.kitti.oxts import OxtsTable
+from geoprep.kitti.raw import KittiRaw
 from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.velodyne import load_velodyne
 from geoprep.runner import Backend, Task, chunked, remove_temp_files, run_tasks
@@ -106,7 +107,7 @@ CHUNK_SCANS = 32
 class DriveResult:
     """Everything the stage produced for one drive."""
 
-    drive: DriveRef
+    drive: Drive
     gravity: DriveGravity
     lidar_plane_deg: np.ndarray
     inventory: dict[str, int]
@@ -158,8 +159,8 @@ def lidar_task(chunk: LidarChunk, policy: Policy) -> dict:
     return {"angles": angles}
 
 
-def lidar_tasks(drive: DriveRef, calib: Calibration, gravity: np.ndarray, oxts: OxtsTable,
-                stride: int) -> list[tuple[Task, np.ndarray]]:
+def lidar_tasks(drive: Drive, calib: Calibration, gravity: np.ndarray, oxts: OxtsTable,
+                motions: DriveMotion, stride: int) -> list[tuple[Task, np.ndarray]]:
     """Runner tasks of the LiDAR check of one drive, each with the (k,) packet indices it
     covers (every ``stride``-th packet that has a scan; none for ``stride`` <= 0); each
     scan is motion-compensated with its frame's packet before the fit."""
@@ -167,7 +168,6 @@ def lidar_tasks(drive: DriveRef, calib: Calibration, gravity: np.ndarray, oxts: 
         return []
     frames = oxts.frames
     with_scan = np.flatnonzero(np.isin(frames, drive.frames("velodyne_points")))[::stride]
-    motions = DriveMotion.of(drive, oxts)
     out = []
     for number, part in enumerate(chunked(with_scan.tolist(), CHUNK_SCANS)):
         chunk = LidarChunk(
@@ -181,7 +181,7 @@ def lidar_tasks(drive: DriveRef, calib: Calibration, gravity: np.ndarray, oxts: 
     return out
 
 
-def _previews(drive: DriveRef, calib: Calibration, gravity: DriveGravity, method: Method,
+def _previews(drive: Drive, calib: Calibration, gravity: DriveGravity, method: Method,
               lidar: np.ndarray, count: int, out_dir: Path, progress: bool) -> tuple[str, ...]:
     """Draw the gravity horizon on ``count`` evenly spread image_02 frames."""
     have = np.flatnonzero(np.isin(gravity.frames, drive.frames("image_02")))
@@ -260,8 +260,9 @@ def drive_report(result: DriveResult, previews: tuple[str, ...]) -> dict:
 
 
 def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = GravityOptions(),
-                progress: bool = True) -> GravitySummary:
-    """Run the stage over every drive under ``raw_root``; write outputs atomically.
+                progress: bool = True, dataset: Dataset | None = None) -> GravitySummary:
+    """Run the stage over every drive under ``raw_root`` (or of ``dataset``); write
+    outputs atomically.
 
     Nothing is written unless every drive succeeds (or is skipped under ``skip``).
 
@@ -275,20 +276,22 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
     for name in (gravity_path(workdir).name, gravity_report_path(workdir).name):
         for stale in workdir.glob(f".{name}.*.tmp"):
             stale.unlink()
-    drives = find_drives(raw_root)
-    calibs: dict[Path, Calibration] = {}
-    read: list[tuple[DriveRef, OxtsTable, DriveGravity]] = []
+    dataset = dataset or KittiRaw(raw_root)
+    drives = dataset.drives()
+    calibs: dict[str, Calibration] = {}
+    read: list[tuple[Drive, OxtsTable, DriveGravity]] = []
     policy = Policy(options.on_error)
     for drive in tqdm(drives, disable=not progress or len(drives) < 2, desc="drives", unit="drive"):
         try:
-            if drive.date_dir not in calibs:
-                calibs[drive.date_dir] = load_calibration(drive.date_dir)
-            oxts = read_oxts(drive.path, on_error=options.on_error)
-            read.append((drive, oxts, compute_gravity(oxts, calibs[drive.date_dir])))
+            calibs[drive.name] = dataset.calibration(drive)
+            oxts = dataset.gravity_source(drive, options.on_error)
+            read.append((drive, oxts, compute_gravity(oxts, calibs[drive.name])))
         except GeoprepError as error:
             policy.reject(error, skip_reason=f"drive {drive.name} skipped: {error.reason}")
-    checks = [lidar_tasks(drive, calibs[drive.date_dir], gravity.chosen(options.method), oxts,
-                          options.lidar_stride) for drive, oxts, gravity in read]
+    checks = [lidar_tasks(drive, calibs[drive.name], gravity.chosen(options.method), oxts,
+                          dataset.motion(drive, True, options.on_error, oxts),
+                          options.lidar_stride) if options.lidar_stride > 0 else []
+              for drive, oxts, gravity in read]
     outcomes = iter(run_tasks(lidar_task, [task for tasks in checks for task, _ in tasks],
                               options.on_error, Backend(options.workers, options.scheduler),
                               progress=progress, desc="lidar check", unit="scan"))
@@ -311,7 +314,7 @@ def run_gravity(raw_root: Path, workdir: Path, options: GravityOptions = Gravity
     output, report = gravity_path(workdir), gravity_report_path(workdir)
     with atomic_path(output) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-    previews = {r.drive.name: _previews(r.drive, calibs[r.drive.date_dir], r.gravity,
+    previews = {r.drive.name: _previews(r.drive, calibs[r.drive.name], r.gravity,
                                         options.method, r.lidar_plane_deg, options.preview,
                                         preview_dir(workdir, "gravity"), progress) for r in results}
     drives_report = [drive_report(r, previews[r.drive.name]) for r in results]

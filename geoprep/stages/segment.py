@@ -28,7 +28,8 @@ from geoprep.errors import GeoprepError, OnError, Policy
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
-from geoprep.kitti.discovery import find_drives
+from geoprep.datasets import Dataset
+from geoprep.kitti.raw import KittiRaw
 from geoprep.segment.categories import VOID, CategoryMap
 from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_classes,
                                        predict_coarse)
@@ -128,10 +129,10 @@ def finish(item: Item, output: np.ndarray, padded: tuple[int, int], size: tuple[
     return counts, encoded - start, time.perf_counter() - encoded
 
 
-def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> list[Item]:
+def plan_items(dataset: Dataset, workdir: Path, options: SegmentOptions) -> list[Item]:
     """Every image of the chosen cameras."""
     items = []
-    for drive in find_drives(raw_root):
+    for drive in dataset.drives():
         for camera in options.cameras:
             for frame in drive.frames(f"image_0{camera}").tolist():
                 item = Item(drive=drive.name, camera=camera, frame=frame,
@@ -340,9 +341,10 @@ def _outputs_exist(task: Task, record: dict) -> bool:
                for i in task.payload.items)
 
 
-def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True
-                ) -> SegmentSummary:
-    """Segment every image of the chosen cameras; masks are atomic and resumable.
+def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True,
+                dataset: Dataset | None = None) -> SegmentSummary:
+    """Segment every image of the chosen cameras (of ``dataset``, default the KITTI raw
+    tree at ``raw_root``); masks are atomic and resumable.
 
     Raises:
         GeoprepError: a model that breaks the contract, or (``fail``) a bad image; masks
@@ -355,7 +357,7 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
         "model_sha256": model.sha256, "category_map": model.categories.name,
         "preprocess": asdict(model.preprocess), "fixed_mode": options.fixed_mode},
         options.force, "masks (another model or options)")
-    items = plan_items(raw_root, workdir, options)
+    items = plan_items(dataset or KittiRaw(raw_root), workdir, options)
     pipeline_start = time.perf_counter()
     records = TaskRecords(workdir / MASK_DIR / ".tasks", valid=_outputs_exist,
                           reuse_skips=False)

@@ -28,9 +28,10 @@ from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
-from geoprep.kitti.calib import Calibration, load_calibration
-from geoprep.kitti.discovery import DriveRef, find_drives
-from geoprep.kitti.scan_motion import DriveMotion, drive_motion
+from geoprep.datasets import Dataset, Drive
+from geoprep.kitti.calib import Calibration
+from geoprep.kitti.raw import KittiRaw
+from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.splits import SIDES, Sample
 from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.formats import FORMATS, Format
@@ -121,7 +122,7 @@ class ShardOptions:
 class DriveContext:
     """Per-drive values the planner shares between samples."""
 
-    drive: DriveRef
+    drive: Drive
     calib: Calibration
     motion: DriveMotion
     frames: dict[str, set[int]]
@@ -177,18 +178,16 @@ def _depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set[int]]:
     return out
 
 
-def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError,
+def _drive_context(drive: Drive, dataset: Dataset, on_error: OnError,
                    depth_maps: dict[str, set[int]]) -> DriveContext:
-    if drive.date_dir not in calibs:
-        calibs[drive.date_dir] = load_calibration(drive.date_dir)
-    motion = drive_motion(drive, True, on_error)
+    motion = dataset.motion(drive, True, on_error)
     poses: dict[int, np.ndarray] = {}
     if motion.oxts is not None and len(motion.oxts):
         values = motion.oxts.columns("lat", "lon", "alt", "roll", "pitch", "yaw")
         T = poses_world_imu(*values.T)
         poses = dict(zip(motion.oxts.frames.tolist(), T))
     return DriveContext(
-        drive=drive, calib=calibs[drive.date_dir], motion=motion,
+        drive=drive, calib=dataset.calibration(drive), motion=motion,
         frames={side: set(drive.frames(f"image_0{cam}").tolist()) for side, cam in SIDES.items()},
         scans=set(drive.frames("velodyne_points").tolist()), T_world_imu=poses,
         depth_maps=depth_maps)
@@ -371,19 +370,22 @@ def _select(split_files: list[SplitFile], contexts: dict[str, DriveContext],
     return selected
 
 
-def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPlan:
-    """Decide every shard and its samples (raises or records what is missing)."""
+def plan_build(raw_root: Path, workdir: Path, options: ShardOptions,
+               dataset: Dataset | None = None) -> BuildPlan:
+    """Decide every shard and its samples (raises or records what is missing);
+    ``dataset``: where the drives come from (default: the KITTI raw tree at ``raw_root``,
+    which sources are named relative to)."""
     options.validate()
     plan = BuildPlan(split_files=read_split_args(options.splits))
-    drives = {d.name: d for d in find_drives(raw_root)}
-    calibs: dict[Path, Calibration] = {}
+    dataset = dataset or KittiRaw(raw_root)
+    drives = {d.name: d for d in dataset.drives()}
     named = {s.drive for sf in plan.split_files for s in sf.samples}
     wanted = [d for name, d in drives.items() if _fraction_mode(plan.split_files) or name in named]
     reuse = _depth_reusable(workdir, options)
     if reuse:
         plan.depth_source += (f", or read from {workdir / 'depth'} (geoprep depth, same "
                               "options) where the scan is absent")
-    contexts = {d.name: _drive_context(d, calibs, options.on_error,
+    contexts = {d.name: _drive_context(d, dataset, options.on_error,
                                        _depth_maps(workdir, d.name, reuse)) for d in wanted}
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
@@ -506,15 +508,17 @@ def remove_stale(folder: Path, shards: list[ShardJob]) -> list[Path]:
 
 
 def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = ShardOptions(),
-                     progress: bool = True, command: str | None = None) -> BuildSummary:
-    """Plan, write every shard (resuming finished ones), then the manifest.
+                     progress: bool = True, command: str | None = None,
+                     dataset: Dataset | None = None) -> BuildSummary:
+    """Plan, write every shard (resuming finished ones), then the manifest (``dataset``:
+    as :func:`plan_build`).
 
     Raises:
         GeoprepError: missing stage outputs (names the command to run), leakage, bad
             options, or (``fail``) a bad sample; shards finished before stay.
     """
     started = time.perf_counter()
-    plan = plan_build(raw_root, workdir, options)
+    plan = plan_build(raw_root, workdir, options, dataset)
     folder = shards_dir(workdir)
     (folder / MANIFEST).unlink(missing_ok=True)
     remove_temp_files(folder)  # of a killed run
