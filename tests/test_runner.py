@@ -137,7 +137,7 @@ def _fails_on(payload: int, policy: Policy) -> dict:
 
 def _breaks(payload: int, policy: Policy) -> dict:
     if payload == 1:
-        raise GeoprepError("model output has NaN or infinite values", "/m.onnx")
+        raise GeoprepError("model output holds NaN or inf", "/m.onnx")
     return {}
 
 

@@ -92,7 +92,7 @@ def test_demo_model_masks_from_the_graph_equal_the_cpu_path(tmp_path):
 def test_nonfinite_model_output_is_an_error_naming_the_model(tmp_path):
     path = random_net(tmp_path / "nan.onnx", 4, False, nan=True)
     raw, _ = synth_workdir(tmp_path, frames=1, size=(64, 32))
-    with pytest.raises(GeoprepError, match="NaN or infinite") as failed:
+    with pytest.raises(GeoprepError, match="NaN or inf") as failed:
         run_segment(raw, tmp_path / "work", SegmentOptions(model=path, threads=1, force=True),
                     progress=False)
     assert failed.value.path == path

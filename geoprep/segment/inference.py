@@ -44,6 +44,9 @@ def _as_logits(output: np.ndarray, model: SegModel) -> np.ndarray:
                            model.path)
     check_class_count(output.shape[1], model.categories, model.path)
     output = output.astype(np.float32, copy=False)
+    if not np.isfinite(output).all():
+        raise GeoprepError(f"model output holds NaN or inf ({int(np.sum(~np.isfinite(output)))} "
+                           "of its values): no mask is written from it", model.path)
     if model.preprocess.output == "probabilities":
         return np.log(np.maximum(output, 1e-12))
     return output
@@ -152,7 +155,7 @@ def predict_classes(model: SegModel, batch: np.ndarray) -> np.ndarray:
     (N, H', W') uint8 over the padded input (H', W' >= H, W; crop to the frame).
 
     Raises:
-        GeoprepError: the model's output has NaN or infinite values.
+        GeoprepError: the model's output holds NaN or inf.
     """
     padded = pad_to_multiple(batch, model.preprocess.pad_multiple)
     step = model.fixed_batch or padded.shape[0]
@@ -161,7 +164,8 @@ def predict_classes(model: SegModel, batch: np.ndarray) -> np.ndarray:
         ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
                                            {model.input_name: padded[i:i + step]})
         if nonfinite:
-            raise GeoprepError("model output has NaN or infinite values", model.path)
+            raise GeoprepError("model output holds NaN or inf: no mask is written from it",
+                               model.path)
         parts.append(ids)
     return np.concatenate(parts)
 

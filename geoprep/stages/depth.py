@@ -36,6 +36,7 @@ from geoprep.io.preview import read_color_image, write_png
 from geoprep.geometry.camera import CameraCalib
 from geoprep.kitti.calib import Calibration, load_calibration
 from geoprep.kitti.discovery import find_drives
+from geoprep.kitti.images import check_calibrated_size
 from geoprep.kitti.raw import KittiRaw
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
@@ -196,6 +197,8 @@ def plan_depth(dataset: Dataset, workdir: Path, options: DepthOptions,
         if not wanted:
             continue
         calib = dataset.calibration(drive)
+        for camera in options.cameras:
+            check_calibrated_size(drive, calib, camera)
         motion = dataset.motion(drive, options.compensate, options.on_error)
         if motion.warning:
             plan.warnings.append(motion.warning)
