@@ -150,19 +150,34 @@ def predict_coarse(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "
     return resize_through(model, batch, model.fixed_size), batch.shape[2:]
 
 
+def _name_bad_output(model: SegModel, batch: np.ndarray) -> None:
+    """Run the model as its file stands (no appended nodes) and raise the contract
+    error its output breaks, if any (the error path of :func:`predict_classes`)."""
+    import onnxruntime as ort
+
+    plain = ort.InferenceSession(str(model.path), providers=["CPUExecutionProvider"])
+    _as_logits(plain.run([model.output_name], {model.input_name: batch})[0], model)
+
+
 def predict_classes(model: SegModel, batch: np.ndarray) -> np.ndarray:
     """Class ids from the graph (``model.class_ids``): (N, 3, H, W) float32 ->
     (N, H', W') uint8 over the padded input (H', W' >= H, W; crop to the frame).
 
     Raises:
-        GeoprepError: the model's output holds NaN or inf.
+        GeoprepError: the model's output holds NaN or inf, or breaks the contract (as
+            :func:`run_model` names it).
     """
     padded = pad_to_multiple(batch, model.preprocess.pad_multiple)
     step = model.fixed_batch or padded.shape[0]
     parts = []
     for i in range(0, padded.shape[0], step):
-        ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
-                                           {model.input_name: padded[i:i + step]})
+        try:
+            ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
+                                               {model.input_name: padded[i:i + step]})
+        except Exception as exc:  # onnxruntime's own types: the appended nodes refused
+            _name_bad_output(model, padded[i:i + step])  # the output, e.g. its rank
+            raise GeoprepError("model output does not upsample to class ids: "
+                               f"{str(exc).splitlines()[0][:200]}", model.path) from None
         if nonfinite:
             raise GeoprepError("model output holds NaN or inf: no mask is written from it",
                                model.path)
