@@ -284,3 +284,45 @@ def test_pool_workers_die_with_their_parent(tmp_path):
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+DASK_SCRIPT = textwrap.dedent("""
+    import os, sys, time
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                           dashboard_address=None)
+    with Client(cluster) as client:
+        for pid in client.run(os.getpid).values():
+            open(os.path.join(sys.argv[1], str(pid)), "w").close()
+    time.sleep(120)
+""")
+
+
+def test_dask_local_workers_die_with_their_parent(tmp_path):
+    """Issue 14 item 16 for Dask: the worker processes of a ``LocalCluster`` end with the
+    process that started it (distributed's own parent watch, which geoprep relies on;
+    ``dask worker`` processes on other machines stop with ``--death-timeout``)."""
+    pytest.importorskip("distributed", reason="pip install 'geoprep[dask]'")
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    parent = subprocess.Popen([sys.executable, "-c", DASK_SCRIPT, str(pids)], cwd=REPO)
+    try:
+        deadline = time.monotonic() + 90
+        while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = [int(p.name) for p in pids.iterdir()]
+        assert len(workers) == 2 and all(map(_alive, workers))
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 20
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(map(_alive, workers))
+    finally:
+        parent.kill()
+        for pid in [int(p.name) for p in pids.iterdir()]:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
