@@ -259,24 +259,24 @@ def _alive(pid: int) -> bool:
     return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
-def test_pool_workers_die_with_their_parent(tmp_path):
-    """Issue 14 item 16: ``kill -9`` of the stage's process ends its pool workers too
-    (they would otherwise go on writing outputs, racing a re-run)."""
+def _kill_parent_then_count_workers(script: str, tmp_path: Path, start_s: float) -> list[int]:
+    """Start ``script`` (it writes one file named by each worker's pid into its argv[1]),
+    wait for 2 workers, ``kill -9`` it; the workers still alive 20 s later."""
     pids = tmp_path / "pids"
     pids.mkdir()
-    parent = subprocess.Popen([sys.executable, "-c", WORKER_SCRIPT, str(pids)], cwd=REPO)
+    parent = subprocess.Popen([sys.executable, "-c", script, str(pids)], cwd=REPO)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + start_s
         while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
             time.sleep(0.1)
         workers = [int(p.name) for p in pids.iterdir()]
         assert len(workers) == 2 and all(map(_alive, workers))
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 20
         while any(map(_alive, workers)) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(map(_alive, workers))
+        return [pid for pid in workers if _alive(pid)]
     finally:
         parent.kill()
         for pid in [int(p.name) for p in pids.iterdir()]:
@@ -285,6 +285,11 @@ def test_pool_workers_die_with_their_parent(tmp_path):
             except ProcessLookupError:
                 pass
 
+
+def test_pool_workers_die_with_their_parent(tmp_path):
+    """Issue 14 item 16: ``kill -9`` of the stage's process ends its pool workers too
+    (they would otherwise go on writing outputs, racing a re-run)."""
+    assert _kill_parent_then_count_workers(WORKER_SCRIPT, tmp_path, 60) == []
 
 DASK_SCRIPT = textwrap.dedent("""
     import os, sys, time
@@ -304,25 +309,4 @@ def test_dask_local_workers_die_with_their_parent(tmp_path):
     process that started it (distributed's own parent watch, which geoprep relies on;
     ``dask worker`` processes on other machines stop with ``--death-timeout``)."""
     pytest.importorskip("distributed", reason="pip install 'geoprep[dask]'")
-    pids = tmp_path / "pids"
-    pids.mkdir()
-    parent = subprocess.Popen([sys.executable, "-c", DASK_SCRIPT, str(pids)], cwd=REPO)
-    try:
-        deadline = time.monotonic() + 90
-        while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
-            time.sleep(0.2)
-        workers = [int(p.name) for p in pids.iterdir()]
-        assert len(workers) == 2 and all(map(_alive, workers))
-        parent.send_signal(signal.SIGKILL)
-        parent.wait(timeout=10)
-        deadline = time.monotonic() + 20
-        while any(map(_alive, workers)) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert not any(map(_alive, workers))
-    finally:
-        parent.kill()
-        for pid in [int(p.name) for p in pids.iterdir()]:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+    assert _kill_parent_then_count_workers(DASK_SCRIPT, tmp_path, 90) == []
