@@ -30,6 +30,11 @@ class PredKind(str, Enum):
     depth = "depth"
 
 
+class LoggerChoice(str, Enum):
+    jsonl = "jsonl"
+    tensorboard = "tensorboard"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -97,6 +102,12 @@ def train(
         help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     seed: Annotated[int, typer.Option(min=0)] = 0,
+    logger: Annotated[LoggerChoice, typer.Option(
+        help="jsonl: the run folder's steps.jsonl / epochs.jsonl (always written). "
+             "tensorboard: also TensorBoard event files in <run>/tensorboard/ (every loss term, "
+             "SIGL per category as sigl/<name>, learning rate, val/ metrics, the Fig. 3 panels, "
+             "the config as hparams; needs the tensorboard package): `tensorboard --logdir "
+             "runs`.")] = LoggerChoice.jsonl,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -132,7 +143,7 @@ def train(
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
     with workdir_lock(run, "train"):  # the run folder: one trainer writes it at a time
         summary = run_train(_shards(shards, workdir), config, run, resume=resume,
-                            workers=workers, progress=not quiet)
+                            workers=workers, progress=not quiet, logger=logger.value)
     typer.echo("\n".join(summary.lines()))
 
 
@@ -161,14 +172,16 @@ def evaluate(
              "order, as monodepth2's --save_pred_disps writes it (needs --ground-truth).",
         show_default=False)] = None,
     ground_truth: Annotated[Path | None, typer.Option(
-        help="Ground truth of --predictions: a KITTI data_depth_annotated tree "
-             "(<train|val>/<drive>/proj_depth/groundtruth/image_0X/<frame>.png; needs "
-             "--split-file) or geoprep's npz (`geoprep depth --export-eval`; its lines are the "
-             "split unless --split-file is given). monodepth2's pickled gt_depths.npz is "
-             "not loaded.", show_default=False)] = None,
+        help="Score against this ground truth instead of the shards' depth: a KITTI "
+             "data_depth_annotated tree (<train|val>/<drive>/proj_depth/groundtruth/image_0X/"
+             "<frame>.png) or geoprep's npz (`geoprep depth --export-eval`, with "
+             "--legacy-eigen for monodepth2's Eigen ground truth). A run's samples are found "
+             "in it by drive, frame and side; --predictions follow --split-file (or the npz's "
+             "own lines). monodepth2's pickled gt_depths.npz is not loaded.",
+        show_default=False)] = None,
     split_file: Annotated[Path | None, typer.Option(
-        help="The split file whose lines --predictions follows (e.g. "
-             "eigen_benchmark/test_files.txt).", show_default=False)] = None,
+        help="The split file whose lines --predictions follows: a path, or a split geoprep "
+             "ships (eigen, eigen_benchmark).", show_default=False)] = None,
     pred_kind: Annotated[PredKind, typer.Option(
         help="What --predictions holds: disparity (monodepth2's; depth = 1 / disparity after "
              "resizing) or depth.")] = PredKind.disparity,
@@ -207,11 +220,15 @@ def evaluate(
     if target is None:
         raise typer.BadParameter("give a run folder or checkpoint, or --predictions P.npy with "
                                  "--ground-truth", param_hint="TARGET")
+    if split_file is not None or pred_scale is not None:
+        raise typer.BadParameter("goes with --predictions (a run is scored on its shards' split)",
+                                 param_hint="--split-file" if split_file is not None else "--pred-scale")
     from geoprep.stages.evaluate import run_evaluate
 
     summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
-                           pictures=pictures, device=device.value, progress=not quiet)
+                           pictures=pictures, device=device.value, progress=not quiet,
+                           ground_truth=ground_truth)
     typer.echo("\n".join(summary.lines()))
 
 
@@ -219,6 +236,7 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
                           kind: str, pred_scale: float | None, median_scaling: bool | None,
                           caps: tuple[float, ...], crop: str, out: Path | None,
                           workdir: Path | None, quiet: bool) -> None:
+    from geoprep.splits import split_file as shipped_split_file
     from geoprep.stages.evaluate_predictions import run_evaluate_predictions
     from geoprep.workdir import workdir_path
 
@@ -228,6 +246,7 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
     if pred_scale is not None and not pred_scale > 0:
         raise typer.BadParameter(f"must be positive, got {pred_scale:g}", param_hint="--pred-scale")
     out = out or workdir_path(workdir) / "evaluate" / predictions.stem / "eval.json"
+    split_file = shipped_split_file(split_file) if split_file is not None else None
     summary = run_evaluate_predictions(predictions, ground_truth, out, split_file, kind, pred_scale,
                                        median_scaling, caps, crop, progress=not quiet)
     typer.echo("\n".join(summary.lines()))
