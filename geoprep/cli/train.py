@@ -194,8 +194,8 @@ def evaluate(
              "own lines). monodepth2's pickled gt_depths.npz is not loaded.",
         show_default=False)] = None,
     split_file: Annotated[Path | None, typer.Option(
-        help="The split file whose lines --predictions follows (e.g. "
-             "eigen_benchmark/test_files.txt).", show_default=False)] = None,
+        help="The split file whose lines --predictions follows: a path, or a split geoprep "
+             "ships (eigen, eigen_benchmark).", show_default=False)] = None,
     pred_kind: Annotated[PredKind, typer.Option(
         help="What --predictions holds: disparity (monodepth2's; depth = 1 / disparity after "
              "resizing) or depth.")] = PredKind.disparity,
@@ -233,6 +233,12 @@ def evaluate(
         _evaluate_predictions(predictions, ground_truth, split_file, pred_kind.value, pred_scale,
                               median_scaling, tuple(cap or (80.0,)), crop.value, out, workdir, quiet)
         return
+    if target is None:
+        raise typer.BadParameter("give a run folder or checkpoint, or --predictions P.npy with "
+                                 "--ground-truth", param_hint="TARGET")
+    if split_file is not None or pred_scale is not None:
+        raise typer.BadParameter("goes with --predictions (a run is scored on its shards' split)",
+                                 param_hint="--split-file" if split_file is not None else "--pred-scale")
     require_torch("evaluate")
     from geoprep.stages.evaluate import run_evaluate
     from geoprep.stages.runs import find_run
@@ -249,6 +255,7 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
                           kind: str, pred_scale: float | None, median_scaling: bool | None,
                           caps: tuple[float, ...], crop: str, out: Path | None,
                           workdir: Path | None, quiet: bool) -> None:
+    from geoprep.splits import split_file as shipped_split_file
     from geoprep.stages.evaluate_predictions import run_evaluate_predictions
     from geoprep.workdir import workdir_path
 
@@ -258,6 +265,7 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
     if pred_scale is not None and not pred_scale > 0:
         raise typer.BadParameter(f"must be positive, got {pred_scale:g}", param_hint="--pred-scale")
     out = out or workdir_path(workdir) / "evaluate" / predictions.stem / "eval.json"
+    split_file = shipped_split_file(split_file) if split_file is not None else None
     summary = run_evaluate_predictions(predictions, ground_truth, out, split_file, kind, pred_scale,
                                        median_scaling, caps, crop, progress=show_progress(quiet))
     typer.echo("\n".join(summary.lines()))

@@ -29,10 +29,11 @@ from geoprep.fix_commands import command, segment_command
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
+from geoprep.datasets import Dataset, Drive
 from geoprep.io.staging import open_staging, publish, staging_path
-from geoprep.kitti.calib import Calibration, load_calibration
-from geoprep.kitti.discovery import DriveRef, find_drives
-from geoprep.kitti.scan_motion import DriveMotion, drive_motion
+from geoprep.kitti.calib import Calibration
+from geoprep.kitti.raw import KittiRaw
+from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.splits import SIDES, Sample
 from geoprep.log import logger
 from geoprep.shards.allocator import reuse_freed_memory
@@ -124,7 +125,7 @@ class ShardOptions:
 class DriveContext:
     """Per-drive values the planner shares between samples."""
 
-    drive: DriveRef
+    drive: Drive
     calib: Calibration
     motion: DriveMotion
     frames: dict[str, set[int]]
@@ -181,18 +182,16 @@ def _depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set[int]]:
     return out
 
 
-def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError,
+def _drive_context(drive: Drive, dataset: Dataset, on_error: OnError,
                    depth_maps: dict[str, set[int]]) -> DriveContext:
-    if drive.date_dir not in calibs:
-        calibs[drive.date_dir] = load_calibration(drive.date_dir)
-    motion = drive_motion(drive, True, on_error)
+    motion = dataset.motion(drive, True, on_error)
     poses: dict[int, np.ndarray] = {}
     if motion.oxts is not None and len(motion.oxts):
         values = motion.oxts.columns("lat", "lon", "alt", "roll", "pitch", "yaw")
         T = poses_world_imu(*values.T)
         poses = dict(zip(motion.oxts.frames.tolist(), T))
     return DriveContext(
-        drive=drive, calib=calibs[drive.date_dir], motion=motion,
+        drive=drive, calib=dataset.calibration(drive), motion=motion,
         frames={side: set(drive.frames(f"image_0{cam}").tolist()) for side, cam in SIDES.items()},
         scans=set(drive.frames("velodyne_points").tolist()), T_world_imu=poses,
         depth_maps=depth_maps)
@@ -310,8 +309,9 @@ class _Planner:
                         "frame's OXTS packet is bad)")
             return None
         if sample.frame in ctx.motion.lost_frames:
-            self.reject(split, sample, ctx.drive.sensor_file("oxts", sample.frame), None,
-                        "OXTS packet unusable, so the scan cannot be motion-compensated")
+            why = ctx.motion.lost_frames[sample.frame]
+            self.reject(split, sample, why.path, why.line, f"{why.reason}: the OXTS packet is "
+                        "unusable, so the scan cannot be motion-compensated")
             return None
         return self._assemble(split, sample, ctx, camera, mask, gravity)
 
@@ -378,20 +378,21 @@ def _select(split_files: list[SplitFile], contexts: dict[str, DriveContext],
 
 
 def plan_build(raw_root: Path, workdir: Path, options: ShardOptions,
-               folder: Path | None = None) -> BuildPlan:
+               folder: Path | None = None, dataset: Dataset | None = None) -> BuildPlan:
     """Decide every shard and its samples (raises or records what is missing); shards go
-    to ``folder`` (default ``<workdir>/shards``)."""
+    to ``folder`` (default ``<workdir>/shards``); ``dataset``: where the drives come from
+    (default: the KITTI raw tree at ``raw_root``, which sources are named relative to)."""
     options.validate()
     plan = BuildPlan(split_files=read_split_args(options.splits))
-    drives = {d.name: d for d in find_drives(raw_root)}
-    calibs: dict[Path, Calibration] = {}
+    dataset = dataset or KittiRaw(raw_root)
+    drives = {d.name: d for d in dataset.drives()}
     named = {s.drive for sf in plan.split_files for s in sf.samples}
     wanted = [d for name, d in drives.items() if _fraction_mode(plan.split_files) or name in named]
     reuse = _depth_reusable(workdir, options)
     if reuse:
         plan.depth_source += (f", or read from {workdir / 'depth'} (geoprep depth, same "
                               "options) where the scan is absent")
-    contexts = {d.name: _drive_context(d, calibs, options.on_error,
+    contexts = {d.name: _drive_context(d, dataset, options.on_error,
                                        _depth_maps(workdir, d.name, reuse)) for d in wanted}
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
@@ -473,7 +474,7 @@ def manifest_document(plan: BuildPlan, results: list[TaskResult], options: Shard
                       raw_root: Path, workdir: Path, command: str) -> dict:
     """The manifest (``schemas/manifest.json``): shards, totals, skips, provenance."""
     splits: dict[str, dict] = {}
-    for r in (r.value for r in results if "split" in r.value):
+    for r in (r.value for r in results):
         entry = splits.setdefault(r["split"], {"samples": 0, "bytes": 0, "shards": [],
                                                "drives": plan.drives.get(r["split"], [])})
         entry["samples"] += r["samples"]
@@ -519,8 +520,10 @@ def remove_stale(folder: Path, shards: list[ShardJob]) -> list[Path]:
 
 
 def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = ShardOptions(),
-                     progress: bool = True, command: str | None = None) -> BuildSummary:
-    """Plan, write every shard (resuming finished ones), then the manifest.
+                     progress: bool = True, command: str | None = None,
+                     dataset: Dataset | None = None) -> BuildSummary:
+    """Plan, write every shard (resuming finished ones), then the manifest (``dataset``:
+    as :func:`plan_build`).
 
     The build runs in a staging folder (:mod:`geoprep.io.staging`) seeded with the
     published shards; only a complete build, manifest included, replaces
@@ -534,7 +537,7 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     started = time.perf_counter()
     folder = shards_dir(workdir)
     stage = staging_path(folder)
-    plan = plan_build(raw_root, workdir, options, stage)
+    plan = plan_build(raw_root, workdir, options, stage, dataset)
     for warning in plan.warnings:
         logger.warning(warning)
     open_staging(folder, keep=lambda path: path.name != MANIFEST)
