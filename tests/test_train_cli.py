@@ -64,6 +64,20 @@ def test_sigl_units_flag_reaches_the_run_config(tmp_path, shards, flag, invarian
     assert json.loads((run / "config.json").read_text())["sigl_scale_invariant"] is invariant
 
 
+@pytest.mark.parametrize("region, weights", [("window", {"flat": 1.0, "vehicle": 0.5, "construction": 0.5}),
+                                              ("category", {})])
+def test_sigl_region_and_its_window_reach_the_run_config(tmp_path, shards, region, weights):
+    run = tmp_path / "run"
+    result = invoke("train", shards, "--height", 64, "--width", 128, "--batch-size", 2, "--max-steps", 1,
+                    "--out", run, "--quiet", "--sigl-region", region, "--sigl-window", 6, "--sigl-stride", 3)
+    assert result.exit_code == 0, result.output
+    config = json.loads((run / "config.json").read_text())
+    assert (config["sigl_region"], config["sigl_window"], config["sigl_stride"]) == (region, 6, 3)
+    assert config["category_weights"] == weights
+    steps = [json.loads(line) for line in (run / "steps.jsonl").read_text().splitlines()]
+    assert "sigl" in steps[0]
+
+
 def test_mono_training_on_the_same_shards(tmp_path, shards):
     result = invoke("train", shards, "--mode", "mono", "--no-sigl", "--height", 64, "--width", 128,
                     "--batch-size", 4, "--max-steps", 1, "--out", tmp_path / "mono", "--quiet")

@@ -25,6 +25,11 @@ class CropChoice(str, Enum):
     none = "none"
 
 
+class SiglRegion(str, Enum):
+    window = "window"
+    category = "category"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -61,6 +66,14 @@ def train(
              "mono: 3-frame view synthesis with the OXTS poses T_prev_cur, T_next_cur (Eq. 8), "
              "minimum reprojection and auto-masking.")] = TrainMode.stereo,
     sigl: Annotated[bool, typer.Option("--sigl/--no-sigl", help="Add the paper's SIGL losses.")] = True,
+    sigl_region: Annotated[SiglRegion, typer.Option(
+        help="window: the authors' published form, std ratios of the points in --sigl-window "
+             "windows (stride --sigl-stride) along gravity and 4 horizontal directions, "
+             "averaged over each category's windows (scale-free; 0.5^s per scale). category: "
+             "the paper's Eqs. 3-4 literally, one variance per whole category region of an "
+             "image. See docs/sigl.md.")] = SiglRegion.window,
+    sigl_window: Annotated[int, typer.Option(min=2, help="Window size (pixels) of --sigl-region window.")] = 8,
+    sigl_stride: Annotated[int, typer.Option(min=1, help="Window stride (pixels) of --sigl-region window.")] = 4,
     categories: Annotated[str, typer.Option(
         help="Comma-separated categories SIGL regularises (cityscapes19 names: flat, human, "
              "vehicle, construction, object, nature, sky).")] = "flat,vehicle,construction",
@@ -68,8 +81,9 @@ def train(
         help="Which of --categories get L_HP (horizontal plane, Eq. 3); the rest get L_VP "
              "(vertical plane, Eq. 4).")] = "flat",
     category_weight: Annotated[list[str] | None, typer.Option(
-        "--category-weight", metavar="NAME=W", help="Per-category SIGL weight (default 1), repeatable.",
-        show_default=False)] = None,
+        "--category-weight", metavar="NAME=W", help="Per-category SIGL weight, repeatable. "
+        "Default: window form the published flat=1, construction=0.5, vehicle=0.5 (others 1); "
+        "category form 1.", show_default=False)] = None,
     sigl_weight: Annotated[float, typer.Option(min=0.0, help="SIGL's overall weight.")] = 0.01,
     scale_invariant: Annotated[bool, typer.Option(
         "--sigl-scale-invariant/--sigl-metres",
@@ -115,7 +129,9 @@ def train(
     flat = _names(horizontal)
     config = TrainConfig(
         mode=mode.value, sigl=sigl, horizontal=tuple(c for c in chosen if c in flat),
-        vertical=tuple(c for c in chosen if c not in flat), category_weights=_weights(category_weight),
+        vertical=tuple(c for c in chosen if c not in flat),
+        category_weights=_weights(category_weight) if category_weight else None,
+        sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)

@@ -7,15 +7,21 @@ Per scale s (disparity (B, O, H/2^s, W/2^s)):
   previous and next frames through depth, K and the OXTS poses, auto-masked (Eq. 8).
 - lr (stereo): left-right consistency (Eq. 7) at the input size.
 - smoothness: edge-aware, on mean-normalised disparity at the scale's size, weight / 2^s.
-- SIGL: points back-projected at the scale's size with K scaled to it (Eq. 1), the mask
-  downsampled nearest; regions below ``min_pixels / 4^s`` pixels (at least 3) are skipped.
-  Depth is clamped at ``sigl_max_depth`` (80 m, the evaluation cap) for SIGL only: in
-  the paper's form the terms are variances in m^2, so a disparity collapsing towards
-  ``min_disp`` early in training (300 m) would otherwise blow them up by orders of
-  magnitude. ``SiglSpec.scale_invariant`` (the trainer's default) divides each region's
-  term by its mean squared depth instead (see :mod:`geoprep.train.sigl`).
-Every term is averaged over the 4 scales; ``total = photometric + w_lr lr + w_s smoothness
-+ w_sigl sum_c w_c SIGL_c``.
+- SIGL: points back-projected at the scale's size with the camera's K scaled to it (Eq.
+  1). ``SiglSpec.region``:
+  - ``window`` (published form, :mod:`geoprep.train.sigl_window`): std ratios in K x K
+    windows of the full-resolution map of each scale, the mask taken at the window grid;
+    scale s weighs 0.5^s (summed, as published), the terms are dimensionless.
+  - ``category`` (the paper's text, :mod:`geoprep.train.sigl`): the mask downsampled
+    nearest; regions below ``min_pixels / 4^s`` pixels (at least 3) are skipped. Depth is
+    clamped at ``sigl_max_depth`` (80 m, the evaluation cap) for this form only: in m^2
+    a disparity collapsing towards ``min_disp`` early in training (300 m) would otherwise
+    blow the variances up by orders of magnitude. ``SiglSpec.scale_invariant`` (the
+    trainer's default) divides each region's term by its mean squared depth instead.
+    Averaged over the scales like every other term.
+The logged ``sigl/<id>`` terms are means over scales in both forms. ``total = photometric
++ w_lr lr + w_s smoothness + w_sigl sum_s a_s sum_c w_c SIGL_c(s)``, a_s = 1/4 (category)
+or 0.5^s (window); the other terms are averaged over the 4 scales.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from geoprep.train.camera import backproject, disparity_to_depth, scale_intrinsi
 from geoprep.train.photometric import appearance_error, min_reprojection_error
 from geoprep.train.regularizers import edge_aware_smoothness, left_right_consistency
 from geoprep.train.sigl import SiglSpec, sigl_terms, weighted_sigl
+from geoprep.train.sigl_window import window_terms
 from geoprep.train.warp import from_other_view, reproject
 
 
@@ -66,12 +73,23 @@ def sigl_at_scale(disparity: torch.Tensor, batch: dict[str, torch.Tensor], spec:
     """
     size = tuple(disparity.shape[-2:])
     K = scale_intrinsics(batch["K"], tuple(batch["image"].shape[-2:]), size)
-    depth = disparity_to_depth(disparity, K, batch["baseline_m"]).clamp(max=max_depth)
-    points = backproject(depth, K)
+    depth = disparity_to_depth(disparity, K, batch["baseline_m"])
+    if spec.region == "window":
+        points = backproject(depth, K).reshape(depth.shape[0], 3, *size)
+        labels = _downsample_labels(batch["mask"], size).reshape(depth.shape[0], *size)
+        return window_terms(points, labels, batch["gravity_cam"], spec.horizontal, spec.vertical,
+                            spec.window, spec.stride)
+    points = backproject(depth.clamp(max=max_depth), K)
     labels = _downsample_labels(batch["mask"], size)
     min_pixels = max(3, round(spec.min_pixels / 4**scale))
     scaled = replace(spec, min_pixels=min_pixels)
     return sigl_terms(points, labels, batch["gravity_cam"], scaled)
+
+
+def scale_weight(spec: SiglSpec, scale: int, scales: int) -> float:
+    """SIGL's weight at ``scale``: 0.5^s for the window form (published), 1/scales (a mean,
+    like the other terms) for the category form."""
+    return 0.5 ** scale if spec.region == "window" else 1.0 / scales
 
 
 def _view_synthesis(disparity: torch.Tensor, batch: dict[str, torch.Tensor], mono: bool) -> dict[str, torch.Tensor]:
@@ -118,8 +136,9 @@ def objective(disparities: list[torch.Tensor], batch: dict[str, torch.Tensor], w
         terms["smoothness"] = smooth / 2**s
         if spec is not None:
             per_category = sigl_at_scale(disp[:, :1], batch, spec, s, weights.sigl_max_depth)
-            terms["sigl"] = weighted_sigl(per_category, spec)
             terms.update({f"sigl/{c}": t.detach() for c, t in per_category.items()})
+            sigl = weighted_sigl(per_category, spec) * scale_weight(spec, s, len(disparities))
+            sums["sigl"] = sums.get("sigl", 0.0) + sigl
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + v / len(disparities)
     total = sums["photometric"] + weights.smoothness * sums["smoothness"]

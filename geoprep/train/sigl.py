@@ -49,6 +49,8 @@ from geoprep.train.checks import check_vectors
 
 VOID = 255
 """Mask value of pixels with no category."""
+REGIONS = ("window", "category")
+"""SIGL forms: the published windows, or the paper's text (one region per category)."""
 VP_DIRECTIONS = 8
 """Directions sampled in N(gamma) for L_VP, every 360/8 = 45 degrees (the paper's choice)."""
 _COS_SIN = torch.tensor([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0],
@@ -170,6 +172,9 @@ class SiglSpec:
         min_pixels: smallest region (pixels at the map's resolution) that is used.
         scale_invariant: divide each region's term by its mean squared depth (see the
             module docstring); False keeps the paper's m^2.
+        region: ``category`` (this module: one variance per category region, Eqs. 3-4)
+            or ``window`` (the published std ratios in windows, :mod:`geoprep.train.sigl_window`).
+        window, stride: the window form's window size and stride (pixels at each scale).
     """
 
     horizontal: tuple[int, ...]
@@ -177,6 +182,9 @@ class SiglSpec:
     weights: dict[int, float]
     min_pixels: int
     scale_invariant: bool = False
+    region: str = "category"
+    window: int = 8
+    stride: int = 4
 
     def __post_init__(self) -> None:
         both = set(self.horizontal) & set(self.vertical)
@@ -184,6 +192,10 @@ class SiglSpec:
             raise ValueError(f"categories {sorted(both)} cannot be both horizontal and vertical")
         if not self.horizontal and not self.vertical:
             raise ValueError("SIGL needs at least one category")
+        if self.region not in REGIONS:
+            raise ValueError(f"SIGL region must be one of {', '.join(REGIONS)}, got {self.region!r}")
+        if self.window < 2 or self.stride < 1:
+            raise ValueError(f"SIGL window must be >= 2 and stride >= 1, got {self.window}, {self.stride}")
 
     @property
     def categories(self) -> tuple[int, ...]:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -33,9 +33,12 @@ from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
 from geoprep.train.objective import LossWeights, objective
 from geoprep.train.runlog import read_jsonl, write_jsonl
-from geoprep.train.sigl import SiglSpec
+from geoprep.train.sigl import REGIONS, SiglSpec
+from geoprep.train.sigl_window import PUBLISHED_WEIGHTS, STRIDE, WINDOW
 from geoprep.train.sources import BatchSource
 
+DEFAULT_REGION = "window"
+"""``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every"})
 """Config fields a resumed run may change; any other difference is refused."""
 
@@ -44,9 +47,14 @@ RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_ever
 class TrainConfig:
     """Everything that defines a run (written to ``config.json``).
 
-    mode: ``stereo`` or ``mono``. sigl: SIGL on/off. horizontal / vertical: category names
-    (of ``category_map``) regularised by L_HP / L_VP. category_weights: name -> weight
-    (default 1). min_disp, max_disp, init_disp: the network's disparity range and its
+    mode: ``stereo`` or ``mono``. sigl: SIGL on/off. sigl_region: ``window`` (the
+    authors' published std ratios in sigl_window x sigl_window windows at stride
+    sigl_stride, :mod:`geoprep.train.sigl_window`) or ``category`` (one variance per
+    category region, the paper's Eqs. 3-4, :mod:`geoprep.train.sigl`). horizontal /
+    vertical: category names (of ``category_map``, the map the masks were made with)
+    regularised by L_HP / L_VP. category_weights: name -> weight (others 1); None takes
+    the form's default (window: the published flat 1, construction 0.5, vehicle 0.5;
+    category: all 1), resolved when the config is made. min_disp, max_disp, init_disp: the network's disparity range and its
     untrained output (fractions of width, see :class:`DepthNet`). sigl_weight: SIGL's
     overall weight; sigl_max_depth: SIGL's depth clamp (m); sigl_scale_invariant: each
     region's term divided by its mean squared depth (False: the paper's m^2, see
@@ -58,9 +66,12 @@ class TrainConfig:
 
     mode: str = "stereo"
     sigl: bool = True
+    sigl_region: str = DEFAULT_REGION
+    sigl_window: int = WINDOW
+    sigl_stride: int = STRIDE
     horizontal: tuple[str, ...] = ("flat",)
     vertical: tuple[str, ...] = ("vehicle", "construction")
-    category_weights: dict[str, float] = field(default_factory=dict)
+    category_weights: dict[str, float] | None = None
     category_map: str = "cityscapes19"
     sigl_weight: float = 0.01
     sigl_max_depth: float = 80.0
@@ -80,6 +91,14 @@ class TrainConfig:
     device: str = "cpu"
     max_steps: int | None = None
     checkpoint_every: int = 200
+
+    def __post_init__(self) -> None:
+        if self.sigl_region not in REGIONS:
+            raise GeoprepError(f"sigl_region must be one of {', '.join(REGIONS)}, got {self.sigl_region!r}")
+        if self.category_weights is None:
+            defaults = PUBLISHED_WEIGHTS if self.sigl_region == "window" else {}
+            chosen = (*self.horizontal, *self.vertical)
+            object.__setattr__(self, "category_weights", {n: w for n, w in defaults.items() if n in chosen})
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
@@ -108,7 +127,8 @@ class TrainConfig:
             return SiglSpec(horizontal=tuple(names.index(n) for n in self.horizontal),
                             vertical=tuple(names.index(n) for n in self.vertical),
                             weights={names.index(n): float(w) for n, w in self.category_weights.items()},
-                            min_pixels=self.min_region_pixels, scale_invariant=self.sigl_scale_invariant)
+                            min_pixels=self.min_region_pixels, scale_invariant=self.sigl_scale_invariant,
+                            region=self.sigl_region, window=self.sigl_window, stride=self.sigl_stride)
         except ValueError as exc:
             raise GeoprepError(str(exc)) from exc
 
