@@ -39,7 +39,7 @@ def test_short_stereo_sigl_run_lowers_the_loss_and_writes_every_artefact(tmp_pat
     assert [e["epoch"] for e in epochs] == [0, 1, 2] and [s["step"] for s in steps] == list(range(1, 13))
     # the data term falls (from the untrained init_disp guess, 31 m here: 12 steps take ~9 %)
     assert epochs[-1]["photometric"] < 0.95 * epochs[0]["photometric"]
-    assert {"photometric", "lr_consistency", "smoothness", "sigl", "sigl/0", "sigl/3", "samples_per_s"} <= set(steps[0])
+    assert {"photometric", "lr_consistency", "smoothness", "sigl", "sigl/flat", "sigl/construction", "samples_per_s"} <= set(steps[0])
     assert 0 < epochs[-1]["val/abs_rel"] and "val/a1" in epochs[-1]
     assert TrainConfig.from_json((out / "config.json").read_text()) == config(epochs=3)
     for name in ("last.pt", "epoch_001.pt", "epoch_003.pt"):
@@ -100,7 +100,7 @@ def test_bad_runs_and_batches_are_clear_errors(tmp_path, data):
     no_mask = {k: v for k, v in data.items() if k != "mask"}
     with pytest.raises(GeoprepError, match="lacks mask"):
         train(config(), MemoryBatches(no_mask, 4), tmp_path / "nomask", progress=False)
-    with pytest.raises(GeoprepError, match="unknown categories"):
+    with pytest.raises(GeoprepError, match="has no category buildings"):
         train(config(vertical=("buildings",)), source, tmp_path / "cats", progress=False)
     with pytest.raises(GeoprepError, match="config says"):
         train(config(height=96), source, tmp_path / "size", progress=False)

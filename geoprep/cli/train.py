@@ -74,12 +74,17 @@ def train(
              "image. See docs/sigl.md.")] = SiglRegion.window,
     sigl_window: Annotated[int, typer.Option(min=2, help="Window size (pixels) of --sigl-region window.")] = 8,
     sigl_stride: Annotated[int, typer.Option(min=1, help="Window stride (pixels) of --sigl-region window.")] = 4,
-    categories: Annotated[str, typer.Option(
-        help="Comma-separated categories SIGL regularises (cityscapes19 names: flat, human, "
-             "vehicle, construction, object, nature, sky).")] = "flat,vehicle,construction",
-    horizontal: Annotated[str, typer.Option(
+    categories: Annotated[str | None, typer.Option(
+        help="Comma-separated categories SIGL regularises, names of the category map the masks "
+             "were made with (the shards' manifest records it; cityscapes19: flat, human, vehicle, "
+             "construction, object, nature, sky; ade20k: floor, ceiling, wall, window, door, "
+             "building, chair, cabinet, desk, table). Default: the map's published set "
+             "(cityscapes: flat, vehicle, construction; ade20k: all ten).",
+        show_default=False)] = None,
+    horizontal: Annotated[str | None, typer.Option(
         help="Which of --categories get L_HP (horizontal plane, Eq. 3); the rest get L_VP "
-             "(vertical plane, Eq. 4).")] = "flat",
+             "(vertical plane, Eq. 4). Default: the map's horizontal ones (cityscapes: flat; "
+             "ade20k: floor, ceiling, table, desk).", show_default=False)] = None,
     category_weight: Annotated[list[str] | None, typer.Option(
         "--category-weight", metavar="NAME=W", help="Per-category SIGL weight, repeatable. "
         "Default: window form the published flat=1, construction=0.5, vehicle=0.5 (others 1); "
@@ -122,21 +127,25 @@ def train(
 
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
-    from geoprep.stages.train import run_train
+    from geoprep.segment.categories import category_map
+    from geoprep.stages.train import masks_map, run_train
     from geoprep.train.trainer import TrainConfig
 
-    chosen = _names(categories)
-    flat = _names(horizontal)
+    root = _shards(shards, workdir)
+    names = masks_map(root)
+    chosen = _names(categories) if categories is not None else None
+    flat = _names(horizontal) if horizontal is not None else category_map(names).horizontal
     config = TrainConfig(
-        mode=mode.value, sigl=sigl, horizontal=tuple(c for c in chosen if c in flat),
-        vertical=tuple(c for c in chosen if c not in flat),
+        mode=mode.value, sigl=sigl, category_map=names,
+        horizontal=None if chosen is None else tuple(c for c in chosen if c in flat),
+        vertical=None if chosen is None else tuple(c for c in chosen if c not in flat),
         category_weights=_weights(category_weight) if category_weight else None,
         sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
-    summary = run_train(_shards(shards, workdir), config, run, resume=resume, workers=workers,
+    summary = run_train(root, config, run, resume=resume, workers=workers,
                         progress=not quiet)
     typer.echo("\n".join(summary.lines()))
 

@@ -20,13 +20,18 @@ class CategoryMap:
     Attributes:
         name: its key in the schema. categories: category names; a mask pixel holds the
         index. class_names: model class names by id. lut: (256,) uint8 class id ->
-        category index, ``VOID`` for unmapped ids.
+        category index, ``VOID`` for unmapped ids. horizontal, vertical: the categories
+        SIGL regularises by default with L_HP / L_VP; sigl_weights: the window form's
+        default per-category weights (others 1).
     """
 
     name: str
     categories: tuple[str, ...]
     class_names: tuple[str, ...]
     lut: np.ndarray
+    horizontal: tuple[str, ...] = ()
+    vertical: tuple[str, ...] = ()
+    sigl_weights: tuple[tuple[str, float], ...] = ()
 
     @property
     def num_classes(self) -> int:
@@ -62,5 +67,12 @@ def category_map(name: str) -> CategoryMap:
         if c["category"] is not None:
             lut[c["id"]] = categories.index(c["category"])
     lut.setflags(write=False)
+    sigl = entry.get("sigl", {})
+    horizontal, vertical = tuple(sigl.get("horizontal", ())), tuple(sigl.get("vertical", ()))
+    weights = tuple(sorted((str(k), float(v)) for k, v in sigl.get("weights", {}).items()))
+    unknown = sorted(set(horizontal + vertical + tuple(k for k, _ in weights)) - set(categories))
+    if unknown:
+        raise GeoprepError(f"category map {name!r}: SIGL defaults name unknown categories {unknown}")
     return CategoryMap(name=name, categories=categories,
-                       class_names=tuple(c["name"] for c in classes), lut=lut)
+                       class_names=tuple(c["name"] for c in classes), lut=lut,
+                       horizontal=horizontal, vertical=vertical, sigl_weights=weights)

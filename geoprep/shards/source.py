@@ -92,6 +92,16 @@ def read_manifest_at(fs: pafs.FileSystem, root: str, name: str) -> dict[str, Any
     return parse_manifest(text, where)
 
 
+def shards_category_map(root: Location) -> str | None:
+    """The category map the shards' masks were made with (the manifest's
+    ``provenance.category_map``), None where it records none.
+
+    Raises:
+        GeoprepError: as :func:`read_manifest_at`.
+    """
+    return read_manifest_at(*filesystem(root))["provenance"].get("category_map")
+
+
 def _wanted(names: Sequence[str], split: str | Sequence[str] | None, where: str) -> list[str]:
     if split is None:
         return sorted(names)

@@ -21,6 +21,7 @@ from geoprep.evaluate.table import format_table
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
+from geoprep.shards.source import shards_category_map
 from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_checkpoint
 from geoprep.train.figures import qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
@@ -96,13 +97,19 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
         results = {cap: aggregate(rows) for cap, rows in per_cap.items()}
     except ValueError as exc:
         raise GeoprepError(f"split {split!r}: {exc}", shards) from exc
-    names = category_map(config.category_map).categories
+    map_name = shards_category_map(shards) or config.category_map
+    names = category_map(map_name).categories
+    strange = sorted(c for r in results.values() for c in r.categories if c >= len(names))
+    if strange:
+        raise GeoprepError(f"masks hold category ids {strange[:5]} beyond category map {map_name} "
+                           f"({len(names)} categories)", shards)
     name = f"{config.mode}{'+SIGL' if config.sigl else ''}"
     tables = []
     for cap, result in results.items():
         rows = [(name, "/", result.metrics)] + [("", names[c], m) for c, m in result.categories.items()]
         tables.append(format_table(rows, cap))
     report = {"checkpoint": str(checkpoint), "split": split, "crop": crop, "median_scaling": scaling,
+              "category_map": map_name,
               "config": json.loads(config.to_json()),
               "caps": {f"{cap:g}": {**asdict(r), "categories": {names[c]: m for c, m in r.categories.items()},
                                     "category_images": {names[c]: n for c, n in r.category_images.items()}}

@@ -4,22 +4,27 @@ segmentation model and no segmentation error."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
 
 from geoprep.errors import GeoprepError
-from geoprep.io.atomic import atomic_write_bytes
+from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.segment.categories import category_map
 from geoprep.stages.gravity import run_gravity
-from geoprep.stages.segment import mask_path
+from geoprep.stages.segment import MASK_DIR, mask_path
 from geoprep.stages.synth import run_synth
 
 
 def write_truth_masks(raw: Path, workdir: Path, drive: str, frames: int) -> None:
     """Write ``<workdir>/masks/<drive>/image_0X/<frame>.png`` (cameras 2 and 3) from the
-    Cityscapes train-id labels in ``<raw>/truth/<drive>/labels_0X/``."""
+    Cityscapes train-id labels in ``<raw>/truth/<drive>/labels_0X/``, and record the map
+    in ``<workdir>/masks/options.json`` (as ``geoprep segment`` does; build-shards copies it
+    into the manifest)."""
     mapping = category_map("cityscapes19")
+    atomic_write_text(workdir / MASK_DIR / "options.json", json.dumps(
+        {"model_sha256": None, "category_map": mapping.name, "oracle": "truth labels"}, indent=2) + "\n")
     for camera in (2, 3):
         for frame in range(frames):
             source = raw / "truth" / drive / f"labels_0{camera}" / f"{frame:010d}.png"

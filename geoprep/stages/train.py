@@ -8,7 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.source import filesystem, read_manifest_at
+from geoprep.segment.categories import category_map
+from geoprep.shards.source import filesystem, read_manifest_at, shards_category_map
 from geoprep.train.checkpoint import last_checkpoint, load_checkpoint
 from geoprep.train.shard_batches import ShardBatches
 from geoprep.train.trainer import TrainConfig, train
@@ -37,6 +38,24 @@ class TrainSummary:
                 f"loss_curve.png{', qualitative/' if self.validated else ''})"]
 
 
+def masks_map(root: Path, default: str = "cityscapes19") -> str:
+    """The shards' category map, ``default`` where the manifest records none or cannot be
+    read (training then reports the manifest's own error)."""
+    try:
+        return shards_category_map(root) or default
+    except GeoprepError:
+        return default
+
+
+def check_category_map(root: Path, config: TrainConfig) -> None:
+    """Refuse a SIGL config whose category map is not the one the shards' masks were made with."""
+    made_with = shards_category_map(root)
+    if config.sigl and made_with is not None and made_with != config.category_map:
+        raise GeoprepError(f"the masks were made with category map {made_with} (manifest.json), the "
+                           f"run names {config.category_map}; name categories of {made_with}: "
+                           f"{', '.join(category_map(made_with).categories)}", root / "manifest.json")
+
+
 def validation_batches(root: Path, batch_size: int, split: str = "val") -> list[dict] | None:
     """The first :data:`VAL_BATCHES` batches of ``split`` in stored order, or None when
     the shards have no such split."""
@@ -56,10 +75,11 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
     """Train ``config`` on ``shards`` (a shards root) into run folder ``out``.
 
     Raises:
-        GeoprepError: shards of another schema version or without the mode's images, a
-            train split without a full batch, or as :func:`geoprep.train.trainer.train`.
+        GeoprepError: shards of another schema version or without the mode's images,
+            masks of another category map than the config's, a train split without a full batch, or as :func:`geoprep.train.trainer.train`.
     """
     started = time.perf_counter()
+    check_category_map(shards, config)
     source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers)
     if source.mode not in (config.mode, "both"):
         raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "

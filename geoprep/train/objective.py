@@ -44,16 +44,22 @@ class LossWeights:
     """lr: left-right consistency (Godard et al.: 1); smoothness: edge-aware smoothness of
     mean-normalised disparity (monodepth2: 1e-3); sigl: SIGL's overall weight (its terms
     are dimensionless when scale-invariant, else m^2; per-category weights are in :class:`SiglSpec`); sigl_max_depth: depth clamp
-    (m) of the points SIGL sees."""
+    (m) of the points SIGL sees; photometric_at_scale: view synthesis at each output's own
+    size (Godard et al. 2017) instead of at the input size (monodepth2)."""
 
     lr: float = 1.0
     smoothness: float = 1e-3
     sigl: float = 0.01
     sigl_max_depth: float = 80.0
+    photometric_at_scale: bool = False
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return x if tuple(x.shape[-2:]) == size else F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+def _area(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    return F.interpolate(x, size=size, mode="area")
 
 
 def _downsample_labels(mask: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -92,14 +98,25 @@ def scale_weight(spec: SiglSpec, scale: int, scales: int) -> float:
     return 0.5 ** scale if spec.region == "window" else 1.0 / scales
 
 
-def _view_synthesis(disparity: torch.Tensor, batch: dict[str, torch.Tensor], mono: bool) -> dict[str, torch.Tensor]:
-    """Photometric (and, for stereo, LR) terms of one scale's disparity upsampled to the input."""
-    image = batch["image"]
-    up = _resize(disparity, tuple(image.shape[-2:]))
+def _view_synthesis(disparity: torch.Tensor, batch: dict[str, torch.Tensor], mono: bool,
+                    at_scale: bool) -> dict[str, torch.Tensor]:
+    """Photometric (and, for stereo, LR) terms of one scale's disparity: upsampled to the
+    input (monodepth2), or with the images area-downsampled to the disparity's size
+    (``at_scale``, Godard et al. 2017: a coarse scale sees a large disparity error as a
+    small shift, so its photometric gradient reaches further)."""
+    image, K = batch["image"], batch["K"]
+    size = tuple(image.shape[-2:])
+    if at_scale and tuple(disparity.shape[-2:]) != size:
+        scaled = tuple(disparity.shape[-2:])
+        K = scale_intrinsics(K, size, scaled)
+        batch = {k: _area(v, scaled) if k.startswith("image") else v for k, v in batch.items()}
+        image, up = batch["image"], disparity
+    else:
+        up = _resize(disparity, size)
     if mono:
-        depth = disparity_to_depth(up, batch["K"], batch["baseline_m"])
+        depth = disparity_to_depth(up, K, batch["baseline_m"])
         sources = [batch["image_prev"], batch["image_next"]]
-        warped = [reproject(src, depth, batch["K"], batch[key])
+        warped = [reproject(src, depth, K, batch[key])
                   for src, key in zip(sources, ("T_prev_cur", "T_next_cur"))]
         error, mask = min_reprojection_error(image, warped, sources)
         return {"photometric": error.mean(), "automask": mask.float().mean().detach()}
@@ -128,7 +145,7 @@ def objective(disparities: list[torch.Tensor], batch: dict[str, torch.Tensor], w
     mono = disparities[0].shape[1] == 1
     sums: dict[str, torch.Tensor] = {}
     for s, disp in enumerate(disparities):
-        terms = _view_synthesis(disp, batch, mono)
+        terms = _view_synthesis(disp, batch, mono, weights.photometric_at_scale)
         size = tuple(disp.shape[-2:])
         smooth = edge_aware_smoothness(disp[:, :1], _resize(batch["image"], size))
         if not mono:

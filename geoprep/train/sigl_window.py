@@ -34,8 +34,9 @@ Deviations from the published code, on purpose:
   window grid with TensorFlow's nearest resize, which drifts towards the window's start
   by up to 3 pixels at the far edge).
 
-Weights (published): flat 1.0, construction 0.5, vehicle 0.5, every other category 1.0;
-scale s weighs 0.5^s (see :mod:`geoprep.train.objective`).
+Weights (published): flat 1.0, construction 0.5, vehicle 0.5, every other category 1.0
+(each map's defaults are in ``schemas/category_maps.json``); scale s weighs 0.5^s (see
+:mod:`geoprep.train.objective`).
 """
 
 from __future__ import annotations
@@ -53,8 +54,6 @@ WINDOW = 8
 """Published window size K (pixels)."""
 STRIDE = 4
 """Published window stride (pixels)."""
-PUBLISHED_WEIGHTS = {"flat": 1.0, "construction": 0.5, "vehicle": 0.5}
-"""The published code's per-category weights (others 1.0)."""
 _COS_SIN_4 = torch.tensor([[1.0, 0.0], [math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0],
                            [-math.sqrt(0.5), math.sqrt(0.5)]])
 """(4, 2) exact (cos, sin) of 0, 45, 90, 135 degrees."""

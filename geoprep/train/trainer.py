@@ -34,7 +34,7 @@ from geoprep.train.model import DepthNet
 from geoprep.train.objective import LossWeights, objective
 from geoprep.train.runlog import read_jsonl, write_jsonl
 from geoprep.train.sigl import REGIONS, SiglSpec
-from geoprep.train.sigl_window import PUBLISHED_WEIGHTS, STRIDE, WINDOW
+from geoprep.train.sigl_window import STRIDE, WINDOW
 from geoprep.train.sources import BatchSource
 
 DEFAULT_REGION = "window"
@@ -51,10 +51,12 @@ class TrainConfig:
     authors' published std ratios in sigl_window x sigl_window windows at stride
     sigl_stride, :mod:`geoprep.train.sigl_window`) or ``category`` (one variance per
     category region, the paper's Eqs. 3-4, :mod:`geoprep.train.sigl`). horizontal /
-    vertical: category names (of ``category_map``, the map the masks were made with)
-    regularised by L_HP / L_VP. category_weights: name -> weight (others 1); None takes
-    the form's default (window: the published flat 1, construction 0.5, vehicle 0.5;
-    category: all 1), resolved when the config is made. min_disp, max_disp, init_disp: the network's disparity range and its
+    vertical: category names (of ``category_map``, the map the masks were made with: the
+    shards' manifest records it) regularised by L_HP / L_VP; both None take the map's
+    defaults (``schemas/category_maps.json``: cityscapes flat / vehicle, construction).
+    category_weights: name -> weight (others 1); None takes the form's default (window:
+    the map's published weights, e.g. flat 1, construction 0.5, vehicle 0.5; category: all
+    1). Defaults are resolved when the config is made, so config.json holds them. min_disp, max_disp, init_disp: the network's disparity range and its
     untrained output (fractions of width, see :class:`DepthNet`). sigl_weight: SIGL's
     overall weight; sigl_max_depth: SIGL's depth clamp (m); sigl_scale_invariant: each
     region's term divided by its mean squared depth (False: the paper's m^2, see
@@ -69,8 +71,8 @@ class TrainConfig:
     sigl_region: str = DEFAULT_REGION
     sigl_window: int = WINDOW
     sigl_stride: int = STRIDE
-    horizontal: tuple[str, ...] = ("flat",)
-    vertical: tuple[str, ...] = ("vehicle", "construction")
+    horizontal: tuple[str, ...] | None = None
+    vertical: tuple[str, ...] | None = None
     category_weights: dict[str, float] | None = None
     category_map: str = "cityscapes19"
     sigl_weight: float = 0.01
@@ -79,6 +81,7 @@ class TrainConfig:
     min_region_pixels: int = 256
     lr_weight: float = 1.0
     smoothness_weight: float = 1e-3
+    photometric_at_scale: bool = False
     min_disp: float = 0.001
     max_disp: float = 0.3
     init_disp: float = 0.01
@@ -95,8 +98,14 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.sigl_region not in REGIONS:
             raise GeoprepError(f"sigl_region must be one of {', '.join(REGIONS)}, got {self.sigl_region!r}")
+        names = category_map(self.category_map)
+        if self.horizontal is None and self.vertical is None:
+            object.__setattr__(self, "horizontal", names.horizontal)
+            object.__setattr__(self, "vertical", names.vertical)
+        for key in ("horizontal", "vertical"):
+            object.__setattr__(self, key, tuple(getattr(self, key) or ()))
         if self.category_weights is None:
-            defaults = PUBLISHED_WEIGHTS if self.sigl_region == "window" else {}
+            defaults = dict(names.sigl_weights) if self.sigl_region == "window" else {}
             chosen = (*self.horizontal, *self.vertical)
             object.__setattr__(self, "category_weights", {n: w for n, w in defaults.items() if n in chosen})
 
@@ -122,7 +131,8 @@ class TrainConfig:
         names = category_map(self.category_map).categories
         unknown = [n for n in (*self.horizontal, *self.vertical, *self.category_weights) if n not in names]
         if unknown:
-            raise GeoprepError(f"unknown categories {unknown}; {self.category_map} has {', '.join(names)}")
+            raise GeoprepError(f"category map {self.category_map} (the masks' map) has no category "
+                               f"{', '.join(unknown)}; its categories: {', '.join(names)}")
         try:
             return SiglSpec(horizontal=tuple(names.index(n) for n in self.horizontal),
                             vertical=tuple(names.index(n) for n in self.vertical),
@@ -134,7 +144,7 @@ class TrainConfig:
 
     def loss_weights(self) -> LossWeights:
         return LossWeights(lr=self.lr_weight, smoothness=self.smoothness_weight, sigl=self.sigl_weight,
-                           sigl_max_depth=self.sigl_max_depth)
+                           sigl_max_depth=self.sigl_max_depth, photometric_at_scale=self.photometric_at_scale)
 
 
 @dataclass(frozen=True)
@@ -145,6 +155,15 @@ class TrainResult:
     steps: int
     last_loss: float
     checkpoint: Path
+
+
+def named_terms(terms: dict[str, torch.Tensor], names: tuple[str, ...]) -> dict[str, float]:
+    """Loss terms as logged: ``sigl/<id>`` renamed ``sigl/<name>`` by the category map's names."""
+    out = {}
+    for key, value in terms.items():
+        head, _, tail = key.partition("/")
+        out[f"sigl/{names[int(tail)]}" if head == "sigl" and tail.isdigit() else key] = value.item()
+    return out
 
 
 def build_model(config: TrainConfig) -> DepthNet:
@@ -223,6 +242,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         raise GeoprepError("the training source has no batches (fewer samples than --batch-size?)")
     device = _device(config.device)
     spec, weights = config.sigl_spec(), config.loss_weights()
+    names = category_map(config.category_map).categories
     model = build_model(config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     epoch0, batch0, step = 0, 0, 0
@@ -278,7 +298,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             step += 1
             rate = batch["image"].shape[0] / (time.perf_counter() - tic)
             steps_log.append({"step": step, "epoch": epoch, "batch": position,
-                              **{k: v.item() for k, v in terms.items()}, "samples_per_s": rate})
+                              **named_terms(terms, names), "samples_per_s": rate})
             bar.update(1)
             bar.set_postfix(loss=f"{steps_log[-1]['total']:.4f}", samples_s=f"{rate:.1f}")
             if step % config.checkpoint_every == 0:
