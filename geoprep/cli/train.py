@@ -30,6 +30,12 @@ class SiglRegion(str, Enum):
     category = "category"
 
 
+class PrecisionChoice(str, Enum):
+    fp32 = "fp32"
+    bf16 = "bf16"
+    fp16 = "fp16"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -104,7 +110,13 @@ def train(
     height: Annotated[int, typer.Option(min=64, help="Input height; the shards' image size.")] = 192,
     width: Annotated[int, typer.Option(min=64, help="Input width; the shards' image size.")] = 640,
     lr: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
-    device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
+    device: Annotated[DeviceChoice, typer.Option(
+        help="cpu, or cuda (cuda:LOCAL_RANK under torchrun: `torchrun --nproc_per_node N -m "
+             "geoprep.cli train ...` trains with DistributedDataParallel, --batch-size per GPU).")
+    ] = DeviceChoice.cpu,
+    precision: Annotated[PrecisionChoice, typer.Option(
+        help="fp32; bf16 or fp16 run the network under autocast (losses stay fp32; fp16 "
+             "with loss scaling).")] = PrecisionChoice.fp32,
     workers: Annotated[int, typer.Option(min=0, help="DataLoader worker processes.")] = 0,
     out: Annotated[Path | None, typer.Option(
         help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
@@ -143,7 +155,8 @@ def train(
         sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
-        batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value)
+        batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
+        precision=precision.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
     summary = run_train(root, config, run, resume=resume, workers=workers,
                         progress=not quiet)

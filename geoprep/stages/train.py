@@ -80,7 +80,8 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
     """
     started = time.perf_counter()
     check_category_map(shards, config)
-    source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers)
+    source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers,
+                          device=config.device)
     if source.mode not in (config.mode, "both"):
         raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "
                            f"{config.mode} needs --mode {config.mode} or both", shards)

@@ -24,7 +24,8 @@ def training_batch(batch: dict[str, Any]) -> dict[str, torch.Tensor]:
     ``stereo_side``; ``depth`` (B, Hd, Wd) native-size ground truth passes through."""
     out = {k: batch[k].float() / 255.0 for k in IMAGE_KEYS if k in batch}
     out.update({k: batch[k] for k in PASSED if k in batch})
-    out["stereo_side"] = torch.tensor([SIDE_SIGN[s] for s in batch["side"]], dtype=torch.float32)
+    out["stereo_side"] = torch.tensor([SIDE_SIGN[s] for s in batch["side"]], dtype=torch.float32,
+                                      device=out["image"].device)
     return out
 
 
@@ -36,6 +37,9 @@ class ShardBatches:
         split: manifest split, e.g. ``train``.
         batch_size, seed, num_workers, shuffle: as :class:`ShardDataset` (drop_last on, so
             every step has ``batch_size`` samples).
+        device: where the batches go. For CUDA the loader pins its (uint8) batches and
+            they are copied non-blocking, then converted to float on the device (a quarter
+            of the bytes of float images cross the bus).
 
     Raises:
         GeoprepError: as :class:`ShardDataset` (no manifest, wrong schema version, unknown
@@ -43,7 +47,8 @@ class ShardBatches:
     """
 
     def __init__(self, root: str | Path, split: str, batch_size: int, seed: int = 0, num_workers: int = 0,
-                 shuffle: bool = True, drop_last: bool = True):
+                 shuffle: bool = True, drop_last: bool = True, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
         self.dataset = ShardDataset(root, split, batch_size=batch_size, num_workers=num_workers,
                                     shuffle=shuffle, seed=seed, depth="dense", drop_last=drop_last)
         if len(self.dataset) == 0:
@@ -59,5 +64,10 @@ class ShardBatches:
         return len(self.dataset)
 
     def batches(self, epoch: int, start: int = 0) -> Iterator[dict[str, torch.Tensor]]:
-        for batch in self.dataset.batches(epoch, start):
-            yield training_batch(batch)
+        if self.device.type == "cpu":
+            for batch in self.dataset.batches(epoch, start):
+                yield training_batch(batch)
+            return
+        for batch in self.dataset.batches(epoch, start, pin_memory=True):
+            yield training_batch({k: v.to(self.device, non_blocking=True) if isinstance(v, torch.Tensor) else v
+                                  for k, v in batch.items()})

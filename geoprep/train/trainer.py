@@ -28,6 +28,7 @@ from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
 from geoprep.train.checkpoint import last_checkpoint, load_checkpoint, save_checkpoint
+from geoprep.train.distributed import autocast, barrier, grad_scaler, mean_over_ranks, placement, wrap
 from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
@@ -39,7 +40,7 @@ from geoprep.train.sources import BatchSource
 
 DEFAULT_REGION = "window"
 """``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
-RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every"})
+RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every"})
 """Config fields a resumed run may change; any other difference is refused."""
 
 
@@ -62,7 +63,8 @@ class TrainConfig:
     region's term divided by its mean squared depth (False: the paper's m^2, see
     :mod:`geoprep.train.sigl`). min_region_pixels: smallest
     region at the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
-    regularisers. height, width: the input size the source must deliver. max_steps: stop
+    regularisers. device: ``cpu`` or ``cuda``; precision: ``fp32``, ``bf16`` or ``fp16``
+    (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). checkpoint_every: steps.
     """
 
@@ -92,6 +94,7 @@ class TrainConfig:
     lr: float = 1e-4
     seed: int = 0
     device: str = "cpu"
+    precision: str = "fp32"
     max_steps: int | None = None
     checkpoint_every: int = 200
 
@@ -181,14 +184,6 @@ def _check_resumable(saved: TrainConfig, config: TrainConfig, path: Path) -> Non
                            + ", ".join(f"{k}={a[k]!r}" for k in changed) + ")", path)
 
 
-def _device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise GeoprepError("--device cuda: CUDA is not available here")
-    if name not in ("cpu", "cuda"):
-        raise GeoprepError(f"device must be cpu or cuda, got {name!r}")
-    return torch.device(name)
-
-
 def validation_metrics(model: DepthNet, batches: list[dict[str, torch.Tensor]], mono: bool,
                        device: torch.device) -> dict[str, float]:
     """Mean Table 1 metrics over batches holding ``depth`` (native-size ground truth; no
@@ -240,11 +235,14 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
     ckpt_dir = last.parent
     if len(source) == 0:
         raise GeoprepError("the training source has no batches (fewer samples than --batch-size?)")
-    device = _device(config.device)
+    where = placement(config.device)
+    device = where.device
     spec, weights = config.sigl_spec(), config.loss_weights()
     names = category_map(config.category_map).categories
     model = build_model(config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    scaler = grad_scaler(where, config.precision)
+    forward_context = autocast(where, config.precision)
     epoch0, batch0, step = 0, 0, 0
     steps_log: list[dict[str, Any]] = []
     epochs_log: list[dict[str, Any]] = []
@@ -253,24 +251,33 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         _check_resumable(TrainConfig.from_json(state["config"]), config, last)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
+        if "scaler" in state:
+            scaler.load_state_dict(state["scaler"])
         torch.set_rng_state(state["rng"].cpu())
         epoch0, batch0, step = int(state["epoch"]), int(state["batch"]), int(state["step"])
         steps_log = [r for r in read_jsonl(out / "steps.jsonl") if r["step"] <= step]
         epochs_log = [r for r in read_jsonl(out / "epochs.jsonl") if r["epoch"] < epoch0]
     elif last.exists():
         raise GeoprepError("a run is already here; pass --resume to continue it or choose another --out", out)
-    atomic_write_text(out / "config.json", config.to_json())
+    barrier(where)  # every rank has checked the folder before rank 0 writes to it
+    if where.main:
+        atomic_write_text(out / "config.json", config.to_json())
+    net = wrap(model, where)
 
     def checkpoint(epoch: int, batch: int, *extra: Path) -> None:
+        if not where.main:
+            return
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(),
                  "epoch": epoch, "batch": batch, "step": step, "config": config.to_json()}
+        if scaler.is_enabled():
+            state["scaler"] = scaler.state_dict()
         for path in (last, *extra):
             save_checkpoint(path, state)
         write_jsonl(out / "steps.jsonl", steps_log)
         write_jsonl(out / "epochs.jsonl", epochs_log)
         _plot(out, steps_log)
 
-    model.train()
+    net.train()
     checked = False
     stopped = False
     epoch, position = epoch0, batch0
@@ -278,7 +285,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         start = batch0 if epoch == epoch0 else 0
         position = start
         bar = tqdm(total=len(source), initial=start, desc=f"epoch {epoch + 1}/{config.epochs}",
-                   disable=not progress, unit="batch", leave=False)
+                   disable=not progress or not where.main, unit="batch", leave=False)
         for position, batch in enumerate(source.batches(epoch, start), start):
             if config.max_steps is not None and step >= config.max_steps:
                 stopped = True
@@ -291,14 +298,18 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
                 checked = True
             tic = time.perf_counter()
             batch = to_device(batch, device)
-            terms = objective(model(batch["image"]), batch, weights, spec)
+            with forward_context:
+                disparities = net(batch["image"])
+            terms = objective([d.float() for d in disparities], batch, weights, spec)
             optimizer.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            optimizer.step()
+            scaler.scale(terms["total"]).backward()
+            scaler.step(optimizer)
+            scaler.update()
             step += 1
-            rate = batch["image"].shape[0] / (time.perf_counter() - tic)
+            logged = mean_over_ranks(terms, where)
+            rate = batch["image"].shape[0] * where.world / (time.perf_counter() - tic)
             steps_log.append({"step": step, "epoch": epoch, "batch": position,
-                              **named_terms(terms, names), "samples_per_s": rate})
+                              **named_terms(logged, names), "samples_per_s": rate})
             bar.update(1)
             bar.set_postfix(loss=f"{steps_log[-1]['total']:.4f}", samples_s=f"{rate:.1f}")
             if step % config.checkpoint_every == 0:
@@ -313,7 +324,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         for key in this_epoch[0] if this_epoch else ():
             if key not in ("step", "epoch", "batch"):
                 record[key] = float(np.mean([r[key] for r in this_epoch]))
-        if val_batches:
+        if val_batches and where.main:
             record.update({f"val/{k}": v for k, v in
                            validation_metrics(model, val_batches, config.mode == "mono", device).items()})
             write_qualitative(out / "qualitative" / f"epoch_{epoch + 1:03d}.png", model, val_batches[0], device)
@@ -321,5 +332,6 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         checkpoint(epoch + 1, 0, ckpt_dir / f"epoch_{epoch + 1:03d}.pt")
     if stopped or not epochs_log or epochs_log[-1]["step"] != step:
         checkpoint(epoch, position)
+    barrier(where)
     recent = [r["total"] for r in steps_log[-max(len(source), 1):]]
     return TrainResult(steps=step, last_loss=float(np.mean(recent)) if recent else float("nan"), checkpoint=last)
