@@ -13,7 +13,7 @@ from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.segment.categories import category_map
 from geoprep.stages.gravity import run_gravity
-from geoprep.stages.segment import MASK_DIR, mask_path
+from geoprep.workdir import mask_path, masks_options_path
 from geoprep.stages.synth import run_synth
 
 
@@ -23,7 +23,7 @@ def write_truth_masks(raw: Path, workdir: Path, drive: str, frames: int) -> None
     in ``<workdir>/masks/options.json`` (as ``geoprep segment`` does; build-shards copies it
     into the manifest)."""
     mapping = category_map("cityscapes19")
-    atomic_write_text(workdir / MASK_DIR / "options.json", json.dumps(
+    atomic_write_text(masks_options_path(workdir), json.dumps(
         {"model_sha256": None, "category_map": mapping.name, "oracle": "truth labels"}, indent=2) + "\n")
     for camera in (2, 3):
         for frame in range(frames):
