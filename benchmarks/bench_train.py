@@ -1,6 +1,8 @@
 """Training throughput: samples/s with batches streamed from shards (ShardDataset through a
 DataLoader with ``--workers`` workers) against the same batches held in memory, and the
-cost of SIGL per step relative to the baseline losses.
+cost of SIGL per step relative to the baseline losses, and SIGL's share of a whole
+training step in each form (``--sigl-region window`` and ``category``; goal <= 15% at
+320x96).
 
 Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth masks),
 shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
@@ -71,6 +73,40 @@ def loss_ms(config: TrainConfig, batches: list, repeat: int) -> float:
     return 1000 * best
 
 
+SIGL_GOAL = 0.15
+"""SIGL's share of a training step at 320x96 (issue 15)."""
+
+
+def step_ms(config: TrainConfig, batch: dict, repeat: int) -> float:
+    """Best-of-``repeat`` ms of one whole training step on ``batch`` (forward, losses,
+    backward, Adam)."""
+    model = build_model(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    best = float("inf")
+    for _ in range(repeat + 1):  # the first is a warm-up
+        tic = time.perf_counter()
+        terms = objective(model(batch["image"]), batch, weights, spec)
+        optimizer.zero_grad()
+        terms["total"].backward()
+        optimizer.step()
+        best = min(best, time.perf_counter() - tic)
+    return 1000 * best
+
+
+def sigl_region_rows(config: TrainConfig, batch: dict, repeat: int) -> list[str]:
+    """SIGL's cost per training step in each form (``--sigl-region``), against the same
+    step without SIGL, measured alternately in one run."""
+    plain = step_ms(dataclasses.replace(config, sigl=False), batch, repeat)
+    rows = [f"training step without SIGL: {plain:.1f} ms (best of {repeat})"]
+    for region in ("window", "category"):
+        with_sigl = step_ms(dataclasses.replace(config, sigl_region=region, category_weights=None), batch, repeat)
+        share = (with_sigl - plain) / with_sigl
+        rows.append(f"  --sigl-region {region:8s}: {with_sigl:.1f} ms, SIGL {with_sigl - plain:+.1f} ms = "
+                    f"{share:.1%} of the step (goal <= {SIGL_GOAL:.0%}: {'PASS' if share <= SIGL_GOAL else 'FAIL'})")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
@@ -97,6 +133,7 @@ def main() -> None:
         rate_memory = timed_steps(config, memory, args.steps, args.warmup)
         loss_sigl = loss_ms(config, memory, 5)
         loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
+        region_rows = sigl_region_rows(config, memory[0], 5)
     print(f"input {width}x{height}, batch {args.batch_size}, {args.steps} timed steps, "
           f"{args.workers} loader worker(s), torch threads {torch.get_num_threads()}")
     print(f"from memory:  {rate_memory:7.2f} samples/s")
@@ -105,6 +142,7 @@ def main() -> None:
     print(f"losses per step (forward + backward, model excluded, best of 5): baseline {loss_plain:.1f} ms, "
           f"with SIGL {loss_sigl:.1f} ms (SIGL +{loss_sigl - loss_plain:.1f} ms, "
           f"{(loss_sigl - loss_plain) / loss_plain:+.0%})")
+    print("\n".join(region_rows))
 
 
 if __name__ == "__main__":

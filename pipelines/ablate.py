@@ -1,55 +1,79 @@
-"""The paper's Table 4 on synthetic drives: training without SIGL, with SIGL on one
-category at a time, and on flat + vehicle + construction, at equal budgets and seeds,
-each evaluated on a held-out synthetic drive.
+"""Does SIGL help? The paper's Table 4 on synthetic drives, with seeds and intervals.
 
-Chain: ``geoprep synth`` drives (planes dominate: road, buildings, walls, car boxes) ->
-gravity -> masks from the synthetic truth labels (so segmentation errors do not enter)
--> ``build-shards`` (stereo, resized) with drives 1..N-1 as train and drive N as test
--> ``train`` per variant -> evaluation on the test drive's left frames against the
-synthetic DENSE depth truth (``raw/truth/<drive>/depth_02``; Garg crop, cap 80 m, the
-protocol of :mod:`geoprep.evaluate.protocol`); the shards' LiDAR-based evaluation
-(``geoprep evaluate``) is kept in ``ablation.json`` as ``lidar``. Trained runs are reused
-when the script is run again. Writes ``OUT/ablation.md`` and ``OUT/ablation.json``.
+Variants, each trained with several seeds at one budget:
+- ``none``: stereo view synthesis only (Godard-style baseline);
+- ``category``: SIGL on flat + vehicle + construction, one variance per category region
+  (the paper's Eqs. 3-4; ``--sigl-region category``);
+- ``window``: the same categories in the authors' published window form
+  (``--sigl-region window``);
+- then, for the form with the lower mean AbsRel, each single category (Table 4's rows).
+
+Data: ``--drives`` synthetic KITTI drives, each its own street (synth seed 100 + n); the
+last ``--test-drives`` are held out. Masks come from the truth labels (no segmentation
+error). Stereo shards (both sides of every training frame) resized to ``--resize``.
+Evaluation: every left frame of the held-out drives against the synthetic DENSE depth
+truth (``raw/truth/<drive>/depth_02``), Garg crop, cap 80 m, no median scaling (stereo is
+metric). Reference: a constant depth per image equal to the median of its truth (an
+oracle scale); the network must beat it before a prior can matter.
+
+Statistics per variant: mean and sample std over seeds; for every SIGL variant the
+paired difference to ``none`` (same seed: same initialisation and data order) with a
+95% t interval over seeds. Trained runs are reused when the script is run again (runs
+are independent jobs; ``--jobs`` runs them in parallel processes). Writes
+``OUT/ablation.md`` and ``OUT/ablation.json``.
+
 Usage:
-  python pipelines/ablate.py OUT [--drives 3] [--frames 20] [--steps 60] [--size 416x128]
-      [--resize 256x64] [--variants none,flat,vehicle,construction,V+C+F]
+  python pipelines/ablate.py OUT [--drives 8] [--test-drives 2] [--frames 12]
+      [--size 416x128] [--resize 256x64] [--steps 300] [--seeds 0,1,2] [--jobs 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import torch
+from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoprep.evaluate.protocol import EvalOptions, EvalResult, aggregate, evaluate_image  # noqa: E402
-from geoprep.evaluate.table import format_table  # noqa: E402
 from geoprep.io.atomic import atomic_write_text  # noqa: E402
-from geoprep.stages.evaluate import checkpoint_of, load_model, run_evaluate  # noqa: E402
+from geoprep.stages.evaluate import checkpoint_of, load_model  # noqa: E402
 from geoprep.stages.gravity import run_gravity  # noqa: E402
+from geoprep.stages.oracle import write_truth_masks  # noqa: E402
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.stages.synth import run_synth  # noqa: E402
 from geoprep.stages.train import run_train  # noqa: E402
 from geoprep.train.inference import predict_depth  # noqa: E402
 from geoprep.train.shard_batches import ShardBatches, training_batch  # noqa: E402
 from geoprep.train.trainer import TrainConfig  # noqa: E402
-from geoprep.stages.oracle import write_truth_masks  # noqa: E402
 
 VFC = ("flat", "vehicle", "construction")
+METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 
 
-def variant_categories(name: str) -> tuple[str, ...]:
-    """``none`` -> (), ``V+C+F`` -> flat, vehicle, construction, else the one category."""
-    return {"none": (), "V+C+F": VFC}.get(name, (name,))
+def variant_config(name: str, args: argparse.Namespace, seed: int) -> TrainConfig:
+    """``none``, ``category``, ``window`` or ``<form>:<category>`` -> the run's config."""
+    form, _, single = name.partition(":")
+    cats = () if form == "none" else ((single,) if single else VFC)
+    width, height = (int(v) for v in args.resize.split("x"))
+    return TrainConfig(mode="stereo", sigl=bool(cats), sigl_region=form if cats else "window",
+                       horizontal=tuple(c for c in cats if c == "flat"),
+                       vertical=tuple(c for c in cats if c != "flat"), sigl_weight=args.sigl_weight,
+                       min_region_pixels=64, epochs=10**6, max_steps=args.steps, batch_size=args.batch_size,
+                       height=height, width=width, lr=args.lr, seed=seed,
+                       photometric_at_scale=args.photometric_at_scale)
 
 
-def build(out: Path, drives: int, frames: int, size: tuple[int, int], resize: tuple[int, int]) -> Path:
+def build(out: Path, drives: int, test_drives: int, frames: int, size: tuple[int, int],
+          resize: tuple[int, int]) -> Path:
     """Synthetic drives, gravity, truth masks and stereo shards; returns the shards root."""
     raw, work = out / "raw", out / "work"
     names = []
@@ -58,9 +82,9 @@ def build(out: Path, drives: int, frames: int, size: tuple[int, int], resize: tu
         write_truth_masks(raw, work, summary.drive_dir.name, frames)
         names.append(f"{summary.drive_dir.parent.name}/{summary.drive_dir.name}")
     run_gravity(raw, work, progress=False)
-    lines = {split: [f"{d} {f:010d} {s}" for d in chosen for f in range(frames) for s in "lr"]
-             for split, chosen in (("train", names[:-1]), ("test", names[-1:]))}
-    for split, rows in lines.items():
+    chosen = {"train": (names[:-test_drives], "lr"), "test": (names[-test_drives:], "l")}
+    for split, (drive_names, sides) in chosen.items():
+        rows = [f"{d} {f:010d} {s}" for d in drive_names for f in range(frames) for s in sides]
         atomic_write_text(out / f"{split}_files.txt", "\n".join(rows) + "\n")
     run_build_shards(raw, work, ShardOptions(splits=(str(out / "train_files.txt"), str(out / "test_files.txt")),
                                              mode="stereo", resize=resize, workers=1), progress=False)
@@ -70,8 +94,8 @@ def build(out: Path, drives: int, frames: int, size: tuple[int, int], resize: tu
 def dense_truth_result(run: Path | None, shards: Path, truth: Path, split: str = "test") -> EvalResult:
     """The run's checkpoint on ``split`` against the synthetic dense depth truth
     (``truth/<drive>/depth_0X/<frame>.npy``, camera z in m at native size, 0 = sky), Garg
-    crop, cap 80 m, no median scaling (stereo is metric). ``run`` None: the reference of a
-    constant depth per image, the median of its valid truth (an oracle scale)."""
+    crop, cap 80 m, no median scaling. ``run`` None: a constant depth per image, the median
+    of its valid truth (an oracle scale)."""
     model = None if run is None else load_model(checkpoint_of(run), torch.device("cpu"))[0]
     options = EvalOptions(cap=80.0, crop="garg")
     rows = []
@@ -87,58 +111,132 @@ def dense_truth_result(run: Path | None, shards: Path, truth: Path, split: str =
     return aggregate(rows)
 
 
+def run_one(job: tuple[str, int, argparse.Namespace]) -> dict:
+    """Train (or reuse) one variant x seed and score it; runs in a worker process."""
+    name, seed, args = job
+    torch.set_num_threads(args.threads)
+    shards = args.out / "work" / "shards"
+    run = args.out / "runs" / f"{name.replace(':', '-')}-seed{seed}"
+    tic, cpu = time.perf_counter(), time.process_time()
+    if not (run / "checkpoints" / "last.pt").is_file():
+        run_train(shards, variant_config(name, args, seed), run, progress=False)
+    result = dense_truth_result(run, shards, args.out / "raw" / "truth")
+    record = {"variant": name, "seed": seed, "metrics": result.metrics, "images": result.images,
+              "wall_s": time.perf_counter() - tic, "cpu_s": time.process_time() - cpu}
+    print(f"{name} seed {seed}: abs_rel {result.metrics['abs_rel']:.4f} ({record['wall_s']:.0f} s)", flush=True)
+    return record
+
+
+def summarise(records: list[dict], variants: list[str]) -> dict:
+    """Per variant: mean/std over seeds per metric; paired AbsRel difference to none (95% t)."""
+    by = {v: {r["seed"]: r["metrics"] for r in records if r["variant"] == v} for v in variants}
+    out = {}
+    for v in variants:
+        seeds = sorted(by[v])
+        entry = {"seeds": seeds}
+        for m in METRICS:
+            values = np.array([by[v][s][m] for s in seeds])
+            entry[m] = {"mean": float(values.mean()), "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0}
+        paired = [s for s in seeds if s in by.get("none", {})]
+        if v != "none" and len(paired) > 1:
+            diff = np.array([by[v][s]["abs_rel"] - by["none"][s]["abs_rel"] for s in paired])
+            half = stats.t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff))
+            entry["abs_rel_minus_none"] = {"mean": float(diff.mean()), "ci95": [float(diff.mean() - half),
+                                                                                float(diff.mean() + half)],
+                                           "per_seed": [float(d) for d in diff]}
+        out[v] = entry
+    return out
+
+
+def table(summary: dict, constant: EvalResult) -> str:
+    head = ("| variant | AbsRel mean ± std | SqRel | RMSE | RMSE log | δ<1.25 | AbsRel − none (95% CI) |\n"
+            "| --- | --- | --- | --- | --- | --- | --- |")
+    rows = [head]
+    for v, e in summary.items():
+        d = e.get("abs_rel_minus_none")
+        diff = f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]" if d else "-"
+        rows.append(f"| {v} | {e['abs_rel']['mean']:.3f} ± {e['abs_rel']['std']:.3f} | "
+                    f"{e['sq_rel']['mean']:.3f} | {e['rmse']['mean']:.3f} | {e['rmse_log']['mean']:.3f} | "
+                    f"{e['a1']['mean']:.3f} | {diff} |")
+    m = constant.metrics
+    rows.append(f"| constant depth (oracle median) | {m['abs_rel']:.3f} | {m['sq_rel']:.3f} | {m['rmse']:.3f} | "
+                f"{m['rmse_log']:.3f} | {m['a1']:.3f} | - |")
+    return "\n".join(rows)
+
+
+def run_jobs(jobs: list[tuple[str, int, argparse.Namespace]], workers: int, done: list[dict]) -> list[dict]:
+    """Run ``jobs`` (in order, ``workers`` at a time), appending each record to ``done`` and
+    writing ``OUT/runs.jsonl`` as each finishes (a partial ablation survives a stop)."""
+    out = []
+
+    def keep(record: dict) -> None:
+        out.append(record)
+        done.append(record)
+        atomic_write_text(jobs[0][2].out / "runs.jsonl", "".join(json.dumps(r) + "\n" for r in done))
+
+    if workers == 1:
+        for job in jobs:
+            keep(run_one(job))
+        return out
+    with ProcessPoolExecutor(workers) as pool:
+        for record in pool.map(run_one, jobs):
+            keep(record)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path)
-    parser.add_argument("--drives", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=20)
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--drives", type=int, default=8)
+    parser.add_argument("--test-drives", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--size", default="416x128", help="synthetic frame size WxH")
+    parser.add_argument("--resize", default="256x64", help="training size WxH (multiples of 32)")
+    parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--size", default="416x128")
-    parser.add_argument("--resize", default="256x64")
-    parser.add_argument("--sigl-weight", type=float, default=0.01)
     parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--variants", default="none,flat,vehicle,construction,V+C+F")
+    parser.add_argument("--sigl-weight", type=float, default=0.01)
+    parser.add_argument("--photometric-at-scale", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--singles", action=argparse.BooleanOptionalAction, default=True,
+                        help="also the single-category variants of the better form")
+    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    size = tuple(int(v) for v in args.size.split("x"))
-    width, height = (int(v) for v in args.resize.split("x"))
-    started = time.perf_counter()
+    args.out = args.out.resolve()
+    started, cpu0 = time.perf_counter(), time.process_time()
     shards = args.out / "work" / "shards"
     if not (shards / "manifest.json").is_file():
-        shards = build(args.out, args.drives, args.frames, size, (width, height))
-    rows, report = [], {}
-    for variant in args.variants.split(","):
-        cats = variant_categories(variant)
-        config = TrainConfig(mode="stereo", sigl=bool(cats), horizontal=tuple(c for c in cats if c == "flat"),
-                             vertical=tuple(c for c in cats if c != "flat"), sigl_weight=args.sigl_weight,
-                             min_region_pixels=64, epochs=10**6, max_steps=args.steps,
-                             batch_size=args.batch_size, height=height, width=width, lr=args.lr, seed=args.seed)
-        run = args.out / "runs" / variant.replace("+", "")
-        tic = time.perf_counter()
-        if not (run / "checkpoints" / "last.pt").is_file():
-            run_train(shards, config, run, progress=False)
-        trained = time.perf_counter() - tic
-        lidar = run_evaluate(run, shards, split="test", caps=(80.0,), pictures=2, progress=False).results[80.0]
-        result = dense_truth_result(run, shards, args.out / "raw" / "truth")
-        rows.append(("Godard-style stereo" if not cats else "+SIGL", variant if cats else "/", result.metrics))
-        report[variant] = {"metrics": result.metrics, "images": result.images, "lidar": lidar.metrics,
-                           "train_s": trained}
-        print(f"{variant}: abs_rel {result.metrics['abs_rel']:.4f} ({trained:.0f} s)", flush=True)
+        size = tuple(int(v) for v in args.size.split("x"))
+        resize = tuple(int(v) for v in args.resize.split("x"))
+        build(args.out, args.drives, args.test_drives, args.frames, size, resize)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    variants = ["none", "category", "window"]
+    records: list[dict] = []
+    run_jobs([(v, s, args) for s in seeds for v in variants], args.jobs, records)
+    first = summarise(records, variants)
+    better = min(("category", "window"), key=lambda v: first[v]["abs_rel"]["mean"])
+    if args.singles:
+        singles = [f"{better}:{c}" for c in VFC]
+        run_jobs([(v, s, args) for s in seeds for v in singles], args.jobs, records)
+        variants += singles
+    summary = summarise(records, variants)
     constant = dense_truth_result(None, shards, args.out / "raw" / "truth")
-    rows.append(("constant depth", "median Z*", constant.metrics))
-    report["constant"] = {"metrics": constant.metrics, "images": constant.images}
-    minutes = (time.perf_counter() - started) / 60
-    table = format_table(rows, 80.0)
-    note = (f"{args.drives - 1} training drives x {args.frames} frames x 2 sides, test drive {args.drives}; "
-            f"{args.steps} steps of batch {args.batch_size} at {width}x{height}, seed {args.seed}, "
-            f"SIGL weight {args.sigl_weight}; dense synthetic depth truth, Garg crop, cap 80 m; "
-            f"{minutes:.1f} CPU-wall minutes this call, {args.threads} thread(s)")
-    atomic_write_text(args.out / "ablation.md", f"{table}\n\n{note}\n")
-    atomic_write_text(args.out / "ablation.json", json.dumps({"note": note, "variants": report}, indent=2) + "\n")
-    print(table)
+    wall = (time.perf_counter() - started) / 60
+    cpu = (time.process_time() - cpu0 + sum(r["cpu_s"] for r in records if args.jobs > 1)) / 60
+    train_drives = args.drives - args.test_drives
+    note = (f"{train_drives} training drives x {args.frames} frames x 2 sides, {args.test_drives} held-out "
+            f"test drives (left frames: {constant.images} images); {args.steps} steps of batch "
+            f"{args.batch_size} at {args.resize}, lr {args.lr}, SIGL weight {args.sigl_weight}, "
+            f"photometric at each scale: {args.photometric_at_scale}; seeds {args.seeds}; better form: {better}; "
+            f"dense synthetic depth truth, Garg crop, cap 80 m; {wall:.1f} wall minutes, {cpu:.1f} CPU minutes "
+            f"({args.jobs} job(s) x {args.threads} thread(s), load {os.getloadavg()[0]:.1f} at the end)")
+    text = table(summary, constant)
+    atomic_write_text(args.out / "ablation.md", f"{text}\n\n{note}\n")
+    atomic_write_text(args.out / "ablation.json", json.dumps(
+        {"note": note, "better_form": better, "summary": summary, "runs": records,
+         "constant": {"metrics": constant.metrics, "images": constant.images}}, indent=2) + "\n")
+    print(text)
     print(note)
 
 

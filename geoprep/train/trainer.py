@@ -12,6 +12,7 @@ one would have taken, with the same weights after each.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -38,6 +39,8 @@ from geoprep.train.sigl import REGIONS, SiglSpec
 from geoprep.train.sigl_window import STRIDE, WINDOW
 from geoprep.train.sources import BatchSource
 
+LR_SCHEDULES = ("constant", "cosine")
+"""``cosine``: lr * (1 + cos(pi * step / total)) / 2 over the run's total steps."""
 DEFAULT_REGION = "window"
 """``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every"})
@@ -65,7 +68,8 @@ class TrainConfig:
     region at the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
     regularisers. device: ``cpu`` or ``cuda``; precision: ``fp32``, ``bf16`` or ``fp16``
     (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
-    after this many steps in all (a budget; None = all epochs). checkpoint_every: steps.
+    after this many steps in all (a budget; None = all epochs). lr: Adam's learning rate;
+    lr_schedule: ``constant`` or ``cosine`` (to 0 over the run's steps). checkpoint_every: steps.
     """
 
     mode: str = "stereo"
@@ -92,6 +96,7 @@ class TrainConfig:
     height: int = 192
     width: int = 640
     lr: float = 1e-4
+    lr_schedule: str = "constant"
     seed: int = 0
     device: str = "cpu"
     precision: str = "fp32"
@@ -99,6 +104,8 @@ class TrainConfig:
     checkpoint_every: int = 200
 
     def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise GeoprepError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if self.sigl_region not in REGIONS:
             raise GeoprepError(f"sigl_region must be one of {', '.join(REGIONS)}, got {self.sigl_region!r}")
         names = category_map(self.category_map)
@@ -158,6 +165,13 @@ class TrainResult:
     steps: int
     last_loss: float
     checkpoint: Path
+
+
+def learning_rate(config: TrainConfig, step: int, total: int) -> float:
+    """The learning rate of step ``step`` (0-based) of ``total`` under ``config.lr_schedule``."""
+    if config.lr_schedule == "constant" or total <= 0:
+        return config.lr
+    return config.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total))
 
 
 def named_terms(terms: dict[str, torch.Tensor], names: tuple[str, ...]) -> dict[str, float]:
@@ -278,6 +292,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         _plot(out, steps_log)
 
     net.train()
+    total_steps = config.epochs * len(source) if config.max_steps is None else min(
+        config.max_steps, config.epochs * len(source))
     checked = False
     stopped = False
     epoch, position = epoch0, batch0
@@ -297,6 +313,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
                                        f"{(config.height, config.width)}")
                 checked = True
             tic = time.perf_counter()
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(config, step, total_steps)
             batch = to_device(batch, device)
             with forward_context:
                 disparities = net(batch["image"])
