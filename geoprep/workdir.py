@@ -101,8 +101,9 @@ def depth_options_path(workdir: Path, legacy_eigen: bool = False) -> Path:
 def depth_fingerprint(legacy_eigen: bool, deskew: bool, min_depth: float) -> dict:
     """What determines the bytes of a depth PNG (its options record; ``deskew``: motion
     compensation requested, which ``legacy_eigen`` turns off)."""
-    return {"kind": "lidar_x" if legacy_eigen else "camera_z",
-            "deskew": deskew and not legacy_eigen, "min_depth": min_depth,
+    return {"kind": "monodepth2_eigen" if legacy_eigen else "camera_z",
+            "deskew": deskew and not legacy_eigen,
+            "min_depth": None if legacy_eigen else min_depth,  # --legacy-eigen ignores it
             "geoprep_version": __version__}
 
 

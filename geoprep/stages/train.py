@@ -56,12 +56,13 @@ def check_category_map(root: Path, config: TrainConfig) -> None:
                            f"{', '.join(category_map(made_with).categories)}", root / "manifest.json")
 
 
-def validation_batches(root: Path, batch_size: int, split: str = "val") -> list[dict] | None:
-    """The first :data:`VAL_BATCHES` batches of ``split`` in stored order, or None when
-    the shards have no such split."""
+def validation_batches(root: Path, batch_size: int, split: str = "val",
+                       size: tuple[int, int] | None = None) -> list[dict] | None:
+    """The first :data:`VAL_BATCHES` batches of ``split`` in stored order (images at
+    ``size`` (W, H), depth native), or None when the shards have no such split."""
     if split not in read_manifest_at(*filesystem(root))["splits"]:
         return None
-    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False)
+    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False, size=size)
     out = []
     for batch in source.batches(0):
         out.append(batch)
@@ -80,12 +81,13 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
     """
     started = time.perf_counter()
     check_category_map(shards, config)
+    size = (config.width, config.height)  # native shards are resized in the workers
     source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers,
-                          device=config.device)
+                          size=size, device=config.device)
     if source.mode not in (config.mode, "both"):
         raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "
                            f"{config.mode} needs --mode {config.mode} or both", shards)
-    val = validation_batches(shards, config.batch_size)
+    val = validation_batches(shards, config.batch_size, size=size)
     before = _steps_done(out) if resume else 0
     result = train(config, source, out, resume=resume, val_batches=val, progress=progress)
     seconds = time.perf_counter() - started
