@@ -36,7 +36,7 @@ def test_the_command_line_puts_arrow_on_the_system_allocator():
 def test_demo_runs_the_chain_and_checks_truth(tmp_path):
     workdir = tmp_path / "work"
     result = CliRunner().invoke(app, ["demo", "-w", str(workdir), "-q", "--frames", "2",
-                                      "--steps", "2"])
+                                      "--steps", "2", "--drives", "1"])
     assert result.exit_code == 0, result.output
     assert "truth check" in result.output and "(bound 95%)" in result.output
     assert result.output.rstrip().endswith("PASS")
@@ -57,9 +57,12 @@ def test_demo_runs_the_chain_and_checks_truth(tmp_path):
 
 def test_demo_at_another_size_reports_the_masks_unbounded(tmp_path):
     result = CliRunner().invoke(app, ["demo", "-w", str(tmp_path), "-q", "--frames", "2",
-                                      "--size", "320x96", "--steps", "1"])
+                                      "--size", "320x96", "--steps", "1", "--drives", "2"])
     assert result.exit_code == 0, result.output
     assert "not bounded: the demo segmenter was trained at 1242x375" in result.output
+    manifest = json.loads((tmp_path / "shards" / "manifest.json").read_text())
+    assert {s: v["samples"] for s, v in manifest["splits"].items()} == {"train": 8, "test": 2}
+    assert len(manifest["splits"]["train"]["drives"]) == 2
 
 
 def test_workdir_from_environment(tmp_path, monkeypatch):

@@ -16,6 +16,9 @@ DEFAULTS = DemoOptions()
 @app.command()
 @handles_errors
 def demo(
+    drives: Annotated[int, typer.Option(
+        min=1, help="Training drives, each its own street (one more drive is the test drive). "
+                    "One drive is memorised rather than learnt.")] = DEFAULTS.drives,
     frames: Annotated[int, typer.Option(min=2, help="Frames of each synthetic drive.")] = DEFAULTS.frames,
     size: Annotated[str, typer.Option(help="Synthetic image size WIDTHxHEIGHT.")] = "{}x{}".format(*DEFAULTS.size),
     seed: Annotated[int, typer.Option(
@@ -30,8 +33,9 @@ def demo(
 ) -> None:
     """The whole chain on the embedded default: no KITTI download needed.
 
-    Synthesises two drives (rolling LiDAR) into `<workdir>/synthetic`: drive 1 to train on
-    (its last frame for validation) and drive 2 held out for the test. Then runs
+    Synthesises --drives + 1 drives (rolling LiDAR) into `<workdir>/synthetic`: drives
+    1..N to train on (the last frame of each for validation) and drive N + 1 held out for
+    the test. Then runs
     `geoprep gravity`, `geoprep depth`, `geoprep segment` (with the committed demo
     segmenter, `geoprep/models/demo_segmenter.onnx`, both cameras), `geoprep build-shards`
     (stereo, `--resize`, split files in `<workdir>/splits/demo/`), `geoprep train`
@@ -49,7 +53,7 @@ def demo(
     from geoprep.stages.demo import format_summary, run_demo
     from geoprep.workdir import workdir_path
 
-    options = DemoOptions(frames=frames, size=parse_size(size), seed=seed,
+    options = DemoOptions(drives=drives, frames=frames, size=parse_size(size), seed=seed,
                           resize=parse_size(resize), steps=steps, batch_size=batch_size,
                           lr=DEFAULTS.lr)
     summary = run_demo(workdir_path(workdir), options, progress=not quiet)

@@ -106,6 +106,11 @@ def train(
         help="Divide each region's SIGL term by its mean squared depth (dimensionless; planes "
              "still give 0), or keep the paper's literal m^2 (whose gradients grow like "
              "depth^2 and held training back in our runs; see README).")] = True,
+    photometric_at_scale: Annotated[bool, typer.Option(
+        "--photometric-at-scale/--photometric-at-input",
+        help="View synthesis at each output scale's own size, images area-downsampled "
+             "(Godard et al. 2017: coarse scales see large disparity errors as small shifts), "
+             "or every output upsampled to the input (monodepth2).")] = True,
     min_region_pixels: Annotated[int, typer.Option(
         min=1, help="Smallest category region SIGL uses, in input pixels (1/4 per scale).")] = 256,
     epochs: Annotated[int, typer.Option(min=1)] = 1,
@@ -163,7 +168,7 @@ def train(
         category_weights=_weights(category_weight) if category_weight else None,
         sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
-        min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
+        min_region_pixels=min_region_pixels, photometric_at_scale=photometric_at_scale, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
         precision=precision.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"

@@ -1,7 +1,8 @@
 """Stage ``demo``: the whole chain on the embedded default, checked against known truth.
 
-Synthesises two KITTI raw drives (rolling LiDAR) into ``<workdir>/synthetic``: drive 1
-for training (and one validation frame), drive 2 held out as the test drive. Then
+Synthesises KITTI raw drives (rolling LiDAR) into ``<workdir>/synthetic``: drives
+1..N for training (each its own street; the last frame of each for validation), drive
+N + 1 held out as the test drive. Then
 gravity, depth, segment (with the committed demo segmenter), build-shards (stereo,
 resized), a short stereo + SIGL training run and the Eigen-protocol evaluation on the
 test drive. Gravity, depth and masks are compared with the synthetic truth and bounded;
@@ -27,7 +28,7 @@ SPLITS_DIR = "splits/demo"
 RUN_DIR = "runs/demo"
 TEST_SEED_OFFSET = 100
 """The test drive's synth seed is the demo seed plus this (never a segmenter training
-seed, 1-16, for the default seed 0)."""
+seed, 1-16, for the default seed 0); training drive n (1..drives) has seed + n - 1."""
 GRAVITY_TOLERANCE_DEG = 1e-6
 DEPTH_AGREEMENT = 0.97
 MASK_AGREEMENT = 0.95
@@ -39,7 +40,7 @@ SEGMENTER_SIZE = (1242, 375)
 class DemoSummary:
     """The stages' summaries and the truth checks."""
 
-    drives: tuple[synth.SynthSummary, synth.SynthSummary]
+    drives: tuple[synth.SynthSummary, ...]
     gravity: gravity.GravitySummary
     depth: depth.DepthSummary
     segment: segment.SegmentSummary
@@ -63,19 +64,19 @@ class DemoSummary:
                 and (not self.mask_bounded or self.mask_agreement >= MASK_AGREEMENT))
 
 
-def write_splits(folder: Path, train_drive: synth.SynthSummary,
+def write_splits(folder: Path, train_drives: tuple[synth.SynthSummary, ...],
                  test_drive: synth.SynthSummary) -> tuple[str, ...]:
-    """Split files of the demo: both sides of the train drive's frames in train (its last
-    frame in val, from 5 frames on), the left side of the test drive in test."""
+    """Split files of the demo: both sides of the training drives' frames in train (the
+    last frame of each in val, from 5 frames on), the left side of the test drive in test."""
     def lines(drive: synth.SynthSummary, frames: range, sides: str) -> str:
         name = f"{drive.drive_dir.parent.name}/{drive.drive_dir.name}"
         return "".join(f"{name} {f:010d} {s}\n" for f in frames for s in sides)
 
-    val = 1 if train_drive.frames >= 5 else 0
-    files = {"train": lines(train_drive, range(train_drive.frames - val), "lr"),
+    val = 1 if train_drives[0].frames >= 5 else 0
+    files = {"train": "".join(lines(d, range(d.frames - val), "lr") for d in train_drives),
              "test": lines(test_drive, range(test_drive.frames), "l")}
     if val:
-        files["val"] = lines(train_drive, range(train_drive.frames - val, train_drive.frames), "lr")
+        files["val"] = "".join(lines(d, range(d.frames - val, d.frames), "lr") for d in train_drives)
     for name, text in files.items():
         atomic_write_text(folder / f"{name}_files.txt", text)
     return tuple(str(folder / f"{name}_files.txt") for name in sorted(files))
@@ -85,9 +86,10 @@ def run_demo(workdir: Path, options: DemoOptions = DemoOptions(), progress: bool
              ) -> DemoSummary:
     """Run the whole chain in ``workdir`` and compare its outputs with the truth."""
     root = workdir / SYNTH_DIR
+    plan = [(n + 1, n) for n in range(options.drives)] + [(options.drives + 1, TEST_SEED_OFFSET)]
     drives = tuple(synth.run_synth(root, frames=options.frames, size=options.size,
                                    seed=options.seed + offset, drive=number, progress=progress)
-                   for number, offset in ((1, 0), (2, TEST_SEED_OFFSET)))
+                   for number, offset in plan)
     grav = gravity.run_gravity(root, workdir, gravity.GravityOptions(preview=2),
                                progress=progress)
     dep = depth.run_depth(root, workdir, depth.DepthOptions(preview=2, force=True),
@@ -95,7 +97,7 @@ def run_demo(workdir: Path, options: DemoOptions = DemoOptions(), progress: bool
     seg = segment.run_segment(root, workdir, segment.SegmentOptions(
         model=DEMO_SEGMENTER, cameras=(2, 3), preview=2, force=True), progress=progress)
     built = shards.run_build_shards(root, workdir, shards.ShardOptions(
-        splits=write_splits(workdir / SPLITS_DIR, *drives), mode="stereo",
+        splits=write_splits(workdir / SPLITS_DIR, drives[:-1], drives[-1]), mode="stereo",
         resize=options.resize, workers=1), progress=progress, command="geoprep demo")
     width, height = options.resize
     config = TrainConfig(mode="stereo", sigl=True, epochs=10 ** 6, max_steps=options.steps,

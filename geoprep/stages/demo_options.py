@@ -8,9 +8,10 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class DemoOptions:
-    """frames: per drive; size: (W, H) of the synthetic frames; resize: (W, H) of the
+    """drives: training drives (one more is the test drive); frames: per drive; size: (W, H) of the synthetic frames; resize: (W, H) of the
     training images (multiples of 32); steps, batch_size, lr: the training budget."""
 
+    drives: int = 3
     frames: int = 10
     size: tuple[int, int] = (1242, 375)
     seed: int = 0

@@ -67,7 +67,9 @@ class TrainConfig:
     region's term divided by its mean squared depth (False: the paper's m^2, see
     :mod:`geoprep.train.sigl`). min_region_pixels: smallest
     region at the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
-    regularisers. device: ``cpu`` or ``cuda``; precision: ``fp32``, ``bf16`` or ``fp16``
+    regularisers. photometric_at_scale: view synthesis at each output's own size (Godard
+    et al. 2017; learns faster on CPU budgets, see pipelines/ablation_results.md) instead
+    of upsampling every output to the input (monodepth2). device: ``cpu`` or ``cuda``; precision: ``fp32``, ``bf16`` or ``fp16``
     (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). lr: Adam's learning rate;
     lr_schedule: ``constant`` or ``cosine`` (to 0 over the run's steps). checkpoint_every: steps.
@@ -88,7 +90,7 @@ class TrainConfig:
     min_region_pixels: int = 256
     lr_weight: float = 1.0
     smoothness_weight: float = 1e-3
-    photometric_at_scale: bool = False
+    photometric_at_scale: bool = True
     min_disp: float = 0.001
     max_disp: float = 0.3
     init_disp: float = 0.01
