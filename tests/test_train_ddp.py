@@ -5,7 +5,11 @@ checkpoint; CUDA is refused clearly where there is none."""
 from __future__ import annotations
 
 import json
+import os
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,8 +32,6 @@ def config(**kw) -> TrainConfig:
 
 
 def _rank(rank: int, world: int, port: int, data: dict, out: str) -> None:
-    import os
-
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
@@ -84,3 +86,24 @@ def test_cuda_or_a_bad_precision_is_refused_clearly(tmp_path):
             train(config(device="cuda"), MemoryBatches(data, 2), tmp_path / "cuda", progress=False)
     with pytest.raises(GeoprepError, match="precision"):
         train(config(precision="fp8"), MemoryBatches(data, 2), tmp_path / "fp8", progress=False)
+
+
+def test_torchrun_trains_through_the_cli_with_the_data_split_by_rank(tmp_path):
+    from geoprep.stages.oracle import synth_workdir
+    from geoprep.stages.shards import ShardOptions, run_build_shards
+
+    raw, work = synth_workdir(tmp_path / "data", frames=4, size=(160, 64))
+    run_build_shards(raw, work, ShardOptions(resize=(128, 64), val_fraction=0.0, workers=1), progress=False)
+    torchrun = Path(sys.executable).with_name("torchrun")
+    geoprep = Path(sys.executable).with_name("geoprep")
+    run = tmp_path / "run"
+    done = subprocess.run([str(torchrun), "--nproc_per_node", "2", "--no-python", str(geoprep), "train",
+                           str(work / "shards"), "--height", "64", "--width", "128", "--batch-size", "2",
+                           "--out", str(run), "--quiet"],
+                          capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    samples = json.loads((work / "shards" / "manifest.json").read_text())["splits"]["train"]["samples"]
+    assert samples >= 4
+    epochs = [json.loads(line) for line in (run / "epochs.jsonl").read_text().splitlines()]
+    assert epochs[0]["steps"] == samples // (2 * 2)  # each of the 2 ranks reads half the samples
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == samples // 4

@@ -10,6 +10,7 @@ from pathlib import Path
 from geoprep.errors import GeoprepError
 from geoprep.segment.categories import category_map
 from geoprep.shards.source import filesystem, read_manifest_at, shards_category_map
+from geoprep.train.distributed import placement
 from geoprep.train.checkpoint import last_checkpoint, load_checkpoint
 from geoprep.train.shard_batches import ShardBatches
 from geoprep.train.trainer import TrainConfig, train
@@ -81,6 +82,7 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
     """
     started = time.perf_counter()
     check_category_map(shards, config)
+    placement(config.device)  # under torchrun: the process group first, so the data splits by rank
     size = (config.width, config.height)  # native shards are resized in the workers
     source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers,
                           size=size, device=config.device)
