@@ -18,8 +18,8 @@ oracle scale); the network must beat it before a prior can matter.
 
 Statistics per variant: mean and sample std over seeds; for every SIGL variant the
 paired difference to ``none`` (same seed: same initialisation and data order) with a
-95% t interval over seeds. Trained runs are reused when the script is run again (runs
-are independent jobs; ``--jobs`` runs them in parallel processes). Writes
+95% t interval over seeds. Trained runs are reused when the script is run again, and
+runs stopped part-way resume (runs are independent jobs; ``--jobs`` runs them in parallel processes). Writes
 ``OUT/ablation.md`` and ``OUT/ablation.json``.
 
 Usage:
@@ -51,6 +51,7 @@ from geoprep.stages.oracle import write_truth_masks  # noqa: E402
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.stages.synth import run_synth  # noqa: E402
 from geoprep.stages.train import run_train  # noqa: E402
+from geoprep.train.checkpoint import load_checkpoint  # noqa: E402
 from geoprep.train.inference import predict_depth  # noqa: E402
 from geoprep.train.shard_batches import ShardBatches, training_batch  # noqa: E402
 from geoprep.train.trainer import TrainConfig  # noqa: E402
@@ -118,8 +119,10 @@ def run_one(job: tuple[str, int, argparse.Namespace]) -> dict:
     shards = args.out / "work" / "shards"
     run = args.out / "runs" / f"{name.replace(':', '-')}-seed{seed}"
     tic, cpu = time.perf_counter(), time.process_time()
-    if not (run / "checkpoints" / "last.pt").is_file():
-        run_train(shards, variant_config(name, args, seed), run, progress=False)
+    last = run / "checkpoints" / "last.pt"
+    done = load_checkpoint(last)["step"] if last.is_file() else None
+    if done is None or done < args.steps:  # new, or stopped part-way: resume it
+        run_train(shards, variant_config(name, args, seed), run, resume=done is not None, progress=False)
     result = dense_truth_result(run, shards, args.out / "raw" / "truth")
     record = {"variant": name, "seed": seed, "metrics": result.metrics, "images": result.images,
               "wall_s": time.perf_counter() - tic, "cpu_s": time.process_time() - cpu}
