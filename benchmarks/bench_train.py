@@ -36,7 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.train.batch import to_device  # noqa: E402
-from geoprep.train.objective import objective  # noqa: E402
+from geoprep.train.objective import objective, scale_weight, sigl_at_scale  # noqa: E402
+from geoprep.train.sigl import weighted_sigl  # noqa: E402
 from geoprep.train.shard_batches import ShardBatches  # noqa: E402
 from geoprep.train.trainer import TrainConfig, build_model  # noqa: E402
 from geoprep.stages.oracle import synth_workdir  # noqa: E402
@@ -100,16 +101,34 @@ def step_ms(config: TrainConfig, batch: dict, repeat: int) -> float:
     return 1000 * best
 
 
+def sigl_ms(config: TrainConfig, batch: dict, repeat: int) -> float:
+    """Best-of-``repeat`` ms of SIGL alone at every scale, forward + backward to the
+    disparities (fed in as leaves), as the objective computes it."""
+    model = build_model(config)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    with torch.no_grad():
+        disps = model(batch["image"])
+    best = float("inf")
+    for _ in range(repeat + 1):
+        leaves = [d[:, :1].clone().requires_grad_() for d in disps]
+        tic = time.perf_counter()
+        total = sum(scale_weight(spec, s, len(leaves)) * weighted_sigl(
+            sigl_at_scale(d, batch, spec, s, weights.sigl_max_depth), spec) for s, d in enumerate(leaves))
+        total.backward()
+        best = min(best, time.perf_counter() - tic)
+    return 1000 * best
+
+
 def sigl_region_rows(config: TrainConfig, batch: dict, repeat: int) -> list[str]:
-    """SIGL's cost per training step in each form (``--sigl-region``), against the same
-    step without SIGL, measured alternately in one run."""
+    """SIGL's share of a training step in each form (``--sigl-region``): SIGL timed alone
+    against a whole step without it, best of ``repeat`` each, in one run."""
     plain = step_ms(dataclasses.replace(config, sigl=False), batch, repeat)
     rows = [f"training step without SIGL: {plain:.1f} ms (best of {repeat})"]
     for region in ("window", "category"):
-        with_sigl = step_ms(dataclasses.replace(config, sigl_region=region, category_weights=None), batch, repeat)
-        share = (with_sigl - plain) / with_sigl
-        rows.append(f"  --sigl-region {region:8s}: {with_sigl:.1f} ms, SIGL {with_sigl - plain:+.1f} ms = "
-                    f"{share:.1%} of the step (goal <= {SIGL_GOAL:.0%}: {'PASS' if share <= SIGL_GOAL else 'FAIL'})")
+        cost = sigl_ms(dataclasses.replace(config, sigl_region=region, category_weights=None), batch, repeat)
+        share = cost / (plain + cost)
+        rows.append(f"  --sigl-region {region:8s}: SIGL {cost:.1f} ms = {share:.1%} of a step "
+                    f"(goal <= {SIGL_GOAL:.0%}: {'PASS' if share <= SIGL_GOAL else 'FAIL'})")
     return rows
 
 
@@ -137,6 +156,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=36)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--repeat", type=int, default=10, help="best of N for the SIGL rows")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--native-size", default="1242x375", help="synthetic drive's (native) WxH")
     args = parser.parse_args()
@@ -157,7 +177,7 @@ def main() -> None:
         rate_native = native_rate(raw, work, config, args)
         loss_sigl = loss_ms(config, memory, 5)
         loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
-        region_rows = sigl_region_rows(config, memory[0], 5)
+        region_rows = sigl_region_rows(config, memory[0], args.repeat)
     print(f"input {width}x{height}, batch {args.batch_size}, {args.steps} timed steps, "
           f"{args.workers} loader worker(s), torch threads {torch.get_num_threads()}")
     print(f"from memory:  {rate_memory:7.2f} samples/s")
