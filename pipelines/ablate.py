@@ -24,7 +24,7 @@ runs stopped part-way resume (runs are independent jobs; ``--jobs`` runs them in
 
 Usage:
   python pipelines/ablate.py OUT [--drives 8] [--test-drives 2] [--frames 12]
-      [--size 416x128] [--resize 256x64] [--steps 300] [--seeds 0,1,2] [--jobs 2]
+      [--size 416x128] [--resize 256x64] [--steps 300] [--seeds 0,1,2] [--jobs 2] [--no-train]
 """
 
 from __future__ import annotations
@@ -112,8 +112,16 @@ def dense_truth_result(run: Path | None, shards: Path, truth: Path, split: str =
     return aggregate(rows)
 
 
-def run_one(job: tuple[str, int, argparse.Namespace]) -> dict:
-    """Train (or reuse) one variant x seed and score it; runs in a worker process."""
+def recorded(out: Path) -> dict[tuple[str, int], dict]:
+    """Scored runs of an earlier call (``OUT/runs.jsonl``), by (variant, seed)."""
+    path = out / "runs.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+    return {(r["variant"], r["seed"]): r for r in rows}
+
+
+def run_one(job: tuple[str, int, argparse.Namespace]) -> dict | None:
+    """Train (or reuse) one variant x seed and score it; runs in a worker process. None:
+    not trained to the budget and ``--no-train``."""
     name, seed, args = job
     torch.set_num_threads(args.threads)
     shards = args.out / "work" / "shards"
@@ -121,7 +129,11 @@ def run_one(job: tuple[str, int, argparse.Namespace]) -> dict:
     tic, cpu = time.perf_counter(), time.process_time()
     last = run / "checkpoints" / "last.pt"
     done = load_checkpoint(last)["step"] if last.is_file() else None
+    if done == args.steps and (name, seed) in args.recorded:
+        return args.recorded[(name, seed)]
     if done is None or done < args.steps:  # new, or stopped part-way: resume it
+        if not args.train:
+            return None
         run_train(shards, variant_config(name, args, seed), run, resume=done is not None, progress=False)
     result = dense_truth_result(run, shards, args.out / "raw" / "truth")
     record = {"variant": name, "seed": seed, "metrics": result.metrics, "images": result.images,
@@ -136,6 +148,8 @@ def summarise(records: list[dict], variants: list[str]) -> dict:
     out = {}
     for v in variants:
         seeds = sorted(by[v])
+        if not seeds:
+            continue
         entry = {"seeds": seeds}
         for m in METRICS:
             values = np.array([by[v][s][m] for s in seeds])
@@ -158,7 +172,7 @@ def table(summary: dict, constant: EvalResult) -> str:
     for v, e in summary.items():
         d = e.get("abs_rel_minus_none")
         diff = f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]" if d else "-"
-        rows.append(f"| {v} | {e['abs_rel']['mean']:.3f} ± {e['abs_rel']['std']:.3f} | "
+        rows.append(f"| {v} (n={len(e['seeds'])}) | {e['abs_rel']['mean']:.3f} ± {e['abs_rel']['std']:.3f} | "
                     f"{e['sq_rel']['mean']:.3f} | {e['rmse']['mean']:.3f} | {e['rmse_log']['mean']:.3f} | "
                     f"{e['a1']['mean']:.3f} | {diff} |")
     m = constant.metrics
@@ -172,7 +186,9 @@ def run_jobs(jobs: list[tuple[str, int, argparse.Namespace]], workers: int, done
     writing ``OUT/runs.jsonl`` as each finishes (a partial ablation survives a stop)."""
     out = []
 
-    def keep(record: dict) -> None:
+    def keep(record: dict | None) -> None:
+        if record is None:
+            return
         out.append(record)
         done.append(record)
         atomic_write_text(jobs[0][2].out / "runs.jsonl", "".join(json.dumps(r) + "\n" for r in done))
@@ -204,9 +220,12 @@ def main() -> None:
     parser.add_argument("--singles", action=argparse.BooleanOptionalAction, default=True,
                         help="also the single-category variants of the better form")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
+    parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=True,
+                        help="--no-train: summarise the runs already trained to --steps only")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     args = parser.parse_args()
     args.out = args.out.resolve()
+    args.recorded = recorded(args.out)
     started, cpu0 = time.perf_counter(), time.process_time()
     shards = args.out / "work" / "shards"
     if not (shards / "manifest.json").is_file():
@@ -218,7 +237,7 @@ def main() -> None:
     records: list[dict] = []
     run_jobs([(v, s, args) for s in seeds for v in variants], args.jobs, records)
     first = summarise(records, variants)
-    better = min(("category", "window"), key=lambda v: first[v]["abs_rel"]["mean"])
+    better = min((v for v in ("category", "window") if v in first), key=lambda v: first[v]["abs_rel"]["mean"])
     if args.singles:
         singles = [f"{better}:{c}" for c in VFC]
         run_jobs([(v, s, args) for s in seeds for v in singles], args.jobs, records)
