@@ -226,7 +226,7 @@ def main() -> None:
     args = parser.parse_args()
     args.out = args.out.resolve()
     args.recorded = recorded(args.out)
-    started, cpu0 = time.perf_counter(), time.process_time()
+    started = time.perf_counter()
     shards = args.out / "work" / "shards"
     if not (shards / "manifest.json").is_file():
         size = tuple(int(v) for v in args.size.split("x"))
@@ -245,14 +245,15 @@ def main() -> None:
     summary = summarise(records, variants)
     constant = dense_truth_result(None, shards, args.out / "raw" / "truth")
     wall = (time.perf_counter() - started) / 60
-    cpu = (time.process_time() - cpu0 + sum(r["cpu_s"] for r in records if args.jobs > 1)) / 60
+    cpu = sum(r["cpu_s"] for r in records) / 60  # training + scoring, summed over the runs
     train_drives = args.drives - args.test_drives
     note = (f"{train_drives} training drives x {args.frames} frames x 2 sides, {args.test_drives} held-out "
             f"test drives (left frames: {constant.images} images); {args.steps} steps of batch "
             f"{args.batch_size} at {args.resize}, lr {args.lr}, SIGL weight {args.sigl_weight}, "
             f"photometric at each scale: {args.photometric_at_scale}; seeds {args.seeds}; better form: {better}; "
-            f"dense synthetic depth truth, Garg crop, cap 80 m; {wall:.1f} wall minutes, {cpu:.1f} CPU minutes "
-            f"({args.jobs} job(s) x {args.threads} thread(s), load {os.getloadavg()[0]:.1f} at the end)")
+            f"dense synthetic depth truth, Garg crop, cap 80 m; {cpu:.1f} CPU minutes in the runs (training + "
+            f"scoring), {wall:.1f} wall minutes this call ({args.jobs} job(s) x {args.threads} thread(s), "
+            f"load {os.getloadavg()[0]:.1f} at the end)")
     text = table(summary, constant)
     atomic_write_text(args.out / "ablation.md", f"{text}\n\n{note}\n")
     atomic_write_text(args.out / "ablation.json", json.dumps(
