@@ -153,6 +153,10 @@ def train(
 
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
+    import os
+    from contextlib import nullcontext
+
+    from geoprep.io.lock import workdir_lock
     from geoprep.segment.categories import category_map
     from geoprep.stages.train import masks_map, run_train
     from geoprep.train.trainer import TrainConfig
@@ -172,8 +176,9 @@ def train(
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
         precision=precision.value)
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
-    summary = run_train(root, config, run, resume=resume, workers=workers,
-                        progress=not quiet)
+    writer = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes the run folder
+    with workdir_lock(run, "train") if writer else nullcontext():  # one trainer per run folder
+        summary = run_train(root, config, run, resume=resume, workers=workers, progress=not quiet)
     typer.echo("\n".join(summary.lines()))
 
 
