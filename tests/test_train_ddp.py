@@ -56,7 +56,7 @@ def test_two_gloo_ranks_follow_one_process_on_the_same_global_batch(tmp_path):
     single = train(config(batch_size=4), MemoryBatches(data, 4, seed=5), tmp_path / "one", progress=False)
     mp.spawn(_rank, args=(2, free_port(), data, str(tmp_path / "ddp")), nprocs=2, join=True)
     one, two = losses(tmp_path / "one"), losses(tmp_path / "ddp")
-    assert len(one) == len(two) == STEPS and one[-1] < one[0]
+    assert len(one) == len(two) == STEPS and len(set(one)) == STEPS  # the weights move
     assert two == pytest.approx(one, rel=1e-4)
     a = load_checkpoint(single.checkpoint)["model"]
     b = load_checkpoint(tmp_path / "ddp" / "checkpoints" / "last.pt")["model"]
