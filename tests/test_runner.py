@@ -135,6 +135,12 @@ def _fails_on(payload: int, policy: Policy) -> dict:
     return {"value": payload}
 
 
+def _breaks(payload: int, policy: Policy) -> dict:
+    if payload == 1:
+        raise GeoprepError("model output holds NaN or inf", "/m.onnx")
+    return {}
+
+
 def test_one_policy_for_every_backend(tmp_path):
     tasks = [Task(key=f"t{i}", units=1, payload=i, fingerprint="f") for i in range(4)]
     for backend in (Backend(workers=1), Backend(workers=2)):
@@ -145,6 +151,8 @@ def test_one_policy_for_every_backend(tmp_path):
         assert [r.value for r in results] == [{"value": i} for i in range(4)]
         assert [s.to_json() for r in results for s in r.skipped] == [
             {"path": "/data/x.bin", "line": 3, "reason": "bad input"}]
+        with pytest.raises(GeoprepError, match="NaN"):  # no policy skips a broken task
+            run_tasks(_breaks, tasks, "skip", backend, progress=False)
 
 
 def _count_runs(payload: str, policy: Policy) -> dict:
@@ -251,24 +259,24 @@ def _alive(pid: int) -> bool:
     return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
-def test_pool_workers_die_with_their_parent(tmp_path):
-    """Issue 14 item 16: ``kill -9`` of the stage's process ends its pool workers too
-    (they would otherwise go on writing outputs, racing a re-run)."""
+def _kill_parent_then_count_workers(script: str, tmp_path: Path, start_s: float) -> list[int]:
+    """Start ``script`` (it writes one file named by each worker's pid into its argv[1]),
+    wait for 2 workers, ``kill -9`` it; the workers still alive 20 s later."""
     pids = tmp_path / "pids"
     pids.mkdir()
-    parent = subprocess.Popen([sys.executable, "-c", WORKER_SCRIPT, str(pids)], cwd=REPO)
+    parent = subprocess.Popen([sys.executable, "-c", script, str(pids)], cwd=REPO)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + start_s
         while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
             time.sleep(0.1)
         workers = [int(p.name) for p in pids.iterdir()]
         assert len(workers) == 2 and all(map(_alive, workers))
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 20
         while any(map(_alive, workers)) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(map(_alive, workers))
+        return [pid for pid in workers if _alive(pid)]
     finally:
         parent.kill()
         for pid in [int(p.name) for p in pids.iterdir()]:
@@ -276,3 +284,29 @@ def test_pool_workers_die_with_their_parent(tmp_path):
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_pool_workers_die_with_their_parent(tmp_path):
+    """Issue 14 item 16: ``kill -9`` of the stage's process ends its pool workers too
+    (they would otherwise go on writing outputs, racing a re-run)."""
+    assert _kill_parent_then_count_workers(WORKER_SCRIPT, tmp_path, 60) == []
+
+DASK_SCRIPT = textwrap.dedent("""
+    import os, sys, time
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                           dashboard_address=None)
+    with Client(cluster) as client:
+        for pid in client.run(os.getpid).values():
+            open(os.path.join(sys.argv[1], str(pid)), "w").close()
+    time.sleep(120)
+""")
+
+
+def test_dask_local_workers_die_with_their_parent(tmp_path):
+    """Issue 14 item 16 for Dask: the worker processes of a ``LocalCluster`` end with the
+    process that started it (distributed's own parent watch, which geoprep relies on;
+    ``dask worker`` processes on other machines stop with ``--death-timeout``)."""
+    pytest.importorskip("distributed", reason="pip install 'geoprep[dask]'")
+    assert _kill_parent_then_count_workers(DASK_SCRIPT, tmp_path, 90) == []

@@ -41,6 +41,11 @@ class PredKind(str, Enum):
     depth = "depth"
 
 
+class LoggerChoice(str, Enum):
+    jsonl = "jsonl"
+    tensorboard = "tensorboard"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -133,6 +138,12 @@ def train(
         help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     seed: Annotated[int, typer.Option(min=0)] = 0,
+    logger: Annotated[LoggerChoice, typer.Option(
+        help="jsonl: the run folder's steps.jsonl / epochs.jsonl (always written). "
+             "tensorboard: also TensorBoard event files in <run>/tensorboard/ (every loss term, "
+             "SIGL per category as sigl/<name>, learning rate, val/ metrics, the Fig. 3 panels, "
+             "the config as hparams; needs the tensorboard package): `tensorboard --logdir "
+             "runs`.")] = LoggerChoice.jsonl,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -178,7 +189,8 @@ def train(
     run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
     writer = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes the run folder
     with workdir_lock(run, "train") if writer else nullcontext():  # one trainer per run folder
-        summary = run_train(root, config, run, resume=resume, workers=workers, progress=not quiet)
+        summary = run_train(root, config, run, resume=resume, workers=workers, progress=not quiet,
+                            logger=logger.value)
     typer.echo("\n".join(summary.lines()))
 
 
@@ -207,11 +219,13 @@ def evaluate(
              "order, as monodepth2's --save_pred_disps writes it (needs --ground-truth).",
         show_default=False)] = None,
     ground_truth: Annotated[Path | None, typer.Option(
-        help="Ground truth of --predictions: a KITTI data_depth_annotated tree "
-             "(<train|val>/<drive>/proj_depth/groundtruth/image_0X/<frame>.png; needs "
-             "--split-file) or geoprep's npz (`geoprep depth --export-eval`; its lines are the "
-             "split unless --split-file is given). monodepth2's pickled gt_depths.npz is "
-             "not loaded.", show_default=False)] = None,
+        help="Score against this ground truth instead of the shards' depth: a KITTI "
+             "data_depth_annotated tree (<train|val>/<drive>/proj_depth/groundtruth/image_0X/"
+             "<frame>.png) or geoprep's npz (`geoprep depth --export-eval`, with "
+             "--legacy-eigen for monodepth2's Eigen ground truth). A run's samples are found "
+             "in it by drive, frame and side; --predictions follow --split-file (or the npz's "
+             "own lines). monodepth2's pickled gt_depths.npz is not loaded.",
+        show_default=False)] = None,
     split_file: Annotated[Path | None, typer.Option(
         help="The split file whose lines --predictions follows (e.g. "
              "eigen_benchmark/test_files.txt).", show_default=False)] = None,
@@ -257,7 +271,8 @@ def evaluate(
 
     summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
-                           pictures=pictures, device=device.value, progress=not quiet)
+                           pictures=pictures, device=device.value, progress=not quiet,
+                           ground_truth=ground_truth)
     typer.echo("\n".join(summary.lines()))
 
 

@@ -28,11 +28,12 @@ from geoprep.errors import GeoprepError, OnError, Policy
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.io.preview import write_png
-from geoprep.kitti.calib import Calibration, load_calibration
-from geoprep.kitti.discovery import find_drives
+from geoprep.datasets import Dataset
 from geoprep.kitti.images import read_camera_image
+from geoprep.kitti.raw import KittiRaw
 from geoprep.segment.categories import VOID, CategoryMap
-from geoprep.segment.inference import FixedMode, classes_from_logits, predict_coarse
+from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_classes,
+                                       predict_coarse)
 from geoprep.segment.model import SegModel
 from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
 from geoprep.segment.preprocess import to_input
@@ -109,15 +110,17 @@ def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] |
     return tensor, decoded - start, time.perf_counter() - decoded
 
 
-def finish(item: Item, logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int],
+def finish(item: Item, output: np.ndarray, padded: tuple[int, int], size: tuple[int, int],
            categories: CategoryMap) -> tuple[np.ndarray, float, float]:
-    """Upsampling, argmax, category lookup and atomic PNG writes of one frame (worker
-    thread); (C, h, w) ``logits`` cover the ``padded`` input of a (H, W) ``size`` frame.
+    """Upsampling and argmax (unless the graph did them), category lookup and atomic PNG
+    writes of one frame (worker thread). ``output``: (C, h, w) logits, or (H', W') uint8
+    class ids, over the ``padded`` input of a (H, W) ``size`` frame.
 
     Returns the (256,) category pixel counts, postprocess and encode seconds.
     """
     start = time.perf_counter()
-    classes = classes_from_logits(logits, padded, size)
+    classes = (np.ascontiguousarray(output[:size[0], :size[1]]) if output.ndim == 2
+               else classes_from_logits(output, padded, size))
     mask = categories.to_categories(classes)
     counts = np.bincount(mask.ravel(), minlength=256)
     encoded = time.perf_counter()
@@ -130,15 +133,13 @@ def finish(item: Item, logits: np.ndarray, padded: tuple[int, int], size: tuple[
     return counts, encoded - start, time.perf_counter() - encoded
 
 
-def plan_items(raw_root: Path, workdir: Path, options: SegmentOptions) -> list[Item]:
+def plan_items(dataset: Dataset, workdir: Path, options: SegmentOptions) -> list[Item]:
     """Every image of the chosen cameras (each to be checked against its ``S_rect``)."""
     items = []
-    calibs: dict[Path, Calibration] = {}
-    for drive in find_drives(raw_root):
-        if drive.date_dir not in calibs:
-            calibs[drive.date_dir] = load_calibration(drive.date_dir)
+    for drive in dataset.drives():
+        calib = dataset.calibration(drive)
         for camera in options.cameras:
-            size = calibs[drive.date_dir].camera(camera).S_rect
+            size = calib.camera(camera).S_rect
             for frame in drive.frames(f"image_0{camera}").tolist():
                 item = Item(drive=drive.name, camera=camera, frame=frame,
                             image=drive.sensor_file(f"image_0{camera}", frame),
@@ -234,7 +235,11 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
             for run in _same_size_runs(loaded):
                 start = time.perf_counter()
                 batch = np.stack([t for _, t in run])
-                logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
+                if model.class_ids:
+                    logits = predict_classes(model, batch)
+                    padded = logits.shape[1:]
+                else:
+                    logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
                 tally.add("run", start)
                 finishing += [(item.drive, pool.submit(finish, item, logit, padded,
                                                        batch.shape[2:], model.categories))
@@ -342,9 +347,10 @@ def _outputs_exist(task: Task, record: dict) -> bool:
                for i in task.payload.items)
 
 
-def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True
-                ) -> SegmentSummary:
-    """Segment every image of the chosen cameras; masks are atomic and resumable.
+def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress: bool = True,
+                dataset: Dataset | None = None) -> SegmentSummary:
+    """Segment every image of the chosen cameras (of ``dataset``, default the KITTI raw
+    tree at ``raw_root``); masks are atomic and resumable.
 
     Raises:
         GeoprepError: a model that breaks the contract, or (``fail``) a bad image; masks
@@ -357,7 +363,7 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
         "model_sha256": model.sha256, "category_map": model.categories.name,
         "preprocess": asdict(model.preprocess), "fixed_mode": options.fixed_mode},
         options.force, "masks (another model or options)")
-    items = plan_items(raw_root, workdir, options)
+    items = plan_items(dataset or KittiRaw(raw_root), workdir, options)
     pipeline_start = time.perf_counter()
     records = TaskRecords(workdir / MASK_DIR / ".tasks", valid=_outputs_exist,
                           reuse_skips=False)
