@@ -47,8 +47,9 @@ def demo(
     Checks against the synthetic truth; exits 1 if gravity is off by more than 1e-6 deg,
     fewer than 97% of the depth pixels agree with the analytic depth, or (at 1242x375, the
     segmenter's training size) fewer than 95% of the labelled pixels get their true
-    category. The depth metrics are printed, not bounded: they depend on the budget (with
-    the defaults, about 1.5 CPU minutes of training, AbsRel is about 0.3).
+    category. The depth metrics are printed, not bounded: they depend on the budget and
+    on the number of training drives (one drive is memorised: more steps then make the
+    test drive worse; see pipelines/ablation_results.md for training on several streets).
     """
     from geoprep.stages.demo import format_summary, run_demo
     from geoprep.io.lock import workdir_lock
