@@ -118,6 +118,12 @@ def masks_options_path(workdir: Path) -> Path:
     return workdir / MASK_DIR / "options.json"
 
 
+def oracle_masks_path(workdir: Path) -> Path:
+    """``<workdir>/masks/oracle.json``: the category map of masks written from synthetic
+    truth labels (``geoprep segment`` may overwrite those masks; its options.json wins)."""
+    return workdir / MASK_DIR / "oracle.json"
+
+
 def report_path(workdir: Path, stage_dir: str) -> Path:
     """``<workdir>/<depth|masks>/report.json``."""
     return workdir / stage_dir / "report.json"

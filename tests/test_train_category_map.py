@@ -24,7 +24,7 @@ SIZE = ["--height", "64", "--width", "128", "--batch-size", "2", "--max-steps", 
 
 def build(root: Path, made_with: str | None) -> Path:
     raw, work = synth_workdir(root, frames=4, size=(160, 64))
-    options = work / "masks" / "options.json"
+    options = work / "masks" / "oracle.json"
     if made_with is None:
         options.unlink()
     else:

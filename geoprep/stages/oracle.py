@@ -13,17 +13,17 @@ from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
 from geoprep.segment.categories import category_map
 from geoprep.stages.gravity import run_gravity
-from geoprep.workdir import mask_path, masks_options_path
+from geoprep.workdir import mask_path, oracle_masks_path
 from geoprep.stages.synth import run_synth
 
 
 def write_truth_masks(raw: Path, workdir: Path, drive: str, frames: int) -> None:
     """Write ``<workdir>/masks/<drive>/image_0X/<frame>.png`` (cameras 2 and 3) from the
     Cityscapes train-id labels in ``<raw>/truth/<drive>/labels_0X/``, and record the map
-    in ``<workdir>/masks/options.json`` (as ``geoprep segment`` does; build-shards copies it
-    into the manifest)."""
+    in ``<workdir>/masks/oracle.json`` (build-shards copies it into the manifest where
+    ``geoprep segment`` has not recorded its own)."""
     mapping = category_map("cityscapes19")
-    atomic_write_text(masks_options_path(workdir), json.dumps(
+    atomic_write_text(oracle_masks_path(workdir), json.dumps(
         {"model_sha256": None, "category_map": mapping.name, "oracle": "truth labels"}, indent=2) + "\n")
     for camera in (2, 3):
         for frame in range(frames):

@@ -58,6 +58,7 @@ from geoprep.workdir import (
     gravity_path,
     mask_path,
     masks_options_path,
+    oracle_masks_path,
     read_options_record,
     shards_dir,
 )
@@ -459,8 +460,10 @@ class BuildSummary:
 
 
 def _segmentation(workdir: Path) -> tuple[str | None, str | None]:
-    """Model sha256 and category map recorded by ``geoprep segment`` (None if absent)."""
-    record = read_options_record(masks_options_path(workdir)) or {}
+    """Model sha256 and category map recorded by ``geoprep segment``, else by oracle
+    masks from synthetic truth (None if neither)."""
+    record = (read_options_record(masks_options_path(workdir))
+              or read_options_record(oracle_masks_path(workdir)) or {})
     return record.get("model_sha256"), record.get("category_map")
 
 
