@@ -26,6 +26,17 @@ class CropChoice(str, Enum):
     none = "none"
 
 
+class SiglRegion(str, Enum):
+    window = "window"
+    category = "category"
+
+
+class PrecisionChoice(str, Enum):
+    fp32 = "fp32"
+    bf16 = "bf16"
+    fp16 = "fp16"
+
+
 class PredKind(str, Enum):
     disparity = "disparity"
     depth = "depth"
@@ -72,21 +83,40 @@ def train(
              "mono: 3-frame view synthesis with the OXTS poses T_prev_cur, T_next_cur (Eq. 8), "
              "minimum reprojection and auto-masking.")] = TrainMode.stereo,
     sigl: Annotated[bool, typer.Option("--sigl/--no-sigl", help="Add the paper's SIGL losses.")] = True,
-    categories: Annotated[str, typer.Option(
-        help="Comma-separated categories SIGL regularises (cityscapes19 names: flat, human, "
-             "vehicle, construction, object, nature, sky).")] = "flat,vehicle,construction",
-    horizontal: Annotated[str, typer.Option(
-        help="Which of --categories get L_HP (horizontal plane, Eq. 3); the rest get L_VP "
-             "(vertical plane, Eq. 4).")] = "flat",
-    category_weight: Annotated[list[str] | None, typer.Option(
-        "--category-weight", metavar="NAME=W", help="Per-category SIGL weight (default 1), repeatable.",
+    sigl_region: Annotated[SiglRegion, typer.Option(
+        help="window: the authors' published form, std ratios of the points in --sigl-window "
+             "windows (stride --sigl-stride) along gravity and 4 horizontal directions, "
+             "averaged over each category's windows (scale-free; 0.5^s per scale). category: "
+             "the paper's Eqs. 3-4 literally, one variance per whole category region of an "
+             "image. See docs/sigl.md.")] = SiglRegion.window,
+    sigl_window: Annotated[int, typer.Option(min=2, help="Window size (pixels) of --sigl-region window.")] = 8,
+    sigl_stride: Annotated[int, typer.Option(min=1, help="Window stride (pixels) of --sigl-region window.")] = 4,
+    categories: Annotated[str | None, typer.Option(
+        help="Comma-separated categories SIGL regularises, names of the category map the masks "
+             "were made with (the shards' manifest records it; cityscapes19: flat, human, vehicle, "
+             "construction, object, nature, sky; ade20k: floor, ceiling, wall, window, door, "
+             "building, chair, cabinet, desk, table). Default: the map's published set "
+             "(cityscapes: flat, vehicle, construction; ade20k: all ten).",
         show_default=False)] = None,
+    horizontal: Annotated[str | None, typer.Option(
+        help="Which of --categories get L_HP (horizontal plane, Eq. 3); the rest get L_VP "
+             "(vertical plane, Eq. 4). Default: the map's horizontal ones (cityscapes: flat; "
+             "ade20k: floor, ceiling, table, desk).", show_default=False)] = None,
+    category_weight: Annotated[list[str] | None, typer.Option(
+        "--category-weight", metavar="NAME=W", help="Per-category SIGL weight, repeatable. "
+        "Default: window form the published flat=1, construction=0.5, vehicle=0.5 (others 1); "
+        "category form 1.", show_default=False)] = None,
     sigl_weight: Annotated[float, typer.Option(min=0.0, help="SIGL's overall weight.")] = 0.01,
     scale_invariant: Annotated[bool, typer.Option(
         "--sigl-scale-invariant/--sigl-metres",
         help="Divide each region's SIGL term by its mean squared depth (dimensionless; planes "
              "still give 0), or keep the paper's literal m^2 (whose gradients grow like "
              "depth^2 and held training back in our runs; see README).")] = True,
+    photometric_at_scale: Annotated[bool, typer.Option(
+        "--photometric-at-scale/--photometric-at-input",
+        help="View synthesis at each output scale's own size, images area-downsampled "
+             "(Godard et al. 2017: coarse scales see large disparity errors as small shifts), "
+             "or every output upsampled to the input (monodepth2).")] = True,
     min_region_pixels: Annotated[int, typer.Option(
         min=1, help="Smallest category region SIGL uses, in input pixels (1/4 per scale).")] = 256,
     epochs: Annotated[int, typer.Option(min=1)] = 1,
@@ -97,7 +127,13 @@ def train(
                      "dates) are resized to it on the fly in the DataLoader workers.")] = 192,
     width: Annotated[int, typer.Option(min=64, help="Input width (see --height).")] = 640,
     lr: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
-    device: Annotated[DeviceChoice, typer.Option()] = DeviceChoice.cpu,
+    device: Annotated[DeviceChoice, typer.Option(
+        help="cpu, or cuda (cuda:LOCAL_RANK under torchrun: `torchrun --no-python "
+             "--nproc_per_node N geoprep train ...` trains with DistributedDataParallel, --batch-size per GPU).")
+    ] = DeviceChoice.cpu,
+    precision: Annotated[PrecisionChoice, typer.Option(
+        help="fp32; bf16 or fp16 run the network under autocast (losses stay fp32; fp16 "
+             "with loss scaling).")] = PrecisionChoice.fp32,
     workers: Annotated[int, typer.Option(min=0, help="DataLoader worker processes.")] = 0,
     out: Annotated[Path | None, typer.Option(
         help="Run folder. Default: `<workdir>/runs/<mode>[-sigl]-seed<S>`, which "
@@ -135,25 +171,35 @@ def train(
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
     require_torch("train")
+    import os
+    from contextlib import nullcontext
+
     from geoprep.io.lock import workdir_lock
+    from geoprep.segment.categories import category_map
     from geoprep.stages.runs import RUNS_DIR, run_name
-    from geoprep.stages.train import run_train
+    from geoprep.stages.train import masks_map, run_train
     from geoprep.train.trainer import TrainConfig
     from geoprep.workdir import workdir_path
 
-    chosen = _names(categories)
-    flat = _names(horizontal)
+    root = _shards(shards, workdir)
+    names = masks_map(root)
+    chosen = _names(categories) if categories is not None else None
+    flat = _names(horizontal) if horizontal is not None else category_map(names).horizontal
     config = TrainConfig(
-        mode=mode.value, sigl=sigl, horizontal=tuple(c for c in chosen if c in flat),
-        vertical=tuple(c for c in chosen if c not in flat), category_weights=_weights(category_weight),
+        mode=mode.value, sigl=sigl, category_map=names,
+        horizontal=None if chosen is None else tuple(c for c in chosen if c in flat),
+        vertical=None if chosen is None else tuple(c for c in chosen if c not in flat),
+        category_weights=_weights(category_weight) if category_weight else None,
+        sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
-        min_region_pixels=min_region_pixels, epochs=epochs, max_steps=max_steps,
+        min_region_pixels=min_region_pixels, photometric_at_scale=photometric_at_scale, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
-        keep_checkpoints=keep_checkpoints)
+        precision=precision.value, keep_checkpoints=keep_checkpoints)
     run = out or workdir_path(workdir) / RUNS_DIR / run_name(mode.value, sigl, seed)
-    with workdir_lock(run, "train"):  # the run folder: one trainer writes it at a time
-        summary = run_train(_shards(shards, workdir), config, run, resume=resume,
-                            workers=workers, progress=show_progress(quiet), logger=logger.value)
+    writer = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes the run folder
+    with workdir_lock(run, "train") if writer else nullcontext():  # one trainer per run folder
+        summary = run_train(root, config, run, resume=resume, workers=workers,
+                            progress=show_progress(quiet), logger=logger.value)
     typer.echo("\n".join(summary.lines()))
 
 

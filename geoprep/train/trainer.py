@@ -12,8 +12,9 @@ one would have taken, with the same weights after each.
 from __future__ import annotations
 
 import json
+import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -30,16 +31,23 @@ from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
 from geoprep.train.checkpoint import (last_checkpoint, load_checkpoint, prune_epoch_checkpoints,
                                       save_checkpoint)
+from geoprep.train.distributed import autocast, barrier, grad_scaler, mean_over_ranks, placement, wrap
 from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
 from geoprep.train.objective import LossWeights, objective
 from geoprep.train.runlog import read_jsonl, write_jsonl
-from geoprep.train.sigl import SiglSpec
+from geoprep.train.sigl import REGIONS, SiglSpec
+from geoprep.train.sigl_window import STRIDE, WINDOW
 from geoprep.train.sources import BatchSource
 from geoprep.train.tensorboard_log import TensorBoardLog
 
-RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_every", "keep_checkpoints"})
+LR_SCHEDULES = ("constant", "cosine")
+"""``cosine``: lr * (1 + cos(pi * step / total)) / 2 over the run's total steps."""
+DEFAULT_REGION = "window"
+"""``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
+RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every",
+                               "keep_checkpoints"})
 """Config fields a resumed run may change; any other difference is refused."""
 
 
@@ -47,24 +55,38 @@ RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "checkpoint_ever
 class TrainConfig:
     """Everything that defines a run (written to ``config.json``).
 
-    mode: ``stereo`` or ``mono``. sigl: SIGL on/off. horizontal / vertical: category names
-    (of ``category_map``) regularised by L_HP / L_VP. category_weights: name -> weight
-    (default 1). min_disp, max_disp, init_disp: the network's disparity range and its
+    mode: ``stereo`` or ``mono``. sigl: SIGL on/off. sigl_region: ``window`` (the
+    authors' published std ratios in sigl_window x sigl_window windows at stride
+    sigl_stride, :mod:`geoprep.train.sigl_window`) or ``category`` (one variance per
+    category region, the paper's Eqs. 3-4, :mod:`geoprep.train.sigl`). horizontal /
+    vertical: category names (of ``category_map``, the map the masks were made with: the
+    shards' manifest records it) regularised by L_HP / L_VP; both None take the map's
+    defaults (``schemas/category_maps.json``: cityscapes flat / vehicle, construction).
+    category_weights: name -> weight (others 1); None takes the form's default (window:
+    the map's published weights, e.g. flat 1, construction 0.5, vehicle 0.5; category: all
+    1). Defaults are resolved when the config is made, so config.json holds them. min_disp, max_disp, init_disp: the network's disparity range and its
     untrained output (fractions of width, see :class:`DepthNet`). sigl_weight: SIGL's
     overall weight; sigl_max_depth: SIGL's depth clamp (m); sigl_scale_invariant: each
     region's term divided by its mean squared depth (False: the paper's m^2, see
     :mod:`geoprep.train.sigl`). min_region_pixels: smallest
     region at the input size (scaled by 1/4 per scale). lr_weight, smoothness_weight: the
-    regularisers. height, width: the input size the source must deliver. max_steps: stop
-    after this many steps in all (a budget; None = all epochs). checkpoint_every: steps.
+    regularisers. photometric_at_scale: view synthesis at each output's own size (Godard
+    et al. 2017; learns faster on CPU budgets, see pipelines/ablation_results.md) instead
+    of upsampling every output to the input (monodepth2). device: ``cpu`` or ``cuda``; precision: ``fp32``, ``bf16`` or ``fp16``
+    (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
+    after this many steps in all (a budget; None = all epochs). lr: Adam's learning rate;
+    lr_schedule: ``constant`` or ``cosine`` (to 0 over the run's steps). checkpoint_every: steps.
     keep_checkpoints: how many ``epoch_NNN.pt`` to keep (the newest; ``last.pt`` always).
     """
 
     mode: str = "stereo"
     sigl: bool = True
-    horizontal: tuple[str, ...] = ("flat",)
-    vertical: tuple[str, ...] = ("vehicle", "construction")
-    category_weights: dict[str, float] = field(default_factory=dict)
+    sigl_region: str = DEFAULT_REGION
+    sigl_window: int = WINDOW
+    sigl_stride: int = STRIDE
+    horizontal: tuple[str, ...] | None = None
+    vertical: tuple[str, ...] | None = None
+    category_weights: dict[str, float] | None = None
     category_map: str = "cityscapes19"
     sigl_weight: float = 0.01
     sigl_max_depth: float = 80.0
@@ -72,6 +94,7 @@ class TrainConfig:
     min_region_pixels: int = 256
     lr_weight: float = 1.0
     smoothness_weight: float = 1e-3
+    photometric_at_scale: bool = True
     min_disp: float = 0.001
     max_disp: float = 0.3
     init_disp: float = 0.01
@@ -80,11 +103,29 @@ class TrainConfig:
     height: int = 192
     width: int = 640
     lr: float = 1e-4
+    lr_schedule: str = "constant"
     seed: int = 0
     device: str = "cpu"
+    precision: str = "fp32"
     max_steps: int | None = None
     checkpoint_every: int = 200
     keep_checkpoints: int = 2
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise GeoprepError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.sigl_region not in REGIONS:
+            raise GeoprepError(f"sigl_region must be one of {', '.join(REGIONS)}, got {self.sigl_region!r}")
+        names = category_map(self.category_map)
+        if self.horizontal is None and self.vertical is None:
+            object.__setattr__(self, "horizontal", names.horizontal)
+            object.__setattr__(self, "vertical", names.vertical)
+        for key in ("horizontal", "vertical"):
+            object.__setattr__(self, key, tuple(getattr(self, key) or ()))
+        if self.category_weights is None:
+            defaults = dict(names.sigl_weights) if self.sigl_region == "window" else {}
+            chosen = (*self.horizontal, *self.vertical)
+            object.__setattr__(self, "category_weights", {n: w for n, w in defaults.items() if n in chosen})
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
@@ -108,18 +149,20 @@ class TrainConfig:
         names = category_map(self.category_map).categories
         unknown = [n for n in (*self.horizontal, *self.vertical, *self.category_weights) if n not in names]
         if unknown:
-            raise GeoprepError(f"unknown categories {unknown}; {self.category_map} has {', '.join(names)}")
+            raise GeoprepError(f"category map {self.category_map} (the masks' map) has no category "
+                               f"{', '.join(unknown)}; its categories: {', '.join(names)}")
         try:
             return SiglSpec(horizontal=tuple(names.index(n) for n in self.horizontal),
                             vertical=tuple(names.index(n) for n in self.vertical),
                             weights={names.index(n): float(w) for n, w in self.category_weights.items()},
-                            min_pixels=self.min_region_pixels, scale_invariant=self.sigl_scale_invariant)
+                            min_pixels=self.min_region_pixels, scale_invariant=self.sigl_scale_invariant,
+                            region=self.sigl_region, window=self.sigl_window, stride=self.sigl_stride)
         except ValueError as exc:
             raise GeoprepError(str(exc)) from exc
 
     def loss_weights(self) -> LossWeights:
         return LossWeights(lr=self.lr_weight, smoothness=self.smoothness_weight, sigl=self.sigl_weight,
-                           sigl_max_depth=self.sigl_max_depth)
+                           sigl_max_depth=self.sigl_max_depth, photometric_at_scale=self.photometric_at_scale)
 
 
 @dataclass(frozen=True)
@@ -130,6 +173,13 @@ class TrainResult:
     steps: int
     last_loss: float
     checkpoint: Path
+
+
+def learning_rate(config: TrainConfig, step: int, total: int) -> float:
+    """The learning rate of step ``step`` (0-based) of ``total`` under ``config.lr_schedule``."""
+    if config.lr_schedule == "constant" or total <= 0:
+        return config.lr
+    return config.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total))
 
 
 def build_model(config: TrainConfig) -> DepthNet:
@@ -145,14 +195,6 @@ def _check_resumable(saved: TrainConfig, config: TrainConfig, path: Path) -> Non
     if changed:
         raise GeoprepError(f"cannot resume with a different {', '.join(changed)} (saved: "
                            + ", ".join(f"{k}={a[k]!r}" for k in changed) + ")", path)
-
-
-def _device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise GeoprepError("--device cuda: CUDA is not available here")
-    if name not in ("cpu", "cuda"):
-        raise GeoprepError(f"device must be cpu or cuda, got {name!r}")
-    return torch.device(name)
 
 
 def validation_metrics(model: DepthNet, batches: list[dict[str, torch.Tensor]], mono: bool,
@@ -222,10 +264,14 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
     ckpt_dir = last.parent
     if len(source) == 0:
         raise GeoprepError("the training source has no batches (fewer samples than --batch-size?)")
-    device = _device(config.device)
+    where = placement(config.device)
+    device = where.device
     spec, weights = config.sigl_spec(), config.loss_weights()
+    names = category_map(config.category_map).categories
     model = build_model(config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    scaler = grad_scaler(where, config.precision)
+    forward_context = autocast(where, config.precision)
     epoch0, batch0, step = 0, 0, 0
     steps_log: list[dict[str, Any]] = []
     epochs_log: list[dict[str, Any]] = []
@@ -234,19 +280,28 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         _check_resumable(TrainConfig.from_json(state["config"]), config, last)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
+        if "scaler" in state:
+            scaler.load_state_dict(state["scaler"])
         torch.set_rng_state(state["rng"].cpu())
         epoch0, batch0, step = int(state["epoch"]), int(state["batch"]), int(state["step"])
         steps_log = [r for r in read_jsonl(out / "steps.jsonl") if r["step"] <= step]
         epochs_log = [r for r in read_jsonl(out / "epochs.jsonl") if r["epoch"] < epoch0]
     elif last.exists():
         raise GeoprepError("a run is already here; pass --resume to continue it or choose another --out", out)
-    atomic_write_text(out / "config.json", config.to_json())
-    categories = category_map(config.category_map).categories
-    board = TensorBoardLog(out, asdict(config), step if resume else None) if logger == "tensorboard" else None
+    barrier(where)  # every rank has checked the folder before rank 0 writes to it
+    if where.main:
+        atomic_write_text(out / "config.json", config.to_json())
+    net = wrap(model, where)
+    board = (TensorBoardLog(out, asdict(config), step if resume else None)
+             if logger == "tensorboard" and where.main else None)
 
     def checkpoint(epoch: int, batch: int, *extra: Path) -> None:
+        if not where.main:
+            return
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(),
                  "epoch": epoch, "batch": batch, "step": step, "config": config.to_json()}
+        if scaler.is_enabled():
+            state["scaler"] = scaler.state_dict()
         for path in (last, *extra):
             save_checkpoint(path, state)
         write_jsonl(out / "steps.jsonl", steps_log)
@@ -255,7 +310,9 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         if board is not None:
             board.flush()
 
-    model.train()
+    net.train()
+    total_steps = config.epochs * len(source) if config.max_steps is None else min(
+        config.max_steps, config.epochs * len(source))
     checked = False
     stopped = False
     epoch, position = epoch0, batch0
@@ -263,7 +320,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         start = batch0 if epoch == epoch0 else 0
         position = start
         bar = tqdm(total=len(source), initial=start, desc=f"epoch {epoch + 1}/{config.epochs}",
-                   disable=not progress, unit="batch", leave=False)
+                   disable=not progress or not where.main, unit="batch", leave=False)
         for position, batch in enumerate(source.batches(epoch, start), start):
             if config.max_steps is not None and step >= config.max_steps:
                 stopped = True
@@ -275,15 +332,21 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
                                        f"{(config.height, config.width)}")
                 checked = True
             tic = time.perf_counter()
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(config, step, total_steps)
             batch = to_device(batch, device)
-            terms = objective(model(batch["image"]), batch, weights, spec)
+            with forward_context:
+                disparities = net(batch["image"])
+            terms = objective([d.float() for d in disparities], batch, weights, spec)
             optimizer.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            optimizer.step()
+            scaler.scale(terms["total"]).backward()
+            scaler.step(optimizer)
+            scaler.update()
             step += 1
-            rate = batch["image"].shape[0] / (time.perf_counter() - tic)
+            logged = mean_over_ranks(terms, where)
+            rate = batch["image"].shape[0] * where.world / (time.perf_counter() - tic)
             steps_log.append({"step": step, "epoch": epoch, "batch": position,
-                              **{term_name(k, categories): v.item() for k, v in terms.items()},
+                              **{term_name(k, names): v.item() for k, v in logged.items()},
                               "samples_per_s": rate})
             if board is not None:
                 board.step(step, steps_log[-1], optimizer.param_groups[0]["lr"])
@@ -302,7 +365,7 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             if key not in ("step", "epoch", "batch"):
                 record[key] = float(np.mean([r[key] for r in this_epoch]))
         panel = None
-        if val_batches:
+        if val_batches and where.main:
             record.update({f"val/{k}": v for k, v in
                            validation_metrics(model, val_batches, config.mode == "mono", device).items()})
             panel = write_qualitative(out / "qualitative" / f"epoch_{epoch + 1:03d}.png", model, val_batches[0],
@@ -311,10 +374,12 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         if board is not None:
             board.epoch(step, record, panel)
         checkpoint(epoch + 1, 0, ckpt_dir / f"epoch_{epoch + 1:03d}.pt")
-        prune_epoch_checkpoints(ckpt_dir, config.keep_checkpoints)
+        if where.main:
+            prune_epoch_checkpoints(ckpt_dir, config.keep_checkpoints)
     if stopped or not epochs_log or epochs_log[-1]["step"] != step:
         checkpoint(epoch, position)
     if board is not None:
         board.close()
+    barrier(where)
     recent = [r["total"] for r in steps_log[-max(len(source), 1):]]
     return TrainResult(steps=step, last_loss=float(np.mean(recent)) if recent else float("nan"), checkpoint=last)
