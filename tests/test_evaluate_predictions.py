@@ -184,5 +184,5 @@ def test_split_file_may_name_a_shipped_split(tree, tmp_path):
 def test_prediction_options_without_predictions_are_refused(tmp_path):
     result = _evaluate(tmp_path, "--split-file", "eigen_benchmark", "-w", tmp_path / "w")
     assert result.exit_code == 2 and "goes with --predictions" in result.output
-    result = _evaluate("-w", tmp_path / "w")
-    assert result.exit_code == 2 and "give a run folder or checkpoint" in " ".join(result.output.split())
+    result = _evaluate("-w", tmp_path / "w")  # no RUN and no run in the workdir to default to
+    assert result.exit_code == 1 and "give a run folder or checkpoint" in " ".join(result.output.split())

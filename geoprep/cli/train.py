@@ -279,9 +279,6 @@ def evaluate(
         _evaluate_predictions(predictions, ground_truth, split_file, pred_kind.value, pred_scale,
                               median_scaling, tuple(cap or (80.0,)), crop.value, out, workdir, quiet)
         return
-    if target is None:
-        raise typer.BadParameter("give a run folder or checkpoint, or --predictions P.npy with "
-                                 "--ground-truth", param_hint="TARGET")
     if split_file is not None or pred_scale is not None:
         raise typer.BadParameter("goes with --predictions (a run is scored on its shards' split)",
                                  param_hint="--split-file" if split_file is not None else "--pred-scale")

@@ -36,5 +36,6 @@ def find_run(target: Path | None, workdir: Path) -> Path:
     trained = sorted(runs.glob("*/checkpoints/last.pt"), key=lambda p: p.stat().st_mtime_ns)
     if not trained:
         raise GeoprepError(f"no trained run in this workdir: run `{command('train', workdir)}` "
-                           "first", runs)
+                           "first, or give a run folder or checkpoint, or --predictions P.npy "
+                           "with --ground-truth", runs)
     return trained[-1].parent.parent
