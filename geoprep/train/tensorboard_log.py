@@ -72,7 +72,7 @@ class TensorBoardLog:
             from torch.utils.tensorboard.summary import hparams
         except ImportError:
             raise GeoprepError("--logger tensorboard needs the tensorboard package: "
-                               "pip install tensorboard") from None
+                               "pip install 'geoprep[train]' (or tensorboard)") from None
         self.writer = SummaryWriter(log_dir=str(Path(run) / TENSORBOARD_DIR),
                                     purge_step=None if resume_step is None else resume_step + 1)
         if resume_step is None:
