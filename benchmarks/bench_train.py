@@ -89,7 +89,7 @@ def native_rate(raw: Path, work: Path, config: TrainConfig, args: argparse.Names
     shutil.copytree(work, native, ignore=shutil.ignore_patterns("shards"))
     run_build_shards(raw, native, ShardOptions(val_fraction=0.0, workers=1), progress=False)
     shards = ShardBatches(native / "shards", "train", args.batch_size, num_workers=args.workers,
-                          size=(config.width, config.height))
+                          views=config.mode, size=(config.width, config.height))
     return timed_steps(config, streamed(shards), args.steps, args.warmup)
 
 
@@ -111,7 +111,8 @@ def main() -> None:
         raw, work = synth_workdir(Path(tmp), frames=args.frames, size=native_size)
         run_build_shards(raw, work, ShardOptions(resize=(width, height), val_fraction=0.0, workers=1),
                          progress=False)
-        shards = ShardBatches(work / "shards", "train", args.batch_size, num_workers=args.workers)
+        shards = ShardBatches(work / "shards", "train", args.batch_size, num_workers=args.workers,
+                              views="stereo")
         total = args.warmup + args.steps
         epochs = range(total // len(shards) + 1)
         memory = list(itertools.islice(itertools.chain.from_iterable(shards.batches(e) for e in epochs), total))

@@ -247,3 +247,16 @@ def test_two_dates_of_two_sizes_train_and_evaluate_from_the_command_line(tmp_pat
     assert "AbsRel" in out
     report = json.loads((tmp_path / "run" / "eval.json").read_text())["caps"]["80"]
     assert report["images"] == 8 and np.isfinite(report["metrics"]["abs_rel"])
+
+
+def test_only_the_views_a_mode_trains_on_are_decoded(mixed, tmp_path):
+    native, _ = mixed
+    stereo = next(ShardDataset(native, "train", batch_size=2, views="stereo", shuffle=False).batches(0))
+    mono = next(ShardDataset(native, "train", batch_size=2, views="mono", shuffle=False).batches(0))
+    assert "image_stereo" in stereo and "image_prev" not in stereo and "T_prev_cur" not in stereo
+    assert "image_prev" in mono and "T_next_cur" in mono and "image_stereo" not in mono
+    raw, work = mixed_workdir(tmp_path, frames=3)
+    run_build_shards(raw, work, ShardOptions(mode="stereo", val_fraction=0.0, workers=1),
+                     progress=False)
+    with pytest.raises(GeoprepError, match="built with --mode stereo.*--mode mono or both"):
+        ShardDataset(work / "shards", "train", batch_size=2, views="mono")

@@ -88,6 +88,13 @@ def build_shards(
         "--allow-test-leakage",
         help="Build even when a train/val sample comes from a drive of a test split "
              "(the standard protocol forbids it); recorded in the manifest.")] = False,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", "--plan-only",
+        help="Plan only, write nothing: resolve every split line against the raw tree, run "
+             "the leakage guard, and report samples, shards, drives and estimated bytes per "
+             "split, with the samples that cannot be built listed per drive as frame ranges "
+             "and the stage outputs still to make. Reads folder listings and file sizes "
+             "only: seconds for the full eigen_zhou + Eigen test lists.")] = False,
     workdir: WorkdirOpt = None,
     quiet: QuietOpt = False,
 ) -> None:
@@ -108,6 +115,8 @@ def build_shards(
 
         geoprep build-shards --splits eigen_zhou --splits eigen/test_files.txt --mode mono --resize 640x192
 
+        geoprep build-shards /data/kitti_raw --splits eigen_zhou --splits eigen/test_files.txt --dry-run
+
         geoprep build-shards /data/kitti_raw --format both --samples-per-shard 512 --workers 8
 
         geoprep build-shards --scheduler tcp://scheduler:8786 --on-error skip
@@ -124,6 +133,11 @@ def build_shards(
         codec=image_codec.value if image_codec else None, val_fraction=val_fraction,
         workers=workers, scheduler=scheduler, on_error=on_error.value,
         allow_test_leakage=allow_test_leakage)
+    if dry_run:
+        from geoprep.stages.shards_dry_run import format_dry_run, run_dry_run
+
+        typer.echo(format_dry_run(run_dry_run(root, wd, options)))
+        return
     summary = run_build_shards(root, wd, options, progress=not quiet)
     record_raw_root(wd, root)
     typer.echo(format_summary(summary))

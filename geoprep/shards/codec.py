@@ -90,8 +90,10 @@ def stored_mask(path: str | Path, image_size: tuple[int, int], resize: tuple[int
 
 
 def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
-                 where: str | Path = "") -> np.ndarray:
-    """(H, W, 3) uint8 RGB from stored image bytes; ``size`` is the record's (W, H).
+                 where: str | Path = "", resize_to: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from stored image bytes; ``size`` is the record's (W, H); with
+    ``resize_to`` (W', H'), resized to it by :func:`resize_image` (before the BGR -> RGB
+    view, which would cost a copy).
 
     Raises:
         GeoprepError: undecodable bytes, or a decoded size other than ``size``.
@@ -101,14 +103,15 @@ def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
         if len(data) != width * height * 3:
             raise GeoprepError(f"raw image has {len(data)} bytes, expected {width}x{height}x3",
                                where)
-        return np.frombuffer(data, np.uint8).reshape(height, width, 3)
+        rgb = np.frombuffer(data, np.uint8).reshape(height, width, 3)
+        return rgb if resize_to is None else resize_image(rgb, resize_to)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise GeoprepError(f"{codec} image not decodable", where)
     if image.shape[:2] != (height, width):
         raise GeoprepError(f"image decodes to {image.shape[1]}x{image.shape[0]}, record says "
                            f"{width}x{height}", where)
-    return image[..., ::-1]
+    return (image if resize_to is None else resize_image(image, resize_to))[..., ::-1]
 
 
 def decode_mask(data: bytes, size: tuple[int, int], where: str | Path = "") -> np.ndarray:

@@ -34,6 +34,7 @@ from geoprep.shards.order import (
     shard_order,
 )
 from geoprep.shards.reader import ShardReader, shard_layout
+from geoprep.shards.schema import Mode
 from geoprep.shards.source import Location, resolve_shards
 
 STATE_KEYS = ("seed", "epoch", "position", "world_size", "num_workers", "batch_size",
@@ -76,6 +77,10 @@ class ShardDataset(IterableDataset):
         shuffle_buffer: records held per worker for the within-shard shuffle (memory:
             this many encoded records per worker).
         depth: ``dense`` (Hd, Wd) metres maps, or ``sparse`` index/value lists.
+        views: which of the stored views to decode: ``stereo`` (image, image_stereo) or
+            ``mono`` (image, image_prev, image_next, the poses) of a shard built with that
+            mode or ``both``; None: every view the shard holds. Decoding only what a
+            trainer uses halves the work for native-size PNGs of ``both`` shards.
         resize_to: (W, H): records stored at another size are resized to it as the
             workers decode them (images INTER_AREA, masks nearest, K scaled; depth stays
             native), so native shards feed a fixed-size model; None: as stored (a batch
@@ -93,7 +98,8 @@ class ShardDataset(IterableDataset):
     def __init__(self, source: Location | Sequence[Location], split: str | Sequence[str] | None
                  = None, *, batch_size: int, num_workers: int = 0, fmt: Format | None = None,
                  shuffle: bool = True, seed: int = 0, shuffle_buffer: int = 64,
-                 depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None,
+                 depth: DepthLayout = "dense", views: Mode | None = None,
+                 resize_to: tuple[int, int] | None = None,
                  drop_last: bool = False,
                  rank: int | None = None, world_size: int | None = None, even: bool = True):
         if batch_size < 1 or num_workers < 0 or seed < 0 or shuffle_buffer < 0:
@@ -104,6 +110,11 @@ class ShardDataset(IterableDataset):
             raise GeoprepError(f"depth must be 'dense' or 'sparse', got {depth!r}")
         self.shards = resolve_shards(source, split, fmt)
         self.counts, self.codec, self.mode = shard_layout(self.shards)
+        if views is not None and views != self.mode and (self.mode != "both" or views not in
+                                                          ("stereo", "mono")):
+            raise GeoprepError(f"these shards were built with --mode {self.mode}; reading their "
+                               f"{views} views needs shards built with --mode {views} or both")
+        self.views: Mode = views or self.mode
         self.rank, self.world_size = _distributed(rank, world_size)
         self.batch_size, self.num_workers, self.shuffle = batch_size, num_workers, shuffle
         if resize_to is not None and (len(resize_to) != 2 or min(resize_to) < 1):
@@ -162,7 +173,7 @@ class ShardDataset(IterableDataset):
                                    min(len(order), batches * self.batch_size))
         batch: list[dict[str, Any]] = []
         for record in records:
-            batch.append(decode_sample(record, self.codec, self.mode, self.depth,
+            batch.append(decode_sample(record, self.codec, self.views, self.depth,
                                        self.resize_to))
             if len(batch) == self.batch_size:
                 yield collate(batch)

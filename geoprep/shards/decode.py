@@ -40,7 +40,7 @@ import torch
 
 from geoprep.errors import GeoprepError
 from geoprep.geometry.intrinsics import resized_intrinsics
-from geoprep.shards.codec import decode_image, decode_mask, resize_image, resize_mask
+from geoprep.shards.codec import decode_image, decode_mask, resize_mask
 from geoprep.shards.schema import Codec, Mode, fields_required_by
 
 DepthLayout = Literal["dense", "sparse"]
@@ -88,8 +88,8 @@ def decode_sample(record: dict[str, Any], codec: Codec, mode: Mode,
     target = tuple(resize_to) if resize_to is not None and tuple(resize_to) != size else None
     out: dict[str, Any] = {name: record[name] for name in IDENTITY}
     for name in sorted(fields_required_by(mode)):
-        image = decode_image(_present(record, name, mode, where)["bytes"], codec, size, where)
-        out[name] = image_tensor(image if target is None else resize_image(image, target))
+        data = _present(record, name, mode, where)["bytes"]
+        out[name] = image_tensor(decode_image(data, codec, size, where, target))
     mask = decode_mask(record["mask"]["bytes"], size, where)
     out["mask"] = torch.from_numpy(mask if target is None else resize_mask(mask, target))
     names = ("K", "gravity_cam") + (("T_prev_cur", "T_next_cur") if mode != "stereo" else ())

@@ -76,7 +76,7 @@ def run_evaluate(target: Path, shards: Path, split: str = "test", caps: tuple[fl
     scaling = config.mode == "mono" if median_scaling is None else median_scaling
     options = {cap: EvalOptions(cap=cap, crop=crop, median_scaling=scaling) for cap in caps}
     data = ShardBatches(shards, split, batch_size, shuffle=False, drop_last=False,
-                        size=(config.width, config.height))
+                        views=config.mode, size=(config.width, config.height))
     run_dir = checkpoint.parent.parent if checkpoint.parent.name == CHECKPOINT_DIR else checkpoint.parent
     out = out or run_dir / "eval.json"
     per_cap: dict[float, list] = {cap: [] for cap in caps}

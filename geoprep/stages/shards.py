@@ -120,15 +120,14 @@ class ShardOptions:
 
 
 @dataclass
-class DriveContext:
-    """Per-drive values the planner shares between samples."""
+class DriveFiles:
+    """Which frames of a drive have which files (from folder listings only): enough to
+    decide which samples can be built (:func:`missing_source`)."""
 
     drive: DriveRef
-    calib: Calibration
-    motion: DriveMotion
     frames: dict[str, set[int]]
+    """Per side (``l``, ``r``), the frames with an image."""
     scans: set[int]
-    T_world_imu: dict[int, np.ndarray]
     depth_maps: dict[str, set[int]]
     """Per side, the frames with a reusable ``geoprep depth`` map (read where the scan is
     absent; projecting the scan is faster: 1.5 against 2.7 ms a 1242x375 sample)."""
@@ -136,6 +135,16 @@ class DriveContext:
     def has_depth(self, side: str, frame: int) -> bool:
         """Whether the frame's ground truth can be had for ``side``: scan or depth map."""
         return frame in self.scans or frame in self.depth_maps[side]
+
+
+@dataclass
+class DriveContext(DriveFiles):
+    """Per-drive values the planner shares between samples: the files, calibration,
+    OXTS motion and poses."""
+
+    calib: Calibration
+    motion: DriveMotion
+    T_world_imu: dict[int, np.ndarray]
 
 
 @dataclass
@@ -168,7 +177,7 @@ def read_gravity(workdir: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]
     return {k: tuple(map(float, v)) for k, v in zip(keys, vectors)}, ",".join(methods)
 
 
-def _depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set[int]]:
+def reusable_depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set[int]]:
     """Per side, the frames of ``drive`` that have a ``geoprep depth`` map (none unless
     ``reuse``: made with the options this build projects with)."""
     out: dict[str, set[int]] = {}
@@ -177,6 +186,14 @@ def _depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set[int]]:
         out[side] = {int(p.stem) for p in folder.glob("*.png") if p.stem.isdigit()} \
             if reuse and folder.is_dir() else set()
     return out
+
+
+def drive_files(drive: DriveRef, depth_maps: dict[str, set[int]]) -> DriveFiles:
+    """The frames of ``drive`` with images (per side) and scans, from folder listings."""
+    return DriveFiles(
+        drive=drive,
+        frames={side: set(drive.frames(f"image_0{cam}").tolist()) for side, cam in SIDES.items()},
+        scans=set(drive.frames("velodyne_points").tolist()), depth_maps=depth_maps)
 
 
 def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError,
@@ -189,14 +206,13 @@ def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: O
         values = motion.oxts.columns("lat", "lon", "alt", "roll", "pitch", "yaw")
         T = poses_world_imu(*values.T)
         poses = dict(zip(motion.oxts.frames.tolist(), T))
-    return DriveContext(
-        drive=drive, calib=calibs[drive.date_dir], motion=motion,
-        frames={side: set(drive.frames(f"image_0{cam}").tolist()) for side, cam in SIDES.items()},
-        scans=set(drive.frames("velodyne_points").tolist()), T_world_imu=poses,
-        depth_maps=depth_maps)
+    files = drive_files(drive, depth_maps)
+    return DriveContext(drive=drive, frames=files.frames, scans=files.scans,
+                        depth_maps=files.depth_maps, calib=calibs[drive.date_dir], motion=motion,
+                        T_world_imu=poses)
 
 
-def _needed(mode: Mode, sample: Sample) -> list[tuple[str, int]]:
+def needed_images(mode: Mode, sample: Sample) -> list[tuple[str, int]]:
     """(side, frame) images a sample of ``mode`` needs, target first."""
     need = [(sample.side, sample.frame)]
     if mode in ("stereo", "both"):
@@ -206,11 +222,11 @@ def _needed(mode: Mode, sample: Sample) -> list[tuple[str, int]]:
     return need
 
 
-def _missing_source(ctx: DriveContext | None, sample: Sample, mode: Mode) -> str | None:
+def missing_source(ctx: DriveFiles | None, sample: Sample, mode: Mode) -> str | None:
     """Why ``sample`` cannot be built from the raw tree (None if it can)."""
     if ctx is None:
         return "drive not found under the raw root"
-    for side, frame in _needed(mode, sample):
+    for side, frame in needed_images(mode, sample):
         if frame not in ctx.frames[side]:
             return (f"no image_0{SIDES[side]} frame {frame} (mode {mode} needs frame ± 1 and "
                     "the other side)" if frame != sample.frame or side != sample.side
@@ -220,19 +236,19 @@ def _missing_source(ctx: DriveContext | None, sample: Sample, mode: Mode) -> str
     return None
 
 
-def _candidates(contexts: dict[str, DriveContext], mode: Mode) -> list[Sample]:
+def _candidates(contexts: dict[str, DriveFiles], mode: Mode) -> list[Sample]:
     """Every (drive, frame, side) buildable in ``mode`` (for the val-fraction split)."""
     out = []
     for ctx in contexts.values():
         for side in SIDES:
             for frame in sorted(ctx.frames[side]):
                 sample = Sample(ctx.drive.date, ctx.drive.name, frame, side)
-                if _missing_source(ctx, sample, mode) is None:
+                if missing_source(ctx, sample, mode) is None:
                     out.append(sample)
     return out
 
 
-def _depth_reusable(workdir: Path, options: ShardOptions) -> bool:
+def depth_reusable(workdir: Path, options: ShardOptions) -> bool:
     """Whether ``geoprep depth`` maps in the workdir hold exactly the values we project."""
     return (read_options_record(depth_options_path(workdir))
             == depth_fingerprint(legacy_eigen=False, deskew=True, min_depth=options.min_depth))
@@ -279,7 +295,7 @@ class _Planner:
         ``origin``: the split file that named the sample (errors then cite its line).
         """
         ctx = self.contexts.get(sample.drive)
-        reason = _missing_source(ctx, sample, self.options.mode)
+        reason = missing_source(ctx, sample, self.options.mode)
         if reason is not None:
             if origin is None:
                 self.reject(split, sample, self.raw_root / sample.date / sample.drive, None,
@@ -344,29 +360,39 @@ class _Planner:
             T_next_cur=_pose(ctx, f + 1, f, camera) if mono else None)
 
 
-def estimated_bytes(job: SampleJob, options: ShardOptions) -> int:
-    """A deterministic size estimate of a record, for ``--shard-mb`` packing."""
-    images = [s for s in job.images if s is not None]
+def record_bytes(options: ShardOptions, depth_size: tuple[int, int], image_bytes: list[int],
+                 mask_bytes: int) -> int:
+    """A deterministic size estimate of a record of source images of ``image_bytes`` each
+    (native builds store those files, and the mask PNG of ``mask_bytes``, as they are;
+    resized builds use only their number)."""
     if options.resize is None:
-        size = sum(os.path.getsize(s.path) for s in images) + os.path.getsize(job.mask.path)
+        size = sum(image_bytes) + mask_bytes
     else:
         w, h = options.resize
         per_image = {"raw": 3 * w * h, "png": 2 * w * h, "jpeg": w * h // 3}
-        size = len(images) * per_image[options.image_codec] + w * h // 8
-    width, height = job.depth_size  # ~4% of native pixels hold a LiDAR point (KITTI: 19k
+        size = len(image_bytes) * per_image[options.image_codec] + w * h // 8
+    width, height = depth_size  # ~4% of native pixels hold a LiDAR point (KITTI: 19k
     return size + 6 * width * height // 25  # of 466k), 6 bytes each; the same without scans
 
 
-def _fraction_mode(split_files: list[SplitFile]) -> bool:
+def estimated_bytes(job: SampleJob, options: ShardOptions) -> int:
+    """A deterministic size estimate of a record, for ``--shard-mb`` packing."""
+    native = options.resize is None
+    images = [os.path.getsize(s.path) if native else 0 for s in job.images if s is not None]
+    return record_bytes(options, job.depth_size, images,
+                        os.path.getsize(job.mask.path) if native else 0)
+
+
+def fraction_mode(split_files: list[SplitFile]) -> bool:
     """Train/val come from the val fraction when no split file names a non-test split."""
     return not any(not is_test_split(sf.name) for sf in split_files)
 
 
-def _select(split_files: list[SplitFile], contexts: dict[str, DriveContext],
-            options: ShardOptions, plan: BuildPlan) -> dict[str, list[Sample]]:
+def select_samples(split_files: list[SplitFile], contexts: dict[str, DriveFiles],
+                   options: ShardOptions, plan: BuildPlan) -> dict[str, list[Sample]]:
     """split -> its samples: the split files', plus train/val by the val fraction."""
     selected = {sf.name: list(sf.samples) for sf in split_files}
-    if _fraction_mode(split_files):
+    if fraction_mode(split_files):
         test_drives = frozenset(s.drive for sf in split_files for s in sf.samples)
         selected.update(fraction_splits(_candidates(contexts, options.mode),
                                         options.val_fraction, test_drives))
@@ -374,23 +400,28 @@ def _select(split_files: list[SplitFile], contexts: dict[str, DriveContext],
     return selected
 
 
+def wanted_drives(raw_root: Path, split_files: list[SplitFile]) -> list[DriveRef]:
+    """The drives under ``raw_root`` a build reads: those the split files name, or all of
+    them when train/val come from the val fraction."""
+    named = {s.drive for sf in split_files for s in sf.samples}
+    return [d for d in find_drives(raw_root) if fraction_mode(split_files) or d.name in named]
+
+
 def plan_build(raw_root: Path, workdir: Path, options: ShardOptions) -> BuildPlan:
     """Decide every shard and its samples (raises or records what is missing)."""
     options.validate()
     plan = BuildPlan(split_files=read_split_args(options.splits))
-    drives = {d.name: d for d in find_drives(raw_root)}
     calibs: dict[Path, Calibration] = {}
-    named = {s.drive for sf in plan.split_files for s in sf.samples}
-    wanted = [d for name, d in drives.items() if _fraction_mode(plan.split_files) or name in named]
-    reuse = _depth_reusable(workdir, options)
+    wanted = wanted_drives(raw_root, plan.split_files)
+    reuse = depth_reusable(workdir, options)
     if reuse:
         plan.depth_source += (f", or read from {workdir / 'depth'} (geoprep depth, same "
                               "options) where the scan is absent")
     contexts = {d.name: _drive_context(d, calibs, options.on_error,
-                                       _depth_maps(workdir, d.name, reuse)) for d in wanted}
+                                       reusable_depth_maps(workdir, d.name, reuse)) for d in wanted}
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
-    selected = _select(plan.split_files, contexts, options, plan)
+    selected = select_samples(plan.split_files, contexts, options, plan)
     folder = shards_dir(workdir)
     encoding = Encoding(resize=options.resize, codec=options.image_codec)
     shard_bytes = int((options.shard_mb or DEFAULT_SHARD_MB) * 2 ** 20)
@@ -566,7 +597,7 @@ def manifest_document(plan: BuildPlan, results: list[ShardResult], options: Shar
             "workdir": str(workdir),
             "split_files": [{"split": sf.name, "path": str(sf.path.resolve()),
                              "sha256": sha256_file(sf.path)} for sf in plan.split_files],
-            "val_fraction": options.val_fraction if _fraction_mode(plan.split_files) else None,
+            "val_fraction": options.val_fraction if fraction_mode(plan.split_files) else None,
             "segmentation_model_sha256": model, "category_map": categories,
             "gravity_method": plan.gravity_method, "depth": plan.depth_source,
             "options": options.fingerprint()},

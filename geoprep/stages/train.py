@@ -7,7 +7,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from geoprep.errors import GeoprepError
 from geoprep.shards.source import filesystem, read_manifest_at
 from geoprep.train.checkpoint import last_checkpoint, load_checkpoint
 from geoprep.train.shard_batches import ShardBatches
@@ -38,12 +37,14 @@ class TrainSummary:
 
 
 def validation_batches(root: Path, batch_size: int, split: str = "val",
-                       size: tuple[int, int] | None = None) -> list[dict] | None:
+                       size: tuple[int, int] | None = None, views: str | None = None
+                       ) -> list[dict] | None:
     """The first :data:`VAL_BATCHES` batches of ``split`` in stored order (images at
     ``size`` (W, H), depth native), or None when the shards have no such split."""
     if split not in read_manifest_at(*filesystem(root))["splits"]:
         return None
-    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False, size=size)
+    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False, views=views,
+                          size=size)
     out = []
     for batch in source.batches(0):
         out.append(batch)
@@ -62,12 +63,10 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
     """
     started = time.perf_counter()
     size = (config.width, config.height)  # native shards are resized in the workers
+    # only the views this mode trains on (refused where the shards lack them)
     source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers,
-                          size=size)
-    if source.mode not in (config.mode, "both"):
-        raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "
-                           f"{config.mode} needs --mode {config.mode} or both", shards)
-    val = validation_batches(shards, config.batch_size, size=size)
+                          views=config.mode, size=size)
+    val = validation_batches(shards, config.batch_size, size=size, views=config.mode)
     before = _steps_done(out) if resume else 0
     result = train(config, source, out, resume=resume, val_batches=val, progress=progress)
     seconds = time.perf_counter() - started

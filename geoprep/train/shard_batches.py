@@ -38,6 +38,8 @@ class ShardBatches:
         split: manifest split, e.g. ``train``.
         batch_size, seed, num_workers, shuffle: as :class:`ShardDataset` (drop_last on, so
             every step has ``batch_size`` samples).
+        views: ``stereo`` or ``mono``: decode only the images that training mode uses
+            (None: all the shards hold).
         size: (width, height) the model takes: records stored at another size (native
             shards) are resized to it in the DataLoader workers; shards built with
             ``--resize`` at that size are the fast path (nothing to resize).
@@ -48,10 +50,11 @@ class ShardBatches:
     """
 
     def __init__(self, root: str | Path, split: str, batch_size: int, seed: int = 0, num_workers: int = 0,
-                 shuffle: bool = True, drop_last: bool = True, size: tuple[int, int] | None = None):
+                 shuffle: bool = True, drop_last: bool = True, views: str | None = None,
+                 size: tuple[int, int] | None = None):
         self.dataset = ShardDataset(root, split, batch_size=batch_size, num_workers=num_workers,
-                                    shuffle=shuffle, seed=seed, depth="dense", resize_to=size,
-                                    drop_last=drop_last)
+                                    shuffle=shuffle, seed=seed, depth="dense", views=views,
+                                    resize_to=size, drop_last=drop_last)
         if len(self.dataset) == 0:
             raise GeoprepError(f"split {split!r} has {sum(self.dataset.counts)} samples: not one batch of "
                                f"{batch_size}", root)
