@@ -55,11 +55,12 @@ def main() -> None:
         counts = standin_tree(tmp / "raw", [SPLITS_DIR / f for f in FILES])
         made = time.perf_counter() - tic
         options = ShardOptions(splits=SPLITS, mode=args.mode)
-        times = []
+        times, cpu = [], []
         for _ in range(args.repeat):
-            tic = time.perf_counter()
+            tic, tic_cpu = time.perf_counter(), time.process_time()
             report = run_dry_run(tmp / "raw", tmp / "work", options)
             times.append(time.perf_counter() - tic)
+            cpu.append(time.process_time() - tic_cpu)
         plan_peak, _ = heap_peak(lambda: read_split_args(SPLITS))
         run_peak, report = heap_peak(lambda: run_dry_run(tmp / "raw", tmp / "work", options))
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -69,7 +70,8 @@ def main() -> None:
     print(f"stand-in tree: {len(counts)} drives, {sum(counts.values())} frames x 3 sensors, "
           f"made in {made:.1f} s (removed)")
     print(f"dry run, mode {args.mode}: {report.samples} samples; wall "
-          + ", ".join(f"{t:.2f}" for t in times) + f" s (best {min(times):.2f} s)")
+          + ", ".join(f"{t:.2f}" for t in times) + f" s (best {min(times):.2f} s), CPU "
+          + ", ".join(f"{t:.2f}" for t in cpu) + " s")
     print(f"heap peak: dry run {run_peak:.1f} MiB, reading the split files alone {plan_peak:.1f} MiB "
           f"({run_peak / plan_peak:.1f}x); process peak RSS {rss:.0f} MiB")
 
