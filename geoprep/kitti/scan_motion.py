@@ -4,10 +4,11 @@ each frame and the spin period from ``velodyne_points/timestamps_{start,end}.txt
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from geoprep.errors import GeoprepError, OnError
+from geoprep.errors import OnError
 from geoprep.geometry.scan_depth import NOMINAL_SPIN_PERIOD, ScanMotion
 from geoprep.kitti.calib import Calibration
 from geoprep.kitti.discovery import DriveRef
@@ -15,11 +16,15 @@ from geoprep.kitti.oxts import OxtsTable, read_oxts
 from geoprep.kitti.timestamps import MISSING, read_timestamps
 
 
-def _timestamps_or_empty(path) -> np.ndarray:
-    try:
-        return read_timestamps(path).ns
-    except GeoprepError:
+def _timestamps_or_empty(path: Path) -> np.ndarray:
+    """(F,) ns of an optional Velodyne timestamps file; none if the file is absent.
+
+    Raises:
+        GeoprepError: the file exists but is malformed (never silently uncompensated).
+    """
+    if not path.exists():
         return np.zeros(0, dtype=np.int64)
+    return read_timestamps(path).ns
 
 
 def spin_periods(drive: DriveRef) -> np.ndarray:
@@ -30,6 +35,31 @@ def spin_periods(drive: DriveRef) -> np.ndarray:
     n = min(start.size, end.size)
     valid = (start[:n] != MISSING) & (end[:n] != MISSING)
     return np.where(valid, (end[:n] - start[:n]) / 1e9, np.nan)
+
+
+VELODYNE_TIMESTAMPS = ("timestamps.txt", "timestamps_start.txt", "timestamps_end.txt")
+
+
+def _uncovered_warning(drive: DriveRef) -> str | None:
+    """A warning naming each present Velodyne timestamps file that leaves scans without a
+    time (a blank line, or the file ends before them): those scans fall back to the
+    packet time or the median spin period, which is said, not silent."""
+    scans = drive.frames("velodyne_points")
+    folder = drive.path / "velodyne_points"
+    gaps = []
+    for name in VELODYNE_TIMESTAMPS:
+        if not scans.size or not (folder / name).exists():
+            continue
+        ns = _timestamps_or_empty(folder / name)
+        inside = scans < ns.size
+        count = int((~inside).sum() + (ns[scans[inside]] == MISSING).sum())
+        if count:
+            gaps.append(f"{name} ({count} scan(s))")
+    if not gaps:
+        return None
+    return (f"{drive.name}: velodyne_points/ {', '.join(gaps)} without a time (blank line or "
+            "past the file's end): compensated with the OXTS packet time and the median "
+            "spin period")
 
 
 @dataclass
@@ -53,9 +83,9 @@ class DriveMotion:
         """From packets already read and the drive's Velodyne timestamp files."""
         folder = drive.path / "velodyne_points"
         lost = frozenset(drive.frames("oxts").tolist()) - frozenset(oxts.frames.tolist())
-        return cls(oxts=oxts, periods=spin_periods(drive),
-                   triggers_ns=_timestamps_or_empty(folder / "timestamps.txt"),
-                   lost_frames=lost)
+        triggers = _timestamps_or_empty(folder / "timestamps.txt")
+        return cls(oxts=oxts, periods=spin_periods(drive), triggers_ns=triggers,
+                   lost_frames=lost, warning=_uncovered_warning(drive))
 
     def motion(self, frame: int, calib: Calibration, at_packet_time: bool = False
                ) -> ScanMotion | None:
