@@ -8,6 +8,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -260,3 +261,39 @@ def test_only_the_views_a_mode_trains_on_are_decoded(mixed, tmp_path):
                      progress=False)
     with pytest.raises(GeoprepError, match="built with --mode stereo.*--mode mono or both"):
         ShardDataset(work / "shards", "train", batch_size=2, views="mono")
+
+
+def test_all_five_recording_days_in_one_tree(tmp_path):
+    """A drive of each KITTI day (its size less 1000 x 300 px: the days' differences kept,
+    five sizes, five calibrations)
+    through depth, native build, a batch holding all five, training and evaluation; each
+    day's depth maps keep their day's size."""
+    from geoprep.stages.depth import DepthOptions, run_depth
+    from geoprep.workdir import depth_png_path
+
+    raw, work = tmp_path / "raw", tmp_path / "work"
+    sizes = {date: (w - 1000, h - 300) for date, (w, h) in KITTI_SIZES.items()}
+    assert len(set(sizes.values())) == 5
+    drives = {}
+    for seed, (date, size) in enumerate(sizes.items(), 1):
+        summary = run_synth(raw, frames=3, size=size, seed=seed, date=date, lidar="instant",
+                            progress=False)
+        write_truth_masks(raw, work, summary.drive_dir.name, 3)
+        drives[summary.drive_dir.name] = size
+    run_gravity(raw, work, progress=False)
+    run_depth(raw, work, DepthOptions(cameras=(2,), workers=1), progress=False)
+    for drive, size in drives.items():
+        png = depth_png_path(work, drive, 2, 1)
+        assert cv2.imread(str(png), cv2.IMREAD_UNCHANGED).shape == size[::-1]
+    run_build_shards(raw, work, ShardOptions(mode="stereo", val_fraction=0.0, workers=1),
+                     progress=False)
+    batch = _first(work / "shards", batch_size=10)
+    assert {tuple(s) for s in batch["depth_size"].tolist()} == set(sizes.values())
+    config = TrainConfig(batch_size=10, height=INPUT[1], width=INPUT[0], max_steps=1,
+                         min_region_pixels=16)
+    run = tmp_path / "run"
+    train(config, ShardBatches(work / "shards", "train", 10, views="stereo", size=INPUT), run,
+          progress=False)
+    summary = run_evaluate(run, work / "shards", split="train", batch_size=10, pictures=0,
+                           progress=False)
+    assert summary.results[80.0].images == 30  # 5 drives x 3 frames x 2 sides
