@@ -28,10 +28,11 @@ from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
+from geoprep.datasets import Dataset, Drive
 from geoprep.io.staging import open_staging, publish, staging_path
-from geoprep.kitti.calib import Calibration, load_calibration
-from geoprep.kitti.discovery import DriveRef, find_drives
-from geoprep.kitti.scan_motion import DriveMotion, drive_motion
+from geoprep.kitti.calib import Calibration
+from geoprep.kitti.raw import KittiRaw
+from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.splits import SIDES, Sample
 from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.formats import FORMATS, Format
@@ -123,7 +124,7 @@ class DriveFiles:
     """Which frames of a drive have which files (from folder listings only): enough to
     decide which samples can be built (:func:`missing_source`)."""
 
-    drive: DriveRef
+    drive: Drive
     frames: dict[str, set[int]]
     """Per side (``l``, ``r``), the frames with an image."""
     scans: set[int]
@@ -187,7 +188,7 @@ def reusable_depth_maps(workdir: Path, drive: str, reuse: bool) -> dict[str, set
     return out
 
 
-def drive_files(drive: DriveRef, depth_maps: dict[str, set[int]]) -> DriveFiles:
+def drive_files(drive: Drive, depth_maps: dict[str, set[int]]) -> DriveFiles:
     """The frames of ``drive`` with images (per side) and scans, from folder listings."""
     return DriveFiles(
         drive=drive,
@@ -195,11 +196,9 @@ def drive_files(drive: DriveRef, depth_maps: dict[str, set[int]]) -> DriveFiles:
         scans=set(drive.frames("velodyne_points").tolist()), depth_maps=depth_maps)
 
 
-def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: OnError,
+def _drive_context(drive: Drive, dataset: Dataset, on_error: OnError,
                    depth_maps: dict[str, set[int]]) -> DriveContext:
-    if drive.date_dir not in calibs:
-        calibs[drive.date_dir] = load_calibration(drive.date_dir)
-    motion = drive_motion(drive, True, on_error)
+    motion = dataset.motion(drive, True, on_error)
     poses: dict[int, np.ndarray] = {}
     if motion.oxts is not None and len(motion.oxts):
         values = motion.oxts.columns("lat", "lon", "alt", "roll", "pitch", "yaw")
@@ -207,8 +206,8 @@ def _drive_context(drive: DriveRef, calibs: dict[Path, Calibration], on_error: O
         poses = dict(zip(motion.oxts.frames.tolist(), T))
     files = drive_files(drive, depth_maps)
     return DriveContext(drive=drive, frames=files.frames, scans=files.scans,
-                        depth_maps=files.depth_maps, calib=calibs[drive.date_dir], motion=motion,
-                        T_world_imu=poses)
+                        depth_maps=files.depth_maps, calib=dataset.calibration(drive),
+                        motion=motion, T_world_imu=poses)
 
 
 def needed_images(mode: Mode, sample: Sample) -> list[tuple[str, int]]:
@@ -398,26 +397,27 @@ def select_samples(split_files: list[SplitFile], contexts: dict[str, DriveFiles]
     return selected
 
 
-def wanted_drives(raw_root: Path, split_files: list[SplitFile]) -> list[DriveRef]:
-    """The drives under ``raw_root`` a build reads: those the split files name, or all of
+def wanted_drives(dataset: Dataset, split_files: list[SplitFile]) -> list[Drive]:
+    """The drives of ``dataset`` a build reads: those the split files name, or all of
     them when train/val come from the val fraction."""
     named = {s.drive for sf in split_files for s in sf.samples}
-    return [d for d in find_drives(raw_root) if fraction_mode(split_files) or d.name in named]
+    return [d for d in dataset.drives() if fraction_mode(split_files) or d.name in named]
 
 
 def plan_build(raw_root: Path, workdir: Path, options: ShardOptions,
-               folder: Path | None = None) -> BuildPlan:
+               folder: Path | None = None, dataset: Dataset | None = None) -> BuildPlan:
     """Decide every shard and its samples (raises or records what is missing); shards go
-    to ``folder`` (default ``<workdir>/shards``)."""
+    to ``folder`` (default ``<workdir>/shards``); ``dataset``: where the drives come from
+    (default: the KITTI raw tree at ``raw_root``, which sources are named relative to)."""
     options.validate()
     plan = BuildPlan(split_files=read_split_args(options.splits))
-    calibs: dict[Path, Calibration] = {}
-    wanted = wanted_drives(raw_root, plan.split_files)
+    dataset = dataset or KittiRaw(raw_root)
+    wanted = wanted_drives(dataset, plan.split_files)
     reuse = depth_reusable(workdir, options)
     if reuse:
         plan.depth_source += (f", or read from {workdir / 'depth'} (geoprep depth, same "
                               "options) where the scan is absent")
-    contexts = {d.name: _drive_context(d, calibs, options.on_error,
+    contexts = {d.name: _drive_context(d, dataset, options.on_error,
                                        reusable_depth_maps(workdir, d.name, reuse)) for d in wanted}
     plan.warnings += [c.motion.warning for c in contexts.values() if c.motion.warning]
     planner = _Planner(raw_root, workdir, options, contexts, plan)
@@ -499,7 +499,7 @@ def manifest_document(plan: BuildPlan, results: list[TaskResult], options: Shard
                       raw_root: Path, workdir: Path, command: str) -> dict:
     """The manifest (``schemas/manifest.json``): shards, totals, skips, provenance."""
     splits: dict[str, dict] = {}
-    for r in (r.value for r in results if "split" in r.value):
+    for r in (r.value for r in results):
         entry = splits.setdefault(r["split"], {"samples": 0, "bytes": 0, "shards": [],
                                                "drives": plan.drives.get(r["split"], [])})
         entry["samples"] += r["samples"]
@@ -545,8 +545,10 @@ def remove_stale(folder: Path, shards: list[ShardJob]) -> list[Path]:
 
 
 def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = ShardOptions(),
-                     progress: bool = True, command: str | None = None) -> BuildSummary:
-    """Plan, write every shard (resuming finished ones), then the manifest.
+                     progress: bool = True, command: str | None = None,
+                     dataset: Dataset | None = None) -> BuildSummary:
+    """Plan, write every shard (resuming finished ones), then the manifest (``dataset``:
+    as :func:`plan_build`).
 
     The build runs in a staging folder (:mod:`geoprep.io.staging`) seeded with the
     published shards; only a complete build, manifest included, replaces
@@ -560,7 +562,7 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     started = time.perf_counter()
     folder = shards_dir(workdir)
     stage = staging_path(folder)
-    plan = plan_build(raw_root, workdir, options, stage)
+    plan = plan_build(raw_root, workdir, options, stage, dataset)
     open_staging(folder, keep=lambda path: path.name != MANIFEST)
     remove_temp_files(stage)  # of a killed run
     remove_stale(stage, plan.shards)

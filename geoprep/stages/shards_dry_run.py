@@ -21,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from geoprep.kitti.calib import Calibration, load_calibration
+from geoprep.datasets import Dataset
+from geoprep.kitti.calib import Calibration
+from geoprep.kitti.raw import KittiRaw
 from geoprep.kitti.splits import SIDES, Sample
 from geoprep.shards.plan import interleave, pack_shards, read_split_args
 from geoprep.stages.shards import (
@@ -134,9 +136,9 @@ def _folder_sizes(folder: Path, suffix: str) -> dict[int, int]:
 class _Sizes:
     """Per-sample byte estimates: calibration per date, file sizes per folder listing."""
 
-    def __init__(self, workdir: Path, options: ShardOptions):
-        self.workdir, self.options = workdir, options
-        self.calibs: dict[Path, Calibration] = {}
+    def __init__(self, dataset: Dataset, workdir: Path, options: ShardOptions):
+        self.dataset, self.workdir, self.options = dataset, workdir, options
+        self.calibs: dict[str, Calibration] = {}
         self.folders: dict[tuple[str, str, int], dict[int, int]] = {}
 
     def _sizes(self, kind: str, ctx: DriveFiles, camera: int) -> dict[int, int]:
@@ -148,10 +150,10 @@ class _Sizes:
         return self.folders[key]
 
     def record(self, ctx: DriveFiles, sample: Sample) -> int:
-        date_dir = ctx.drive.date_dir
-        if date_dir not in self.calibs:
-            self.calibs[date_dir] = load_calibration(date_dir)
-        depth_size = self.calibs[date_dir].camera(sample.camera).S_rect
+        date = ctx.drive.date  # one rig a recording day
+        if date not in self.calibs:
+            self.calibs[date] = self.dataset.calibration(ctx.drive)
+        depth_size = self.calibs[date].camera(sample.camera).S_rect
         if self.options.resize is not None:
             return record_bytes(self.options, depth_size,
                                 [0] * len(needed_images(self.options.mode, sample)), 0)
@@ -188,11 +190,12 @@ def run_dry_run(raw_root: Path, workdir: Path, options: ShardOptions) -> DryRunR
     options.validate()
     split_files = read_split_args(options.splits)
     reuse = depth_reusable(workdir, options)
+    dataset = KittiRaw(raw_root)
     contexts = {d.name: drive_files(d, reusable_depth_maps(workdir, d.name, reuse))
-                for d in wanted_drives(raw_root, split_files)}
+                for d in wanted_drives(dataset, split_files)}
     guard = BuildPlan(split_files=split_files)
     selected = select_samples(split_files, contexts, options, guard)
-    sizes = _Sizes(workdir, options)
+    sizes = _Sizes(dataset, workdir, options)
     shard_bytes = int((options.shard_mb or DEFAULT_SHARD_MB) * 2 ** 20)
     splits: dict[str, SplitPlan] = {}
     missing: dict[tuple[str, str, str], list[int]] = {}
