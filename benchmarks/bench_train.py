@@ -1,6 +1,8 @@
 """Training throughput: samples/s with batches streamed from shards (ShardDataset through a
 DataLoader with ``--workers`` workers) against the same batches held in memory, and the
-cost of SIGL per step relative to the baseline losses.
+cost of SIGL per step relative to the baseline losses, and SIGL's share of a whole
+training step in each form (``--sigl-region window`` and ``category``; goal <= 15% at
+320x96).
 
 Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth masks),
 shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
@@ -34,7 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
 from geoprep.train.batch import to_device  # noqa: E402
-from geoprep.train.objective import objective  # noqa: E402
+from geoprep.train.objective import objective, scale_weight, sigl_at_scale  # noqa: E402
+from geoprep.train.sigl import weighted_sigl  # noqa: E402
 from geoprep.train.shard_batches import ShardBatches  # noqa: E402
 from geoprep.train.trainer import TrainConfig, build_model  # noqa: E402
 from geoprep.stages.oracle import synth_workdir  # noqa: E402
@@ -77,6 +80,58 @@ def loss_ms(config: TrainConfig, batches: list, repeat: int) -> float:
     return 1000 * best
 
 
+SIGL_GOAL = 0.15
+"""SIGL's share of a training step at 320x96 (issue 15)."""
+
+
+def step_ms(config: TrainConfig, batch: dict, repeat: int) -> float:
+    """Best-of-``repeat`` ms of one whole training step on ``batch`` (forward, losses,
+    backward, Adam)."""
+    model = build_model(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    best = float("inf")
+    for _ in range(repeat + 1):  # the first is a warm-up
+        tic = time.perf_counter()
+        terms = objective(model(batch["image"]), batch, weights, spec)
+        optimizer.zero_grad()
+        terms["total"].backward()
+        optimizer.step()
+        best = min(best, time.perf_counter() - tic)
+    return 1000 * best
+
+
+def sigl_ms(config: TrainConfig, batch: dict, repeat: int) -> float:
+    """Best-of-``repeat`` ms of SIGL alone at every scale, forward + backward to the
+    disparities (fed in as leaves), as the objective computes it."""
+    model = build_model(config)
+    spec, weights = config.sigl_spec(), config.loss_weights()
+    with torch.no_grad():
+        disps = model(batch["image"])
+    best = float("inf")
+    for _ in range(repeat + 1):
+        leaves = [d[:, :1].clone().requires_grad_() for d in disps]
+        tic = time.perf_counter()
+        total = sum(scale_weight(spec, s, len(leaves)) * weighted_sigl(
+            sigl_at_scale(d, batch, spec, s, weights.sigl_max_depth), spec) for s, d in enumerate(leaves))
+        total.backward()
+        best = min(best, time.perf_counter() - tic)
+    return 1000 * best
+
+
+def sigl_region_rows(config: TrainConfig, batch: dict, repeat: int) -> list[str]:
+    """SIGL's share of a training step in each form (``--sigl-region``): SIGL timed alone
+    against a whole step without it, best of ``repeat`` each, in one run."""
+    plain = step_ms(dataclasses.replace(config, sigl=False), batch, repeat)
+    rows = [f"training step without SIGL: {plain:.1f} ms (best of {repeat})"]
+    for region in ("window", "category"):
+        cost = sigl_ms(dataclasses.replace(config, sigl_region=region, category_weights=None), batch, repeat)
+        share = cost / (plain + cost)
+        rows.append(f"  --sigl-region {region:8s}: SIGL {cost:.1f} ms = {share:.1%} of a step "
+                    f"(goal <= {SIGL_GOAL:.0%}: {'PASS' if share <= SIGL_GOAL else 'FAIL'})")
+    return rows
+
+
 def streamed(shards: ShardBatches):
     """The batches of epoch 0, 1, ... without end."""
     return itertools.chain.from_iterable(shards.batches(e) for e in itertools.count())
@@ -101,6 +156,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=36)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--repeat", type=int, default=10, help="best of N for the SIGL rows")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--native-size", default="1242x375", help="synthetic drive's (native) WxH")
     args = parser.parse_args()
@@ -122,6 +178,7 @@ def main() -> None:
         rate_native = native_rate(raw, work, config, args)
         loss_sigl = loss_ms(config, memory, 5)
         loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
+        region_rows = sigl_region_rows(config, memory[0], args.repeat)
     print(f"input {width}x{height}, batch {args.batch_size}, {args.steps} timed steps, "
           f"{args.workers} loader worker(s), torch threads {torch.get_num_threads()}")
     print(f"from memory:  {rate_memory:7.2f} samples/s")
@@ -133,6 +190,7 @@ def main() -> None:
     print(f"losses per step (forward + backward, model excluded, best of 5): baseline {loss_plain:.1f} ms, "
           f"with SIGL {loss_sigl:.1f} ms (SIGL +{loss_sigl - loss_plain:.1f} ms, "
           f"{(loss_sigl - loss_plain) / loss_plain:+.0%})")
+    print("\n".join(region_rows))
 
 
 if __name__ == "__main__":

@@ -100,7 +100,7 @@ def test_bad_runs_and_batches_are_clear_errors(tmp_path, data):
     no_mask = {k: v for k, v in data.items() if k != "mask"}
     with pytest.raises(GeoprepError, match="lacks mask"):
         train(config(), MemoryBatches(no_mask, 4), tmp_path / "nomask", progress=False)
-    with pytest.raises(GeoprepError, match="unknown categories"):
+    with pytest.raises(GeoprepError, match="has no category buildings"):
         train(config(vertical=("buildings",)), source, tmp_path / "cats", progress=False)
     with pytest.raises(GeoprepError, match="config says"):
         train(config(height=96), source, tmp_path / "size", progress=False)
