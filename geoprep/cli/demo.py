@@ -6,7 +6,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors, parse_size
+from geoprep.cli.common import (QuietOpt, WorkdirOpt, app, handles_errors, parse_size,
+                                require_torch, show_progress)
 from geoprep.errors import GeoprepError
 from geoprep.stages.demo_options import DemoOptions
 
@@ -51,6 +52,7 @@ def demo(
     on the number of training drives (one drive is memorised: more steps then make the
     test drive worse; see pipelines/ablation_results.md for training on several streets).
     """
+    require_torch("demo")
     from geoprep.stages.demo import format_summary, run_demo
     from geoprep.io.lock import workdir_lock
     from geoprep.workdir import workdir_path
@@ -60,7 +62,7 @@ def demo(
                           lr=DEFAULTS.lr)
     wd = workdir_path(workdir)
     with workdir_lock(wd, "demo"):
-        summary = run_demo(wd, options, progress=not quiet)
+        summary = run_demo(wd, options, progress=show_progress(quiet))
     typer.echo(format_summary(summary))
     if not summary.passed:
         raise GeoprepError("the outputs do not match the synthetic truth (see above)")

@@ -9,7 +9,8 @@ from typing import Annotated
 import typer
 
 from geoprep.cli.common import (CameraChoice, OnErrorChoice, QuietOpt, RawArg, SchedulerOpt,
-                                WorkdirOpt, app, cameras_of, handles_errors)
+                                WorkdirOpt, app, cameras_of, handles_errors, show_progress)
+
 
 class EvalFormat(str, Enum):
     geoprep = "geoprep"
@@ -22,7 +23,8 @@ def depth(
     raw: RawArg = None,
     camera: Annotated[CameraChoice, typer.Option(
         help="Rectified camera(s) to project into: 2 (left colour, image_02), 3 (right, "
-             "image_03) or both.")] = CameraChoice.left,
+             "image_03) or both (as `segment` and `build-shards --mode both`).")
+    ] = CameraChoice.both,
     split: Annotated[Path | None, typer.Option(
         help="Only the samples of a split file (`2011_09_26/2011_09_26_drive_0002_sync "
              "0000000069 l` lines; l = image_02, r = image_03); --camera is then ignored "
@@ -102,7 +104,7 @@ def depth(
         split_file, out = export_eval
         split_file = shipped_split_file(split_file)
         count, skipped = export(read_split(split_file), out, root, options,
-                                fmt=eval_format.value, progress=not quiet)
+                                fmt=eval_format.value, progress=show_progress(quiet))
         typer.echo(f"export-eval: {count} sample(s) of {split_file} -> {out}"
                    + (f"; skipped {len(skipped)}" if skipped else ""))
         for s in skipped[:10]:
@@ -114,6 +116,6 @@ def depth(
         raise typer.BadParameter(str(exc), param_hint="--frames") from None
     with workdir_lock(wd, "depth"):
         summary = run_depth(root, wd, options, frames=chosen,
-                            samples=read_split(split) if split else None, progress=not quiet)
+                            samples=read_split(split) if split else None, progress=show_progress(quiet))
         record_raw_root(wd, root)
     typer.echo(format_summary(summary))

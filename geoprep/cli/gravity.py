@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from geoprep.cli.common import (OnErrorChoice, QuietOpt, RawArg, SchedulerOpt, WorkdirOpt, app,
-                                handles_errors)
+                                handles_errors, show_progress)
 
 class MethodChoice(str, Enum):
     attitude = "attitude"
@@ -58,5 +58,5 @@ def gravity(
     options = GravityOptions(method=method.value, lidar_stride=lidar_stride, preview=preview,
                              on_error=on_error.value, workers=workers, scheduler=scheduler)
     with workdir_lock(wd, "gravity"):
-        summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=not quiet)
+        summary = run_gravity(resolve_raw_root(raw, wd), wd, options, progress=show_progress(quiet))
     typer.echo(format_summary(summary))

@@ -8,7 +8,8 @@ from typing import Annotated
 
 import typer
 
-from geoprep.cli.common import QuietOpt, WorkdirOpt, app, handles_errors
+from geoprep.cli.common import (QuietOpt, WorkdirOpt, app, handles_errors, require_torch,
+                                show_progress)
 
 ShardsArg = Annotated[Path | None, typer.Argument(
     help="Shards root (holding manifest.json). Default: `<workdir>/shards`.", show_default=False)]
@@ -135,7 +136,11 @@ def train(
              "with loss scaling).")] = PrecisionChoice.fp32,
     workers: Annotated[int, typer.Option(min=0, help="DataLoader worker processes.")] = 0,
     out: Annotated[Path | None, typer.Option(
-        help="Run folder. Default: runs/<mode>[-sigl]-seed<S>.", show_default=False)] = None,
+        help="Run folder. Default: `<workdir>/runs/<mode>[-sigl]-seed<S>`, which "
+             "`geoprep evaluate <mode>[-sigl]-seed<S>` finds by name.", show_default=False)] = None,
+    keep_checkpoints: Annotated[int, typer.Option(
+        min=0, help="Epoch checkpoints (`epoch_NNN.pt`) to keep, the newest; `last.pt` is "
+                    "always kept.")] = 2,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its last checkpoint.")] = False,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     logger: Annotated[LoggerChoice, typer.Option(
@@ -151,8 +156,9 @@ def train(
     val each epoch when there is one).
 
     Writes the run folder: config.json, steps.jsonl and epochs.jsonl, checkpoints/ (state
-    dicts: last.pt, epoch_NNN.pt), loss_curve.png and qualitative/ (Fig. 3 style). A run
-    resumed with --resume continues exactly where its last checkpoint left it. Records
+    dicts: last.pt, the newest --keep-checkpoints epoch_NNN.pt), loss_curve.png and
+    qualitative/ (Fig. 3 style). A run resumed with --resume continues exactly where its
+    last checkpoint left it. Records
     stored at another size than --width x --height (native shards, mixed recording days)
     are resized as they are read (images INTER_AREA, masks nearest, K scaled; depth stays
     native for validation); shards built with `--resize WxH` at the input size skip that
@@ -160,17 +166,20 @@ def train(
 
     Examples:
 
-        geoprep train --mode stereo --epochs 10 --out runs/stereo-sigl
+        geoprep train --mode stereo --epochs 10 --out runs/stereo-sigl --keep-checkpoints 5
 
         geoprep train --mode mono --no-sigl --max-steps 200 --height 96 --width 320
     """
+    require_torch("train")
     import os
     from contextlib import nullcontext
 
     from geoprep.io.lock import workdir_lock
     from geoprep.segment.categories import category_map
+    from geoprep.stages.runs import RUNS_DIR, run_name
     from geoprep.stages.train import masks_map, run_train
     from geoprep.train.trainer import TrainConfig
+    from geoprep.workdir import workdir_path
 
     root = _shards(shards, workdir)
     names = masks_map(root)
@@ -185,12 +194,12 @@ def train(
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, photometric_at_scale=photometric_at_scale, epochs=epochs, max_steps=max_steps,
         batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
-        precision=precision.value)
-    run = out or Path("runs") / f"{mode.value}{'-sigl' if sigl else ''}-seed{seed}"
+        precision=precision.value, keep_checkpoints=keep_checkpoints)
+    run = out or workdir_path(workdir) / RUNS_DIR / run_name(mode.value, sigl, seed)
     writer = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes the run folder
     with workdir_lock(run, "train") if writer else nullcontext():  # one trainer per run folder
-        summary = run_train(root, config, run, resume=resume, workers=workers, progress=not quiet,
-                            logger=logger.value)
+        summary = run_train(root, config, run, resume=resume, workers=workers,
+                            progress=show_progress(quiet), logger=logger.value)
     typer.echo("\n".join(summary.lines()))
 
 
@@ -198,10 +207,14 @@ def train(
 @handles_errors
 def evaluate(
     target: Annotated[Path | None, typer.Argument(
-        help="A run folder (its checkpoints/last.pt) or a checkpoint file; omit with "
-             "--predictions.", show_default=False)] = None,
+        metavar="[RUN]", help="A run folder (its checkpoints/last.pt), a checkpoint file, or the "
+                              "name of a run in `<workdir>/runs` (as `geoprep train` prints it). "
+                              "Default: the run there trained last; omit with --predictions.",
+        show_default=False)] = None,
     shards: ShardsArg = None,
-    split: Annotated[str, typer.Option(help="Manifest split to evaluate.")] = "test",
+    split: Annotated[str | None, typer.Option(
+        help="Manifest split to evaluate. Default: test if the shards have one, else val.",
+        show_default=False)] = None,
     cap: Annotated[list[float] | None, typer.Option(
         help="Depth cap (m), repeatable: --cap 80 --cap 50. Default 80.", show_default=False)] = None,
     crop: Annotated[CropChoice, typer.Option(help="Garg et al.'s crop, Eigen et al.'s, or none.")] = CropChoice.garg,
@@ -248,9 +261,11 @@ def evaluate(
 
     Examples:
 
-        geoprep evaluate runs/stereo-sigl-seed0 --cap 80 --cap 50
+        geoprep evaluate stereo-sigl-seed0 --cap 80 --cap 50
 
-        geoprep evaluate runs/mono-seed0/checkpoints/epoch_003.pt --split val --crop none
+        geoprep evaluate mono-seed0 --split val --crop none
+
+        geoprep evaluate runs/stereo-sigl/checkpoints/epoch_010.pt
 
         geoprep evaluate --predictions disps_eigen_benchmark_split.npy --ground-truth
         data_depth_annotated --split-file eigen_benchmark/test_files.txt --crop none
@@ -264,17 +279,17 @@ def evaluate(
         _evaluate_predictions(predictions, ground_truth, split_file, pred_kind.value, pred_scale,
                               median_scaling, tuple(cap or (80.0,)), crop.value, out, workdir, quiet)
         return
-    if target is None:
-        raise typer.BadParameter("give a run folder or checkpoint, or --predictions P.npy with "
-                                 "--ground-truth", param_hint="TARGET")
     if split_file is not None or pred_scale is not None:
         raise typer.BadParameter("goes with --predictions (a run is scored on its shards' split)",
                                  param_hint="--split-file" if split_file is not None else "--pred-scale")
+    require_torch("evaluate")
     from geoprep.stages.evaluate import run_evaluate
+    from geoprep.stages.runs import find_run
+    from geoprep.workdir import workdir_path
 
-    summary = run_evaluate(target, _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
+    summary = run_evaluate(find_run(target, workdir_path(workdir)), _shards(shards, workdir), split=split, caps=tuple(cap or (80.0,)),
                            crop=crop.value, median_scaling=median_scaling, out=out, batch_size=batch_size,
-                           pictures=pictures, device=device.value, progress=not quiet,
+                           pictures=pictures, device=device.value, progress=show_progress(quiet),
                            ground_truth=ground_truth)
     typer.echo("\n".join(summary.lines()))
 
@@ -295,5 +310,5 @@ def _evaluate_predictions(predictions: Path, ground_truth: Path | None, split_fi
     out = out or workdir_path(workdir) / "evaluate" / predictions.stem / "eval.json"
     split_file = shipped_split_file(split_file) if split_file is not None else None
     summary = run_evaluate_predictions(predictions, ground_truth, out, split_file, kind, pred_scale,
-                                       median_scaling, caps, crop, progress=not quiet)
+                                       median_scaling, caps, crop, progress=show_progress(quiet))
     typer.echo("\n".join(summary.lines()))

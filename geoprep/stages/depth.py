@@ -41,6 +41,7 @@ from geoprep.kitti.raw import KittiRaw
 from geoprep.kitti.scan_motion import DriveMotion, drive_motion
 from geoprep.kitti.splits import Sample
 from geoprep.kitti.velodyne import load_velodyne
+from geoprep.log import logger
 from geoprep.workdir import (
     DEPTH_DIR,
     check_options_record,
@@ -281,6 +282,8 @@ def run_depth(raw_root: Path, workdir: Path, options: DepthOptions = DepthOption
                          options.fingerprint(), options.force, "depth maps")
     dataset = dataset or KittiRaw(raw_root)
     plan = plan_depth(dataset, workdir, options, frames, samples)
+    for warning in plan.warnings:
+        logger.warning(warning)
     records = TaskRecords(workdir / DEPTH_DIR / ".tasks" / depth_folder(options.legacy_eigen),
                           valid=_outputs_exist, reuse_skips=False)
     results = run_tasks(depth_task, depth_tasks(plan, options), options.on_error,
@@ -436,6 +439,5 @@ def format_summary(summary: DepthSummary) -> str:
     if summary.missing_samples:
         lines.append(f"  {summary.missing_samples} split sample(s) have no scan under the raw "
                      "root")
-    lines += [f"  warning: {w}" for w in summary.warnings]
     lines += tail_lines(summary.previews, summary.skipped, "frame", summary.report)
     return "\n".join(lines)

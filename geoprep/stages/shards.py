@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 
 from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Policy, Skipped
+from geoprep.fix_commands import command, segment_command
 from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
@@ -34,6 +35,7 @@ from geoprep.kitti.calib import Calibration
 from geoprep.kitti.raw import KittiRaw
 from geoprep.kitti.scan_motion import DriveMotion
 from geoprep.kitti.splits import SIDES, Sample
+from geoprep.log import logger
 from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.formats import FORMATS, Format
 from geoprep.shards.manifest import MANIFEST, MANIFEST_VERSION, sha256_file, write_manifest
@@ -162,15 +164,16 @@ class BuildPlan:
     gravity_method: str = ""
 
 
-def read_gravity(workdir: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]], str]:
+def read_gravity(workdir: Path, raw_root: Path) -> tuple[dict[tuple[str, int], tuple[float, ...]], str]:
     """(drive, frame) -> gravity_cam from ``<workdir>/gravity.parquet``, and its method.
 
     Raises:
-        GeoprepError: the file is missing (names ``geoprep gravity``) or unreadable.
+        GeoprepError: the file is missing (names ``geoprep gravity RAW_ROOT``) or unreadable.
     """
     path = gravity_path(workdir)
     if not path.exists():
-        raise GeoprepError("no gravity table: run `geoprep gravity` first", path)
+        raise GeoprepError(f"no gravity table: run `{command('gravity', workdir, raw_root)}` "
+                           "first", path)
     table = pq.read_table(path, columns=["drive", "frame", "gravity_cam", "method"])
     vectors = table.column("gravity_cam").combine_chunks().flatten().to_numpy().reshape(-1, 3)
     keys = zip(table.column("drive").to_pylist(), table.column("frame").to_pylist())
@@ -270,7 +273,7 @@ class _Planner:
         self.contexts, self.plan = contexts, plan
         self.policy = Policy(options.on_error)
         self.policy.skipped = plan.skipped
-        self.gravity, self.gravity_method = read_gravity(workdir)
+        self.gravity, self.gravity_method = read_gravity(workdir, raw_root)
         self.checked_masks: set[tuple[str, int]] = set()
         self.motions: dict[tuple[str, int], ScanMotion | None] = {}  # both sides share one
         self.sources: dict[tuple[str, str, int], Source] = {}
@@ -307,18 +310,20 @@ class _Planner:
         mask = mask_path(self.workdir, sample.drive, camera, sample.frame)
         if (sample.drive, camera) not in self.checked_masks:
             if not mask.parent.is_dir():
-                raise GeoprepError(f"no masks for {sample.drive} image_0{camera}: run `geoprep "
-                                   "segment`", mask.parent)
+                raise GeoprepError(f"no masks for {sample.drive} image_0{camera}: run "
+                                   f"`{segment_command(self.workdir, camera)}`", mask.parent)
             self.checked_masks.add((sample.drive, camera))
         if not mask.exists():
-            self.reject(split, sample, mask, None, "mask missing: run `geoprep segment` (it "
-                        "resumes and writes only the missing masks)")
+            self.reject(split, sample, mask, None, "mask missing: run "
+                        f"`{segment_command(self.workdir, camera)}` (it resumes and writes only "
+                        "the missing masks)")
             return None
         gravity = self.gravity.get((sample.drive, sample.frame))
         if gravity is None:
             self.reject(split, sample, gravity_path(self.workdir), None,
                         f"no gravity row for {sample.drive} frame {sample.frame}: run "
-                        "`geoprep gravity` again (or the frame's OXTS packet is bad)")
+                        f"`{command('gravity', self.workdir, self.raw_root)}` again (or the "
+                        "frame's OXTS packet is bad)")
             return None
         if sample.frame in ctx.motion.lost_frames:
             why = ctx.motion.lost_frames[sample.frame]
@@ -567,6 +572,8 @@ def run_build_shards(raw_root: Path, workdir: Path, options: ShardOptions = Shar
     folder = shards_dir(workdir)
     stage = staging_path(folder)
     plan = plan_build(raw_root, workdir, options, stage, dataset)
+    for warning in plan.warnings:
+        logger.warning(warning)
     open_staging(folder, keep=lambda path: path.name != MANIFEST)
     remove_temp_files(stage)  # of a killed run
     remove_stale(stage, plan.shards)
@@ -594,7 +601,6 @@ def format_summary(summary: BuildSummary) -> str:
              f"{summary.seconds:.1f} s ({rate:.1f} samples/s) -> {summary.folder}"]
     lines += [f"  {split}: {s['samples']} samples in {s['shards']} file(s), "
               f"{s['bytes'] / 2 ** 20:.1f} MiB" for split, s in summary.splits.items()]
-    lines += [f"  warning: {w}" for w in summary.warnings]
     lines += skipped_lines(summary.skipped, "sample")
     lines.append(f"  manifest {summary.manifest}")
     return "\n".join(lines)

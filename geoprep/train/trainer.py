@@ -3,7 +3,7 @@ with a run folder that can be resumed exactly.
 
 Run folder (``out``): ``config.json``; ``steps.jsonl`` (one record per step: losses,
 samples/s) and ``epochs.jsonl`` (epoch means, validation metrics); ``checkpoints/last.pt``
-(also ``epoch_NNN.pt`` at each epoch end); ``loss_curve.png``; ``qualitative/epoch_NNN.png``.
+(also ``epoch_NNN.pt`` at each epoch end, the newest ``keep_checkpoints`` kept); ``loss_curve.png``; ``qualitative/epoch_NNN.png``.
 A checkpoint holds the model and optimiser state dicts, the torch RNG state and the data
 position (epoch, next batch), so a resumed run takes exactly the steps the uninterrupted
 one would have taken, with the same weights after each.
@@ -29,7 +29,8 @@ from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
-from geoprep.train.checkpoint import last_checkpoint, load_checkpoint, save_checkpoint
+from geoprep.train.checkpoint import (last_checkpoint, load_checkpoint, prune_epoch_checkpoints,
+                                      save_checkpoint)
 from geoprep.train.distributed import autocast, barrier, grad_scaler, mean_over_ranks, placement, wrap
 from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
@@ -45,7 +46,8 @@ LR_SCHEDULES = ("constant", "cosine")
 """``cosine``: lr * (1 + cos(pi * step / total)) / 2 over the run's total steps."""
 DEFAULT_REGION = "window"
 """``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
-RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every"})
+RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every",
+                               "keep_checkpoints"})
 """Config fields a resumed run may change; any other difference is refused."""
 
 
@@ -74,6 +76,7 @@ class TrainConfig:
     (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). lr: Adam's learning rate;
     lr_schedule: ``constant`` or ``cosine`` (to 0 over the run's steps). checkpoint_every: steps.
+    keep_checkpoints: how many ``epoch_NNN.pt`` to keep (the newest; ``last.pt`` always).
     """
 
     mode: str = "stereo"
@@ -106,6 +109,7 @@ class TrainConfig:
     precision: str = "fp32"
     max_steps: int | None = None
     checkpoint_every: int = 200
+    keep_checkpoints: int = 2
 
     def __post_init__(self) -> None:
         if self.lr_schedule not in LR_SCHEDULES:
@@ -370,6 +374,8 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
         if board is not None:
             board.epoch(step, record, panel)
         checkpoint(epoch + 1, 0, ckpt_dir / f"epoch_{epoch + 1:03d}.pt")
+        if where.main:
+            prune_epoch_checkpoints(ckpt_dir, config.keep_checkpoints)
     if stopped or not epochs_log or epochs_log[-1]["step"] != step:
         checkpoint(epoch, position)
     if board is not None:
