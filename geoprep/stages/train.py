@@ -60,12 +60,14 @@ def check_category_map(root: Path, config: TrainConfig) -> None:
 
 
 def validation_batches(root: Path, batch_size: int, split: str = "val",
-                       size: tuple[int, int] | None = None) -> list[dict] | None:
+                       size: tuple[int, int] | None = None, views: str | None = None
+                       ) -> list[dict] | None:
     """The first :data:`VAL_BATCHES` batches of ``split`` in stored order (images at
     ``size`` (W, H), depth native), or None when the shards have no such split."""
     if split not in read_manifest_at(*filesystem(root))["splits"]:
         return None
-    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False, size=size)
+    source = ShardBatches(root, split, batch_size, shuffle=False, drop_last=False, views=views,
+                          size=size)
     out = []
     for batch in source.batches(0):
         out.append(batch)
@@ -86,12 +88,10 @@ def run_train(shards: Path, config: TrainConfig, out: Path, resume: bool = False
     check_category_map(shards, config)
     placement(config.device)  # under torchrun: the process group first, so the data splits by rank
     size = (config.width, config.height)  # native shards are resized in the workers
+    # only the views this mode trains on (refused where the shards lack them)
     source = ShardBatches(shards, "train", config.batch_size, seed=config.seed, num_workers=workers,
-                          size=size, device=config.device)
-    if source.mode not in (config.mode, "both"):
-        raise GeoprepError(f"these shards were built with --mode {source.mode}; training --mode "
-                           f"{config.mode} needs --mode {config.mode} or both", shards)
-    val = validation_batches(shards, config.batch_size, size=size)
+                          views=config.mode, size=size, device=config.device)
+    val = validation_batches(shards, config.batch_size, size=size, views=config.mode)
     before = _steps_done(out) if resume else 0
     result = train(config, source, out, resume=resume, val_batches=val, progress=progress,
                    logger=logger)
