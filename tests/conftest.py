@@ -29,6 +29,16 @@ def kitti_sample() -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def shared_splits() -> Path:
+    """The field's split files (``../shared/splits``); skips if absent."""
+    root = shared_dir() / "splits"
+    if not (root / "eigen_zhou" / "train_files.txt").is_file():
+        pytest.skip(f"standard split files not found at {root} (set GEOPREP_SHARED to the "
+                    "folder holding splits/)")
+    return root
+
+
 @pytest.fixture
 def real_drive(kitti_sample: Path) -> Path:
     """The real drive folder (read-only)."""

@@ -34,7 +34,6 @@ from geoprep.synth.calib import make_calib
 from geoprep.synth.drive import SynthConfig
 from geoprep.synth.rigs import KITTI_RIGS, rig_for
 
-from tests.conftest import shared_dir
 from tests.train_batches import one_thread  # noqa: F401  (autouse fixture)
 
 KITTI_SIZES = {"2011_09_26": (1242, 375), "2011_09_28": (1224, 370), "2011_09_29": (1238, 374),
@@ -72,17 +71,17 @@ def test_synth_writes_the_dates_size_into_its_calibration(tmp_path):
     assert len({load_calibration(tmp_path / d).camera(2).K[1, 2] for d in ("2011_09_28", "2011_10_03")}) == 2
 
 
-def test_standard_splits_ship_with_the_package_and_go_by_name():
+def test_standard_splits_ship_with_the_package_and_go_by_name(shared_splits):
     assert shipped_names() == ["eigen", "eigen_benchmark", "eigen_full", "eigen_zhou"]
     by_name = read_split_args(["eigen_zhou", "eigen/test_files.txt"])
     assert [(s.name, len(s.samples)) for s in by_name] == [("test", 697), ("train", 39810),
                                                            ("val", 4424)]
     assert all(s.path.is_relative_to(SPLITS_DIR) for s in by_name)
     assert [s.name for s in read_split_args(["eigen_benchmark"])] == ["test"]
-    shared = shared_dir() / "splits"
-    if shared.is_dir():  # the shipped copies are the field's files, byte for byte
-        for path in SPLITS_DIR.glob("*/*_files.txt"):
-            assert path.read_bytes() == (shared / path.relative_to(SPLITS_DIR)).read_bytes()
+    shipped = sorted(p.relative_to(SPLITS_DIR) for p in SPLITS_DIR.glob("*/*_files.txt"))
+    assert shipped == sorted(p.relative_to(shared_splits) for p in shared_splits.glob("*/*_files.txt"))
+    for path in shipped:  # the shipped copies are the field's files, byte for byte
+        assert (SPLITS_DIR / path).read_bytes() == (shared_splits / path).read_bytes()
     with pytest.raises(GeoprepError, match="split file missing.*eigen_zhou"):
         read_split_args(["eigen_zhuo"])
 

@@ -13,7 +13,6 @@ from geoprep.cli import app
 from geoprep.errors import GeoprepError
 from geoprep.kitti.splits import read_split
 from geoprep.shards.manifest import read_manifest
-from geoprep.splits import SPLITS_DIR
 from geoprep.stages.oracle import synth_workdir
 from geoprep.stages.shards import ShardOptions, run_build_shards
 from geoprep.stages.shards_dry_run import format_dry_run, frame_ranges, run_dry_run
@@ -25,16 +24,18 @@ FILES = {"train": "eigen_zhou/train_files.txt", "val": "eigen_zhou/val_files.txt
 
 
 @pytest.fixture(scope="module")
-def standin(tmp_path_factory) -> Path:
+def standin(tmp_path_factory, shared_splits) -> Path:
+    """A stand-in tree for the field's split files (the shipped copies are planned by name)."""
     root = tmp_path_factory.mktemp("standin") / "raw"
-    standin_tree(root, [SPLITS_DIR / f for f in FILES.values()])
+    standin_tree(root, [shared_splits / f for f in FILES.values()])
     return root
 
 
-def test_full_eigen_zhou_and_eigen_test_plan_has_the_split_files_counts(standin, tmp_path):
+def test_full_eigen_zhou_and_eigen_test_plan_has_the_split_files_counts(standin, shared_splits,
+                                                                        tmp_path):
     work = tmp_path / "work"
     report = run_dry_run(standin, work, ShardOptions(splits=FULL, mode="stereo"))
-    lines = {split: set(read_split(SPLITS_DIR / f)) for split, f in FILES.items()}
+    lines = {split: set(read_split(shared_splits / f)) for split, f in FILES.items()}
     assert {k: s.samples for k, s in report.splits.items()} == {k: len(v) for k, v in lines.items()}
     assert report.samples == 39810 + 4424 + 697
     assert {k: s.drives for k, s in report.splits.items()} == \
