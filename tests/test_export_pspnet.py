@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -21,6 +22,8 @@ import torch.nn.functional as F
 
 from geoprep.errors import GeoprepError
 from geoprep.segment.onnx_export import max_abs_difference
+from geoprep.stages.synth import run_synth
+from tests.test_segment_binding import segment_variants
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 sys.path.insert(0, str(PIPELINES))
@@ -242,6 +245,21 @@ def test_metadata_carries_the_preprocessing(exported):
 def test_onnx_equals_torch_at_another_size(exported, model):
     inputs = torch.randn(1, 3, 40, 56)  # neither the example's nor the CLI check's size
     assert max_abs_difference(exported[0], model, inputs) <= 1e-3
+
+
+def test_segment_masks_are_byte_identical_with_and_without_binding_and_batching(
+        exported, tmp_path):
+    """geoprep segment with the exported PSPNet-50 (random weights, 96x64 frames): I/O
+    binding on/off x batches of 1 and 4 frames give the same mask bytes."""
+    raw = run_synth(tmp_path / "raw", frames=3, size=(96, 64), seed=5, progress=False).root
+    masks = segment_variants(exported[0], raw, tmp_path, cameras=(2,))
+    reference = masks[False, 1]
+    assert len(reference) == 3 * 2
+    classes = cv2.imread(str(next(p for p in (tmp_path / "work-False-1" / "masks").rglob(
+        "*.png") if "classes" in str(p))), cv2.IMREAD_UNCHANGED)
+    assert len(np.unique(classes)) > 1  # not a constant mask
+    for variant, got in masks.items():
+        assert got == reference, variant
 
 
 def test_cli_prints_the_difference_and_warns_of_random_weights(exported):

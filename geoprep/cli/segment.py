@@ -47,13 +47,20 @@ def segment(
     camera: Annotated[CameraChoice, typer.Option(
         help="Which images: 2 (image_02), 3 (image_03) or both (what `build-shards` needs "
              "for its default --mode both).")] = CameraChoice.both,
-    batch: Annotated[int, typer.Option(min=1, help="Frames per session.run.")] = 4,
+    batch: Annotated[int, typer.Option(
+        min=1, help="Frames of one size per session.run, where the model's batch dimension "
+                    "is dynamic (a fixed-batch model runs its own batch size).")] = 4,
     threads: Annotated[int, typer.Option(
         min=0, help="onnxruntime intra-op threads; 0 = all cores.")] = 0,
     providers: Annotated[str | None, typer.Option(
         help="Comma-separated onnxruntime execution providers, e.g. "
              "`CUDAExecutionProvider,CPUExecutionProvider`. Default: TensorRT, CUDA, CPU, "
              "those available.", show_default=False)] = None,
+    io_binding: Annotated[bool, typer.Option(
+        help="Run dynamic-size models with onnxruntime I/O binding: input and class-id "
+             "buffers preallocated per frame size and reused (on CUDA/TensorRT the ids "
+             "stay on the GPU until copied). Other providers, and sessions that refuse "
+             "it, use session.run; masks are identical either way.")] = True,
     category_map: Annotated[str | None, typer.Option(
         help="How classes group into categories (`schemas/category_maps.json`): "
              "cityscapes19 (7 outdoor categories), cityscapes20 (20th output = void), "
@@ -122,7 +129,7 @@ def segment(
         model=model_path(model), cameras=cameras_of(camera),
         batch=batch, threads=threads,
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
-        overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
+        io_binding=io_binding, overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
         preview=preview, force=force, on_error=on_error.value, io_workers=io_workers,
         workers=workers, scheduler=scheduler)
     with workdir_lock(wd, "segment"):

@@ -4,7 +4,8 @@ instead of (N, C, h, w) float logits (on a GPU the logits never leave the device
 
 The appended nodes reproduce the CPU path of :mod:`geoprep.segment.inference`: for a
 probability output ``log(max(p, 1e-12))`` first, then ``Resize`` (linear, half-pixel
-centres, as ``cv2.resize(INTER_LINEAR)``), then ``ArgMax`` (first index on ties, as
+centres, as ``cv2.resize(INTER_LINEAR)``; skipped by an ``If`` where the output already
+has the input's size), then ``ArgMax`` (first index on ties, as
 :func:`~geoprep.segment.inference.argmax_channels`), then a cast to uint8.
 """
 
@@ -14,7 +15,9 @@ from pathlib import Path
 
 CLASS_OUTPUT = "geoprep_class_ids"
 NONFINITE_OUTPUT = "geoprep_nonfinite"
-"""Scalar float32: 1 if any logit is NaN or infinite (a broken model), else 0."""
+"""Scalar float32: 1 if the sum of the model's outputs is NaN or infinite, else 0: where
+an output is NaN or inf (a broken model), or where finite outputs overflow the sum (the
+caller tells the two apart on the plain model)."""
 MIN_OPSET = 13
 """Resize with ``sizes``, ArgMax with ``select_last_index`` and Slice with tensor inputs."""
 
@@ -51,27 +54,45 @@ def with_class_ids(path: Path, input_name: str, output_name: str, probabilities:
         numpy_helper.from_array(np.array([2], np.int64), name("two")),
         numpy_helper.from_array(np.array([4], np.int64), name("four"))])
     logits = output_name
-    nodes = [helper.make_node("IsNaN", [output_name], [name("nan")]),
-             helper.make_node("IsInf", [output_name], [name("inf")]),
+    # one pass: a sum is NaN or inf if a term is (or, for absurd logits, if it overflows)
+    nodes = [helper.make_node("ReduceSum", [output_name], [name("sum")], keepdims=0),
+             helper.make_node("IsNaN", [name("sum")], [name("nan")]),
+             helper.make_node("IsInf", [name("sum")], [name("inf")]),
              helper.make_node("Or", [name("nan"), name("inf")], [name("bad")]),
-             helper.make_node("Cast", [name("bad")], [name("bad_f")], to=TensorProto.FLOAT),
-             helper.make_node("ReduceMax", [name("bad_f")], [NONFINITE_OUTPUT], keepdims=0)]
+             helper.make_node("Cast", [name("bad")], [NONFINITE_OUTPUT], to=TensorProto.FLOAT)]
     if probabilities:
         graph.initializer.append(numpy_helper.from_array(np.array(1e-12, np.float32),
                                                          name("floor")))
         nodes += [helper.make_node("Max", [output_name, name("floor")], [name("clamped")]),
                   helper.make_node("Log", [name("clamped")], [name("logits")])]
         logits = name("logits")
+
+    def argmax_of(source: str, tag: str) -> list:
+        return [helper.make_node("ArgMax", [source], [name(f"ids_{tag}")], axis=1,
+                                 keepdims=0, select_last_index=0)]
+
+    def branch(tag: str, body: list) -> object:
+        return helper.make_graph(body, name(tag), [], [helper.make_tensor_value_info(
+            name(f"ids_{tag}"), TensorProto.INT64, [None, None, None])])
+
+    resize = [helper.make_node("Resize", [logits, "", "", name("sizes")], [name("resized")],
+                               mode="linear", coordinate_transformation_mode="half_pixel")]
     nodes += [
         helper.make_node("Shape", [input_name], [name("in_shape")]),
         helper.make_node("Shape", [logits], [name("out_shape")]),
         helper.make_node("Slice", [name("out_shape"), name("zero"), name("two")], [name("nc")]),
         helper.make_node("Slice", [name("in_shape"), name("two"), name("four")], [name("hw")]),
+        helper.make_node("Slice", [name("out_shape"), name("two"), name("four")],
+                         [name("out_hw")]),
         helper.make_node("Concat", [name("nc"), name("hw")], [name("sizes")], axis=0),
-        helper.make_node("Resize", [logits, "", "", name("sizes")], [name("resized")],
-                         mode="linear", coordinate_transformation_mode="half_pixel"),
-        helper.make_node("ArgMax", [name("resized")], [name("ids")], axis=1, keepdims=0,
-                         select_last_index=0),
+        helper.make_node("Equal", [name("hw"), name("out_hw")], [name("same_hw")]),
+        helper.make_node("Cast", [name("same_hw")], [name("same_int")], to=TensorProto.INT64),
+        helper.make_node("ReduceMin", [name("same_int")], [name("same_min")], keepdims=0),
+        helper.make_node("Cast", [name("same_min")], [name("same")], to=TensorProto.BOOL),
+        # output at input size already (PSPNet): no Resize, which would copy the logits
+        helper.make_node("If", [name("same")], [name("ids")],
+                         then_branch=branch("full", argmax_of(logits, "full")),
+                         else_branch=branch("up", resize + argmax_of(name("resized"), "up"))),
         helper.make_node("Cast", [name("ids")], [CLASS_OUTPUT], to=TensorProto.UINT8)]
     graph.node.extend(nodes)
     graph.output.extend([

@@ -8,6 +8,8 @@ worker threads while the next batch runs."""
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Iterator
 from typing import Literal
 
 import cv2
@@ -21,6 +23,8 @@ from geoprep.segment.preprocess import pad_to_multiple
 FixedMode = Literal["slide", "resize"]
 SLIDE_OVERLAP = 1 / 3
 """Fraction of a crop shared with its neighbour (PSPNet's evaluation: stride 2/3 crop)."""
+
+log = logging.getLogger(__name__)
 
 
 def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -52,13 +56,25 @@ def _as_logits(output: np.ndarray, model: SegModel) -> np.ndarray:
     return output
 
 
+def model_batches(model: SegModel, batch: np.ndarray) -> Iterator[tuple[np.ndarray, int]]:
+    """(N, ...) frames as the model takes them: all N at once where its batch dimension
+    is dynamic, else chunks of its fixed size, the last filled up by repeating its last
+    frame. Yields (chunk, how many of its frames are real)."""
+    step = model.fixed_batch or batch.shape[0]
+    for start in range(0, batch.shape[0], step):
+        chunk = batch[start:start + step]
+        real = chunk.shape[0]
+        if real < step:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], step - real, axis=0)])
+        yield chunk, real
+
+
 def run_model(model: SegModel, batch: np.ndarray) -> np.ndarray:
     """``session.run``: (N, 3, H, W) input -> (N, C, h, w) logits, h <= H and w <= W
     (in chunks of the model's fixed batch size, if it has one)."""
-    step = model.fixed_batch or batch.shape[0]
     output = np.concatenate([
-        model.session.run([model.output_name], {model.input_name: batch[i:i + step]})[0]
-        for i in range(0, batch.shape[0], step)])
+        model.session.run([model.output_name], {model.input_name: chunk})[0][:real]
+        for chunk, real in model_batches(model, batch)])
     logits = _as_logits(output, model)
     height, width = batch.shape[2:]
     if logits.shape[2] > height or logits.shape[3] > width:
@@ -152,37 +168,53 @@ def predict_coarse(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "
 
 def _name_bad_output(model: SegModel, batch: np.ndarray) -> None:
     """Run the model as its file stands (no appended nodes) and raise the contract
-    error its output breaks, if any (the error path of :func:`predict_classes`)."""
+    error its output breaks (NaN or inf included), if any (the error path of
+    :func:`predict_classes`)."""
     import onnxruntime as ort
 
     plain = ort.InferenceSession(str(model.path), providers=["CPUExecutionProvider"])
     _as_logits(plain.run([model.output_name], {model.input_name: batch})[0], model)
 
 
+def _run_classes(model: SegModel, chunk: np.ndarray) -> tuple[np.ndarray, bool]:
+    """One run of the class-ids graph: I/O-bound where ``model.binder`` is set (and has
+    not failed: then ``session.run``, for this process's life), else ``session.run``.
+    Returns (N, H, W) uint8 ids and the graph's non-finite flag."""
+    binder = model.binder
+    if binder is not None and not binder.disabled:
+        try:
+            return binder.run(chunk)
+        except Exception as exc:  # onnxruntime's own types
+            binder.disabled = True
+            log.warning("I/O binding failed on %s (%s): using session.run", model.path.name,
+                        str(exc).splitlines()[0][:200])
+    ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
+                                       {model.input_name: chunk})
+    return ids, bool(nonfinite)
+
+
 def predict_classes(model: SegModel, batch: np.ndarray) -> np.ndarray:
     """Class ids from the graph (``model.class_ids``): (N, 3, H, W) float32 ->
-    (N, H', W') uint8 over the padded input (H', W' >= H, W; crop to the frame).
+    (N, H', W') uint8 over the padded input (H', W' >= H, W; crop to the frame), the
+    frames batched as the model allows (:func:`model_batches`).
 
     Raises:
         GeoprepError: the model's output holds NaN or inf, or breaks the contract (as
             :func:`run_model` names it).
     """
     padded = pad_to_multiple(batch, model.preprocess.pad_multiple)
-    step = model.fixed_batch or padded.shape[0]
     parts = []
-    for i in range(0, padded.shape[0], step):
+    for chunk, real in model_batches(model, padded):
         try:
-            ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
-                                               {model.input_name: padded[i:i + step]})
+            ids, nonfinite = _run_classes(model, chunk)
         except Exception as exc:  # onnxruntime's own types: the appended nodes refused
-            _name_bad_output(model, padded[i:i + step])  # the output, e.g. its rank
+            _name_bad_output(model, chunk)  # the output, e.g. its rank
             raise GeoprepError("model output does not upsample to class ids: "
                                f"{str(exc).splitlines()[0][:200]}", model.path) from None
-        if nonfinite:
-            raise GeoprepError("model output holds NaN or inf: no mask is written from it",
-                               model.path)
-        parts.append(ids)
-    return np.concatenate(parts)
+        if nonfinite:  # NaN or inf, or an overflowing sum of finite logits
+            _name_bad_output(model, chunk)  # raises where an output is NaN or inf
+        parts.append(ids[:real])
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 def predict_logits(model: SegModel, batch: np.ndarray, fixed_mode: FixedMode = "slide"

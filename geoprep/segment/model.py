@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from geoprep.errors import GeoprepError
+from geoprep.segment.binding import Binder, make_binder
 from geoprep.segment.categories import CategoryMap, category_map
 from geoprep.segment.class_graph import with_class_ids
 from geoprep.segment.preprocess import Preprocess
@@ -32,7 +33,8 @@ class SegModel:
         graph fixes it, else None (checked on first run). preprocess, categories: what
         the input needs and how classes group. class_ids: whether the session also
         returns class ids at input size (:mod:`geoprep.segment.class_graph`; dynamic-size
-        models).
+        models). binder: runs that graph with I/O binding (:mod:`geoprep.segment.binding`;
+        None: ``session.run``).
     """
 
     path: Path
@@ -46,6 +48,7 @@ class SegModel:
     preprocess: Preprocess
     categories: CategoryMap
     class_ids: bool = False
+    binder: Binder | None = None
 
     @property
     def providers(self) -> list[str]:
@@ -69,13 +72,14 @@ def file_sha256(path: Path) -> str:
 
 
 def load_model(path: str | Path, providers: list[str] | None = None, threads: int = 0,
-               overrides: dict[str, Any] | None = None) -> SegModel:
+               overrides: dict[str, Any] | None = None, io_binding: bool = True) -> SegModel:
     """Open ``path`` with onnxruntime and check it against the contract.
 
     Args:
         providers: onnxruntime execution providers (default: :func:`default_providers`).
         threads: intra-op threads (0 = onnxruntime's default, all cores).
         overrides: preprocessing values that win over the model's metadata (flags).
+        io_binding: run the class-ids graph with I/O binding where the provider allows.
 
     A dynamic-size model gets the upsampling and argmax appended to its graph
     (:mod:`geoprep.segment.class_graph`), so that it returns class ids.
@@ -125,13 +129,16 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
     edited = None if fixed is not None else with_class_ids(
         path, inputs[0].name, outputs[0].name, preprocess.output == "probabilities",
         num_classes or categories.num_classes)
+    binder = None
     if edited is not None:
         session = ort.InferenceSession(edited, options, providers=session.get_providers())
+        if io_binding:
+            binder = make_binder(session, inputs[0].name, session.get_providers())
     return SegModel(path=path, sha256=file_sha256(path), session=session,
                     input_name=inputs[0].name, output_name=outputs[0].name, fixed_size=fixed,
                     fixed_batch=shape[0] if isinstance(shape[0], int) else None,
                     num_classes=num_classes, preprocess=preprocess, categories=categories,
-                    class_ids=edited is not None)
+                    class_ids=edited is not None, binder=binder)
 
 
 def check_class_count(num_classes: int | None, categories: CategoryMap, path: Path) -> None:

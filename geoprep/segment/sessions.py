@@ -22,19 +22,22 @@ class ModelSpec:
     Attributes:
         path: the ONNX file. providers: onnxruntime providers (None: the fastest this
         process has). threads: intra-op threads (0 = all cores). overrides: sorted
-        (name, value) preprocessing overrides.
+        (name, value) preprocessing overrides. io_binding: bind I/O where the provider
+        allows (:mod:`geoprep.segment.binding`; the masks are the same either way).
     """
 
     path: str
     providers: tuple[str, ...] | None = None
     threads: int = 0
     overrides: tuple[tuple[str, Any], ...] = ()
+    io_binding: bool = True
 
     @classmethod
     def of(cls, path: str | Path, providers: tuple[str, ...] | None, threads: int,
-           overrides: dict[str, Any]) -> ModelSpec:
+           overrides: dict[str, Any], io_binding: bool = True) -> ModelSpec:
         return cls(str(Path(path).resolve()), providers, threads, tuple(sorted(
-            (k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items())))
+            (k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items())),
+            io_binding)
 
 
 def cached_model(spec: ModelSpec) -> SegModel:
@@ -44,5 +47,5 @@ def cached_model(spec: ModelSpec) -> SegModel:
         if model is None:
             model = _SESSIONS[spec] = load_model(
                 spec.path, list(spec.providers) if spec.providers else None, spec.threads,
-                dict(spec.overrides))
+                dict(spec.overrides), spec.io_binding)
     return model

@@ -55,6 +55,7 @@ class SegmentOptions:
     batch: int = 4
     threads: int = 0
     providers: tuple[str, ...] | None = None
+    io_binding: bool = True
     overrides: dict = field(default_factory=dict)
     fixed_mode: FixedMode = "slide"
     save_classes: bool = False
@@ -68,7 +69,8 @@ class SegmentOptions:
 
     @property
     def spec(self) -> ModelSpec:
-        return ModelSpec.of(self.model, self.providers, self.threads, self.overrides)
+        return ModelSpec.of(self.model, self.providers, self.threads, self.overrides,
+                            self.io_binding)
 
 
 @dataclass(frozen=True)
