@@ -177,19 +177,22 @@ def _name_bad_output(model: SegModel, batch: np.ndarray) -> None:
 
 
 def _run_classes(model: SegModel, chunk: np.ndarray) -> tuple[np.ndarray, bool]:
-    """One run of the class-ids graph: I/O-bound where ``model.binder`` is set (and has
-    not failed: then ``session.run``, for this process's life), else ``session.run``.
+    """One run of the class-ids graph: I/O-bound where ``model.binder`` is set, else
+    ``session.run``. A binding that fails where ``session.run`` succeeds is turned off
+    for this process's life (one warning); a model at fault raises from ``session.run``.
     Returns (N, H, W) uint8 ids and the graph's non-finite flag."""
-    binder = model.binder
+    binder, refusal = model.binder, None
     if binder is not None and not binder.disabled:
         try:
             return binder.run(chunk)
         except Exception as exc:  # onnxruntime's own types
-            binder.disabled = True
-            log.warning("I/O binding failed on %s (%s): using session.run", model.path.name,
-                        str(exc).splitlines()[0][:200])
+            refusal = str(exc).splitlines()[0][:200]
     ids, nonfinite = model.session.run([CLASS_OUTPUT, NONFINITE_OUTPUT],
                                        {model.input_name: chunk})
+    if refusal is not None:
+        binder.disabled = True
+        log.warning("I/O binding failed on %s (%s): using session.run", model.path.name,
+                    refusal)
     return ids, bool(nonfinite)
 
 
