@@ -88,11 +88,13 @@ def main() -> None:
                     + f" frames/s  (load {os.getloadavg()[0]:.2f})")
         for (stage, count), values in rates.items():
             best, median = max(values), statistics.median(values)
-            line = f"  {stage:8s} {count} worker(s): best {best:7.2f}, median {median:7.2f} frames/s"
+            line = (f"  {stage:8s} {count} worker(s): best {best:7.2f}, median {median:7.2f} "
+                    "frames/s")
             if count != counts[0]:
                 base = rates[stage, counts[0]]
-                line += (f"   x{best / max(base):.2f} (best) x{median / statistics.median(base):.2f}"
-                         f" (median) of {counts[0]} worker(s)")
+                line += (f"   x{best / max(base):.2f} (best) "
+                         f"x{median / statistics.median(base):.2f} (median) of {counts[0]} "
+                         "worker(s)")
             print(line)
         print(f"load after: {os.getloadavg()[0]:.2f}")
     finally:

@@ -8,11 +8,14 @@ overlapped with the model); the upsampling and argmax run inside the graph (appe
 load), with I/O binding unless ``--no-io-binding``, and the frames go through the stage
 runner. The two arms alternate over ``--rounds`` rounds (bare first in even rounds,
 geoprep first in odd ones), so that a change in the machine's load hits both.
-Prints frames/s of both (best and median over the rounds), geoprep's overhead (goals:
+``--graph-arm`` adds a third arm: the same bare loop on geoprep's own session (the model
+with the appended upsampling + argmax; onnxruntime runs the whole graph even when asked
+for the logits only), the baseline this benchmark used before 2026-12-17.
+Prints frames/s of each arm (best and median over the rounds), geoprep's overhead (goals:
 <= 25% for the demo segmenter on a 2-core machine, <= 5% for PSPNet-50), the median of
 the per-round overheads, and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
-      [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding]
+      [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
 PSPNet-50 (random weights: the overhead does not depend on them):
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
@@ -68,6 +71,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--size", default="1242x375", help="WxH of the synthetic frames")
     parser.add_argument("--no-io-binding", dest="io_binding", action="store_false")
+    parser.add_argument("--graph-arm", action="store_true",
+                        help="also time the bare loop on geoprep's session (appended nodes)")
     args = parser.parse_args()
 
     from geoprep.models import model_path
@@ -94,10 +99,10 @@ def main() -> None:
         batches = [inputs[i:i + args.batch] for i in range(0, len(inputs), args.batch)]
         output = bare.get_outputs()[0].name
 
-        def bare_arm() -> float:
+        def bare_arm(session=bare) -> float:
             start = time.perf_counter()
             for batch in batches:
-                bare.run([output], {model.input_name: batch})
+                session.run([output], {model.input_name: batch})
             return time.perf_counter() - start
 
         def geoprep_arm() -> tuple[float, dict[str, float]]:
@@ -112,7 +117,7 @@ def main() -> None:
               f"{'on: ' + model.binder.device if model.binder else 'off'}), {n} frames "
               f"{width}x{height}, batch {args.batch}, {args.rounds} rounds, load "
               f"{os.getloadavg()[0]:.2f}")
-        bare_s, ours_s, stages = [], [], []
+        bare_s, ours_s, graph_s, stages = [], [], [], []
         for round_ in range(args.rounds):
             if round_ % 2 == 0:
                 bare_s.append(bare_arm())
@@ -120,19 +125,26 @@ def main() -> None:
             else:
                 ours, seconds = geoprep_arm()
                 bare_s.append(bare_arm())
+            if args.graph_arm:
+                graph_s.append(bare_arm(model.session))
             ours_s.append(ours)
             stages.append(seconds)
+            graph = f", bare on geoprep's session {n / graph_s[-1]:7.3f}" if graph_s else ""
             print(f"  round {round_}: bare {n / bare_s[-1]:7.3f} frames/s, geoprep "
-                  f"{n / ours:7.3f} frames/s, overhead {100 * (ours / bare_s[-1] - 1):+.1f}%"
+                  f"{n / ours:7.3f} frames/s{graph}, overhead {100 * (ours / bare_s[-1] - 1):+.1f}%"
                   f"  (load {os.getloadavg()[0]:.2f})")
-        for name, values in (("bare session.run loop", bare_s), ("geoprep segment", ours_s)):
-            print(f"  {name:22s} best {n / min(values):7.3f} frames/s, median "
+        arms = [("bare session.run loop", bare_s), ("geoprep segment", ours_s)]
+        for name, values in arms + ([("bare, geoprep's session", graph_s)] if graph_s else []):
+            print(f"  {name:24s} best {n / min(values):7.3f} frames/s, median "
                   f"{n / statistics.median(values):7.3f} frames/s")
         paired = statistics.median(o / b - 1 for o, b in zip(ours_s, bare_s))
         print(f"  overhead: best vs best {100 * (min(ours_s) / min(bare_s) - 1):+.1f}%, median "
               f"vs median {100 * (statistics.median(ours_s) / statistics.median(bare_s) - 1):+.1f}%"
               f", median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
               "PSPNet-50 <= +5%)")
+        if graph_s:
+            print(f"  overhead over the bare loop on geoprep's session: median per round "
+                  f"{100 * statistics.median(o / g - 1 for o, g in zip(ours_s, graph_s)):+.1f}%")
         print("  geoprep ms/frame by stage, median over rounds (decode, preprocess, encode run "
               "in threads beside run):")
         for stage in stages[0]:

@@ -25,8 +25,9 @@ MIN_OPSET = 13
 def with_class_ids(path: Path, input_name: str, output_name: str, probabilities: bool,
                    classes: int) -> bytes | None:
     """The model at ``path`` with :data:`CLASS_OUTPUT` (N, H, W) uint8 and
-    :data:`NONFINITE_OUTPUT` appended, as serialized ONNX; None where the graph cannot take it (opset < 13, or more classes
-    than uint8 holds), so that the caller keeps the CPU path.
+    :data:`NONFINITE_OUTPUT` appended, as serialized ONNX; None where the graph cannot
+    take it (opset < 13, or more classes than uint8 holds), so that the caller keeps the
+    CPU path.
 
     Shape: input (N, 3, H, W) float32 -> ``output_name`` (N, C, h, w) ->
     :data:`CLASS_OUTPUT` (N, H, W).
