@@ -337,8 +337,8 @@ def test_scan_faults(lab, frame, kind, at, rest, value, stage, policy):
 
 # manifest mutations ------------------------------------------------------------------
 
-MANIFEST_EDITS = ("file", "duplicate", "format", "sha256", "bytes", "samples", "drop_key",
-                  "truncate", "split_name", "extra_key")
+MANIFEST_EDITS = ("file", "duplicate", "format", "digest", "bytes", "samples", "drop_key",
+                  "truncate", "split_name", "extra_key", "second_hash", "old_version")
 BAD_FILES = ["/etc/passwd", "../x.parquet", "train/../../x.parquet", ".hidden/x.parquet",
              "train/x.h5", "", "val/train-00000.parquet", "train//x.parquet"]
 
@@ -355,8 +355,12 @@ def mutate_manifest(path: Path, kind: str, at: int, file: str) -> None:
         shards.append(dict(entry))
     elif kind == "format":
         entry["format"] = "hdf5" if entry["format"] == "parquet" else "parquet"
-    elif kind == "sha256":
+    elif kind == "digest":  # another 64-hex checksum in the entry's own algorithm
+        entry["blake3"] = f"{at:064x}"[-64:]
+    elif kind == "second_hash":  # one entry may carry exactly one checksum
         entry["sha256"] = f"{at:064x}"[-64:]
+    elif kind == "old_version":  # version 1 entries carry sha256, not blake3
+        doc["manifest_version"] = 1
     elif kind in ("bytes", "samples"):
         entry[kind] += 1 + at % 3
     elif kind == "drop_key":
@@ -384,7 +388,7 @@ def test_manifest_faults(lab, kind, at, file):
     result = CliRunner().invoke(app, ["verify", str(folder)])
     assert result.exception is None or isinstance(result.exception, SystemExit), result.output
     assert "Traceback" not in result.output and "root:" not in result.output
-    if kind in ("sha256", "bytes", "samples") or result.exit_code == 0:
+    if kind in ("digest", "bytes", "samples") or result.exit_code == 0:
         # a manifest that parses: verify compares it with the files (or it is harmless)
         assert result.exit_code == 1 or json.loads(manifest.read_text()) == \
             json.loads((lab.clean_shards / "manifest.json").read_text()), result.output

@@ -120,7 +120,7 @@ def test_verify_reports_flipped_byte_truncation_and_missing_file(fresh):
         data[len(data) // 2] ^= 0x01
         path.write_bytes(bytes(data))
         problems = run_verify(shards).problems
-        assert any(p.startswith(f"{name}: sha256 differs") for p in problems), problems
+        assert any(p.startswith(f"{name}: blake3 differs") for p in problems), problems
     truncated = next(f for f in files if f.endswith(".h5") and f != h5)
     path = shards / truncated
     path.write_bytes(path.read_bytes()[:-100])
@@ -136,7 +136,8 @@ def test_verify_names_the_record_that_does_not_decode(fresh):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from geoprep.shards.manifest import sha256_file, write_manifest
+    from geoprep.io.digest import file_digest
+    from geoprep.shards.manifest import write_manifest
 
     raw, work = fresh
     run_build_shards(raw, work, replace(OPTIONS, samples_per_shard=4, formats=("parquet",)),
@@ -149,7 +150,7 @@ def test_verify_names_the_record_that_does_not_decode(fresh):
     rows[1]["image"]["bytes"] = rows[1]["image"]["bytes"][:200]
     pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), shards / entry["file"])
     entry.update(bytes=(shards / entry["file"]).stat().st_size,
-                 sha256=sha256_file(shards / entry["file"]))
+                 blake3=file_digest(shards / entry["file"], "blake3"))
     write_manifest(shards, manifest)
     problems = run_verify(shards).problems
     assert len(problems) == 1 and f"{entry['file']} record 1 (" in problems[0], problems

@@ -30,6 +30,11 @@ class CodecChoice(str, Enum):
     jpeg = "jpeg"
 
 
+class HashChoice(str, Enum):
+    blake3 = "blake3"
+    sha256 = "sha256"
+
+
 @app.command("build-shards")
 @handles_errors
 def build_shards(
@@ -84,6 +89,11 @@ def build_shards(
         "--allow-test-leakage",
         help="Build even when a train/val sample comes from a drive of a test split "
              "(the standard protocol forbids it); recorded in the manifest.")] = False,
+    hash: Annotated[HashChoice, typer.Option(
+        "--hash", help="Checksum of each shard file in the manifest, which `geoprep verify` "
+                       "checks: blake3 (cryptographic, ~5x faster than sha256) or sha256 (for "
+                       "provenance tools that expect it). The shards' bytes are the same "
+                       "either way; switching rewrites them.")] = HashChoice.blake3,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", "--plan-only",
         help="Plan only, write nothing: resolve every split line against the raw tree, run "
@@ -99,7 +109,8 @@ def build_shards(
 
     Writes `<workdir>/shards/<split>/<split>-00000.parquet` (or `.h5`) and, last,
     `<workdir>/shards/manifest.json` (format, schema version, every shard's samples,
-    bytes and sha256, skipped samples, provenance). Needs `geoprep gravity` and
+    bytes and checksum (BLAKE3, or sha256 with `--hash sha256`), skipped samples,
+    provenance). Needs `geoprep gravity` and
     `geoprep segment` outputs in the workdir; depth is projected inline (or read from
     `geoprep depth`'s maps when present). The record schema is
     `schemas/shard_record.json`. Samples of all drives are interleaved across shards.
@@ -129,7 +140,7 @@ def build_shards(
         shard_mb=shard_mb, mode=mode.value, resize=parse_size(resize) if resize else None,
         codec=image_codec.value if image_codec else None, val_fraction=val_fraction,
         workers=workers, scheduler=scheduler, on_error=on_error.value,
-        allow_test_leakage=allow_test_leakage)
+        allow_test_leakage=allow_test_leakage, hash=hash.value)
     if dry_run:  # writes nothing, so takes no workdir lock
         from geoprep.stages.shards_dry_run import format_dry_run, run_dry_run
 
@@ -150,7 +161,8 @@ def verify(
         "--json", help="Print the report as one JSON object (ok, folder, files, records, "
                        "problems, seconds) instead of the summary.")] = False,
 ) -> None:
-    """Re-check a build: every shard's size and sha256 against the manifest, its schema
+    """Re-check a build: every shard's size and checksum (BLAKE3 or sha256, as the
+    manifest records it; manifest versions 1 and 2) against the manifest, its schema
     and version, its record count, and that every record decodes (images, mask, depth).
 
     Exits 1 and lists each problem with its shard and record if anything is wrong.

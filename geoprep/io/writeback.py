@@ -1,4 +1,4 @@
-"""A write-only file that hashes what it writes and starts its disk write-back early.
+"""A write-only file that checksums what it writes and starts its disk write-back early.
 
 Writing a large file and then fsyncing it leaves the disk idle while the file is
 produced and the writer idle while the disk catches up. :class:`WritebackFile` starts a
@@ -8,11 +8,12 @@ producer (the Parquet encoder) still works, and a final fsync waits only for the
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import threading
 from pathlib import Path
+
+from geoprep.io.digest import Hash, hasher
 
 WRITEBACK_BYTES = 4 << 20
 """Bytes written between two background ``fdatasync`` calls."""
@@ -36,14 +37,14 @@ class WritebackFile(io.RawIOBase):
     Every ``WRITEBACK_BYTES`` written, a daemon thread ``fdatasync``s what is there,
     unless the previous one still runs; :meth:`close` waits for it. Durability still
     needs an fsync after the last write (:func:`geoprep.io.atomic.atomic_path` does it).
-    ``sha256``: keep the sha256 of everything written (:meth:`hexdigest`), so the file
-    need not be read back to checksum it.
+    ``algorithm``: keep the digest (:mod:`geoprep.io.digest`) of everything written
+    (:meth:`hexdigest`), so the file need not be read back to checksum it.
     """
 
-    def __init__(self, path: str | Path, sha256: bool = False):
+    def __init__(self, path: str | Path, algorithm: Hash | None = None):
         super().__init__()
         self._file = open(path, "wb")  # buffered: a write writes all its bytes, or raises
-        self._sha256 = hashlib.sha256() if sha256 else None
+        self._hash = hasher(algorithm) if algorithm else None
         self._unsynced = 0
         self._writeback: threading.Thread | None = None
 
@@ -54,8 +55,8 @@ class WritebackFile(io.RawIOBase):
         return self._file.fileno()
 
     def write(self, data) -> int:
-        if self._sha256 is not None:
-            self._sha256.update(data)
+        if self._hash is not None:
+            self._hash.update(data)
         written = self._file.write(data)
         self._unsynced += written
         if self._unsynced >= WRITEBACK_BYTES and not (self._writeback
@@ -80,7 +81,7 @@ class WritebackFile(io.RawIOBase):
         super().close()
 
     def hexdigest(self) -> str:
-        """Hex sha256 of every byte written (the file's, once closed)."""
-        if self._sha256 is None:
-            raise ValueError("WritebackFile opened without sha256")
-        return self._sha256.hexdigest()
+        """Hex digest of every byte written (the file's, once closed)."""
+        if self._hash is None:
+            raise ValueError("WritebackFile opened without a hash algorithm")
+        return self._hash.hexdigest()

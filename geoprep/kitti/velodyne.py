@@ -14,6 +14,9 @@ from geoprep.io.depth_png import MAX_DEPTH
 MAX_POINT_RANGE_M = MAX_DEPTH
 """Farthest point accepted (255.996 m, the most a KITTI depth PNG holds; the HDL-64E
 reaches 120 m): a farther one is corrupt data, refused rather than clipped."""
+_SAFE_VALUE = 0.999 * MAX_POINT_RANGE_M / np.sqrt(3.0)
+"""Where every value of a scan lies within +-this (m), each point is finite and within
+:data:`MAX_POINT_RANGE_M` (with a margin for float32 rounding of the squared range)."""
 
 
 def load_velodyne(path: str | Path) -> np.ndarray:
@@ -41,6 +44,10 @@ def load_velodyne(path: str | Path) -> np.ndarray:
         raise GeoprepError(f"size {size} bytes is not a multiple of 16 "
                            "(float32 x, y, z, reflectance)", path)
     points = raw.reshape(-1, 4)
+    # the scan's min and max (a NaN propagates into both) vouch for every point in 0.07
+    # ms; the per-point checks below, which name the bad point, took ~2.4 ms
+    if -_SAFE_VALUE <= raw.min() and raw.max() <= _SAFE_VALUE:
+        return points
     finite = np.isfinite(points).all(axis=1)
     if not finite.all():
         raise GeoprepError(f"Velodyne scan has non-finite values (point "

@@ -16,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from geoprep.io.digest import Hash, file_digest
 from geoprep.io.writeback import WritebackFile
 from geoprep.shards.schema import (
     KEY_RECORD_SCHEMA,
@@ -24,7 +25,7 @@ from geoprep.shards.schema import (
     record_schema,
     validate_hdf5,
 )
-from geoprep.shards.manifest import SUFFIX, sha256_file
+from geoprep.shards.manifest import SUFFIX
 
 Format = Literal["parquet", "hdf5"]
 FORMATS: tuple[str, ...] = ("parquet", "hdf5")
@@ -66,20 +67,21 @@ def _parquet_options(schema: pa.Schema) -> dict:
 
 
 class ParquetShard:
-    """Append record batches to one Parquet file (one row group per batch)."""
+    """Append record batches to one Parquet file (one row group per batch); checksummed
+    with ``algorithm`` (:mod:`geoprep.io.digest`)."""
 
-    def __init__(self, path: Path, schema: pa.Schema):
+    def __init__(self, path: Path, schema: pa.Schema, algorithm: Hash):
         # hashed while written: Parquet is written front to back, so no read-back (which
         # cost ~0.15 ms a sample); its write-back overlaps the encoding (the fsync before
         # the rename had idled a core for ~0.7 ms a sample, 2 workers on 2 cores)
-        self._sink = WritebackFile(path, sha256=True)
+        self._sink = WritebackFile(path, algorithm)
         self._writer = pq.ParquetWriter(self._sink, schema, **_parquet_options(schema))
 
     def write(self, table: pa.Table) -> None:
         self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
 
     def close(self) -> str:
-        """Finish the file; its hex sha256."""
+        """Finish the file; its hex digest."""
         self._writer.close()
         self._sink.close()
         return self._sink.hexdigest()
@@ -154,10 +156,11 @@ def _equal_sized_arrays(values: np.ndarray) -> bool:
 
 
 class Hdf5Shard:
-    """Append record batches to one HDF5 file in the layout of ``schemas/shard_record.json``."""
+    """Append record batches to one HDF5 file in the layout of ``schemas/shard_record.json``;
+    checksummed with ``algorithm`` (:mod:`geoprep.io.digest`)."""
 
-    def __init__(self, path: Path, schema: pa.Schema):
-        self._path = path
+    def __init__(self, path: Path, schema: pa.Schema, algorithm: Hash):
+        self._path, self._algorithm = path, algorithm
         self._file = h5py.File(path, "w", track_order=True, libver=("earliest", "v110"))
         self._leaves = _leaf_types(schema)
         for key, value in schema.metadata.items():
@@ -195,9 +198,9 @@ class Hdf5Shard:
         self._rows += n
 
     def close(self) -> str:
-        """Finish the file; its hex sha256 (read back: HDF5 rewrites its header)."""
+        """Finish the file; its hex digest (read back: HDF5 rewrites its header)."""
         self._file.close()
-        return sha256_file(self._path)
+        return file_digest(self._path, self._algorithm)
 
 
 def read_hdf5_table(path: str | Path) -> pa.Table:

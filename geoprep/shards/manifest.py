@@ -1,9 +1,13 @@
 """``<workdir>/shards/manifest.json``: validation against ``schemas/manifest.json``,
-reading, writing and file checksums."""
+reading, writing, and each shard entry's checksum.
+
+Manifest version 2 names each shard's checksum by its algorithm (``"blake3": hex``, the
+default, or ``"sha256": hex``); version 1 (every manifest before) has ``"sha256"`` only
+and is still read and verified.
+"""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from pathlib import Path
@@ -11,19 +15,22 @@ from typing import Any
 
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_text
+from geoprep.io.digest import HASHES, Hash
 from geoprep.io.confine import plain_name, relative_parts
 from geoprep.schemas import load_schema
 
 MANIFEST = "manifest.json"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
+"""The version this geoprep writes; it reads every version in :data:`ENTRY_HASHES`."""
+ENTRY_HASHES: dict[int, tuple[str, ...]] = {1: ("sha256",), 2: HASHES}
+"""Manifest version -> the checksum keys a shard entry of it may carry (exactly one)."""
 _TYPES = {"object": dict, "array": list, "string": str, "boolean": bool, "null": type(None)}
 
 
-def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file (``hashlib.file_digest``: one reused buffer, where reading
-    fresh 4 MiB blocks cost ~30% more on top of the hash)."""
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+def entry_digest(entry: dict) -> tuple[Hash, str]:
+    """(algorithm, hex digest) of a validated manifest's shard entry."""
+    algorithm = next(h for h in HASHES if h in entry)
+    return algorithm, entry[algorithm]  # type: ignore[return-value]
 
 
 def _is(value: Any, kind: str) -> bool:
@@ -63,13 +70,15 @@ def schema_errors(value: Any, spec: dict, where: str = "") -> list[str]:
 
 SUFFIX = {"parquet": ".parquet", "hdf5": ".h5"}
 """Shard file suffix of each format."""
-_SHA256 = re.compile(r"[0-9a-f]{64}")
+_HEX256 = re.compile(r"[0-9a-f]{64}")
 
 
 def entry_errors(doc: dict, where: str | Path) -> list[str]:
     """What the schema cannot say about the shard entries: each ``file`` is a plain
     relative path ``<split>/<name><suffix of its format>`` (confined to the manifest's
-    folder), listed once; counts are non-negative and checksums are sha256 hex."""
+    folder), listed once; counts are non-negative; each entry has exactly one checksum
+    its manifest version allows (:data:`ENTRY_HASHES`), of 64 lower-case hex digits."""
+    allowed = ENTRY_HASHES[doc["manifest_version"]]
     errors: list[str] = []
     seen: set[str] = set()
     for split, entry in doc["splits"].items():
@@ -94,8 +103,13 @@ def entry_errors(doc: dict, where: str | Path) -> list[str]:
             seen.add(file)
             if shard["samples"] < 0 or shard["bytes"] < 0:
                 errors.append(f"{at}: negative samples or bytes")
-            if not _SHA256.fullmatch(shard["sha256"]):
-                errors.append(f"{at}/sha256: not 64 lower-case hex digits")
+            hashes = [h for h in HASHES if h in shard]
+            if len(hashes) != 1 or hashes[0] not in allowed:
+                errors.append(f"{at}: {hashes or 'no checksum'}, expected one of "
+                              f"{', '.join(allowed)} (manifest version "
+                              f"{doc['manifest_version']})")
+            elif not _HEX256.fullmatch(shard[hashes[0]]):
+                errors.append(f"{at}/{hashes[0]}: not 64 lower-case hex digits")
     return errors
 
 

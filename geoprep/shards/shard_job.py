@@ -12,6 +12,7 @@ from pathlib import Path
 
 from geoprep.errors import GeoprepError, Policy
 from geoprep.io.atomic import atomic_path
+from geoprep.io.digest import DEFAULT_HASH, Hash
 from geoprep.runner import Task, TaskRecords
 from geoprep.shards.formats import SUFFIX, Format, Hdf5Shard, ParquetShard
 from geoprep.shards.records import Encoding, SampleJob, build_record, window_depths
@@ -34,6 +35,9 @@ class ShardJob:
         batch_rows: samples per window: a window's records make one Parquet row group /
             HDF5 write (this bounds memory), and its scans are read once for all
             their cameras.
+        hash: the checksum its manifest entries carry (:mod:`geoprep.io.digest`); not
+            part of ``fingerprint`` (it does not change the shard's bytes), but a
+            ``.done`` record with another one is not reused.
     """
 
     folder: str
@@ -45,6 +49,7 @@ class ShardJob:
     mode: Mode
     batch_rows: int
     fingerprint: str
+    hash: Hash = DEFAULT_HASH
 
     def file(self, fmt: Format) -> Path:
         return Path(self.folder) / self.split / f"{self.name}{SUFFIX[fmt]}"
@@ -65,7 +70,8 @@ def shard_task(job: ShardJob, policy: Policy) -> dict:
     count = 0
     with contextlib.ExitStack() as stack:
         paths = [stack.enter_context(atomic_path(job.file(fmt))) for fmt in job.formats]
-        writers = [WRITERS[fmt](path, schema) for fmt, path in zip(job.formats, paths)]
+        writers = [WRITERS[fmt](path, schema, job.hash)
+                   for fmt, path in zip(job.formats, paths)]
         for start in range(0, len(job.samples), job.batch_rows):
             window = job.samples[start:start + job.batch_rows]
             batch: list[dict] = []
@@ -86,16 +92,17 @@ def shard_task(job: ShardJob, policy: Policy) -> dict:
         digests = [writer.close() for writer in writers]  # then fsync and rename
     folder = Path(job.folder)
     files = [{"file": job.file(fmt).relative_to(folder).as_posix(), "format": fmt,
-              "samples": count, "bytes": job.file(fmt).stat().st_size, "sha256": digest}
+              "samples": count, "bytes": job.file(fmt).stat().st_size, job.hash: digest}
              for fmt, digest in zip(job.formats, digests)]
     return {"split": job.split, "name": job.name, "files": files, "samples": count}
 
 
 def files_intact(task: Task, record: dict) -> bool:
-    """Whether the files a shard's ``.done`` record lists exist with their sizes."""
+    """Whether the files a shard's ``.done`` record lists exist with their sizes and
+    carry the checksum the job asks for."""
     folder = Path(task.payload.folder)
     return all((folder / f["file"]).is_file() and (folder / f["file"]).stat().st_size
-               == f["bytes"] for f in record.get("files", []))
+               == f["bytes"] and task.payload.hash in f for f in record.get("files", []))
 
 
 def shard_records(folder: Path) -> TaskRecords:

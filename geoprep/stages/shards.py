@@ -30,6 +30,7 @@ from geoprep.geometry.intrinsics import resized_intrinsics
 from geoprep.geometry.oxts_pose import poses_world_imu, relative_camera_poses
 from geoprep.geometry.scan_depth import ScanMotion
 from geoprep.datasets import Dataset, Drive
+from geoprep.io.digest import DEFAULT_HASH, HASHES, Hash, file_digest
 from geoprep.io.staging import open_staging, publish, staging_path
 from geoprep.kitti.calib import Calibration
 from geoprep.kitti.raw import KittiRaw
@@ -38,7 +39,7 @@ from geoprep.kitti.splits import SIDES, Sample
 from geoprep.log import logger
 from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.shards.formats import FORMATS, Format
-from geoprep.shards.manifest import MANIFEST, MANIFEST_VERSION, sha256_file, write_manifest
+from geoprep.shards.manifest import MANIFEST, MANIFEST_VERSION, write_manifest
 from geoprep.shards.plan import (
     SplitFile,
     check_leakage,
@@ -89,6 +90,7 @@ class ShardOptions:
     allow_test_leakage: bool = False
     batch_rows: int = 16
     min_depth: float = 0.1
+    hash: Hash = DEFAULT_HASH
 
     @property
     def image_codec(self) -> Codec:
@@ -108,9 +110,12 @@ class ShardOptions:
             raise GeoprepError("give --samples-per-shard or --shard-mb, not both")
         if self.batch_rows < 1:
             raise GeoprepError("batch rows must be >= 1")
+        if self.hash not in HASHES:
+            raise GeoprepError(f"--hash must be one of {', '.join(HASHES)}, got {self.hash!r}")
 
     def fingerprint(self) -> dict:
-        """What determines the bytes of the shards (workers, scheduler, policy do not)."""
+        """What determines the bytes of the shards (workers, scheduler, policy and the
+        manifest's checksum algorithm do not)."""
         return {"splits": list(self.splits), "formats": list(self.formats),
                 "samples_per_shard": self.samples_per_shard,
                 "shard_mb": self.shard_mb if self.samples_per_shard else
@@ -453,7 +458,7 @@ def plan_build(raw_root: Path, workdir: Path, options: ShardOptions,
                 folder=str(folder), split=split, name=name, samples=shard,
                 formats=options.formats, encoding=encoding, mode=options.mode,
                 batch_rows=options.batch_rows,
-                fingerprint=key.hexdigest()))
+                fingerprint=key.hexdigest(), hash=options.hash))
     plan.gravity_method = planner.gravity_method
     if not plan.shards:
         why = (f"{len(plan.skipped)} sample(s) skipped, e.g. {plan.skipped[0].reason}"
@@ -533,7 +538,8 @@ def manifest_document(plan: BuildPlan, results: list[TaskResult], options: Shard
             "geoprep_version": __version__, "command": command, "raw_root": str(raw_root),
             "workdir": str(workdir),
             "split_files": [{"split": sf.name, "path": str(sf.path.resolve()),
-                             "sha256": sha256_file(sf.path)} for sf in plan.split_files],
+                             "sha256": file_digest(sf.path, "sha256")}
+                            for sf in plan.split_files],
             "val_fraction": options.val_fraction if fraction_mode(plan.split_files) else None,
             "segmentation_model_sha256": model, "category_map": categories,
             "gravity_method": plan.gravity_method, "depth": plan.depth_source,

@@ -1,8 +1,9 @@
 """Stage ``geoprep verify <workdir>/shards``: re-check every shard the manifest lists.
 
-For each file: it exists, its size and sha256 equal the manifest's, its schema and
-version match ``schemas/shard_record.json``, its record count is the manifest's, and
-every record decodes (images and mask to their stated sizes, depth indices inside the
+For each file: it exists, its size and checksum (BLAKE3 or sha256, as its entry says;
+manifests of version 1 and 2) equal the manifest's, its schema and version match
+``schemas/shard_record.json``, its record count is the manifest's, and every record
+decodes (images and mask to their stated sizes, depth indices inside the
 native image and ascending, one value each). Problems are listed with shard and record.
 """
 
@@ -21,7 +22,8 @@ from geoprep.errors import GeoprepError
 from geoprep.shards.codec import decode_image, decode_mask
 from geoprep.shards.formats import read_hdf5_table
 from geoprep.io.confine import inside
-from geoprep.shards.manifest import MANIFEST, read_manifest, sha256_file
+from geoprep.io.digest import file_digest
+from geoprep.shards.manifest import MANIFEST, entry_digest, read_manifest
 from geoprep.shards.schema import IMAGE_FIELDS, Codec, validate_table
 
 
@@ -82,8 +84,9 @@ def _check_file(folder: Path, entry: dict, codec: Codec) -> tuple[int, list[str]
     if path.stat().st_size != entry["bytes"]:
         return 0, [f"{entry['file']}: {path.stat().st_size} bytes, manifest says "
                    f"{entry['bytes']} (truncated or replaced)"]
-    if sha256_file(path) != entry["sha256"]:
-        problems = [f"{entry['file']}: sha256 differs from the manifest (corrupted)"]
+    algorithm, digest = entry_digest(entry)
+    if file_digest(path, algorithm) != digest:
+        problems = [f"{entry['file']}: {algorithm} differs from the manifest (corrupted)"]
     else:
         problems = []
     try:
