@@ -11,13 +11,13 @@ page cache after the first round, nothing left to write back before each):
                 and write their bytes into one output file; one process, no decoding,
                 no checks, no fsync (the goal's bound); again to disk, as the build
                 writes a shard (write-back started every 4 MB while copying, fsync at
-                the end), and to disk with a sha256 of the output too
+                the end), and to disk with the build's checksum (BLAKE3) of the output too
   build-shards  ``run_build_shards`` end to end (planning, --workers pool, native PNG
-                copy, mode both, Parquet, sha256, write-back, fsync, manifest)
+                copy, mode both, Parquet, BLAKE3, write-back, fsync, manifest)
 and prints samples/s, input MB/s (the records' input bytes per second; the build reads
 an image once per window, plain once per use), the build's output MB/s, CPU ms per
 sample (this process and its pool workers) and the ratio of samples/s build/plain for
-each plain row (goal >= 0.5 against plain read+write), best against best and per round
+each plain row (goal >= 0.8 against plain read+write, and <= 5 ms of CPU a sample), best against best and per round
 (less exposed to the machine's load changing between the two). Then, per variant, the
 build's per-stage ms/sample (every shard written inline in this process, each stage
 timed where the worker calls it; see ``build_stages.py``) and the planning time. The
@@ -57,6 +57,7 @@ from geoprep.shards.allocator import arrow_on_system_allocator  # noqa: E402
 arrow_on_system_allocator()  # as the command line does, before pyarrow loads
 
 from build_stages import stage_timings  # noqa: E402  (the script's folder is on sys.path)
+from geoprep.io.digest import DEFAULT_HASH, Hash  # noqa: E402
 from geoprep.io.writeback import WritebackFile  # noqa: E402
 from geoprep.kitti.discovery import find_drives  # noqa: E402
 from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
@@ -69,7 +70,10 @@ from geoprep.stages.shards import (  # noqa: E402
 )
 from geoprep.stages.oracle import synth_workdir  # noqa: E402
 
-GOAL = 0.5
+GOAL = 0.8
+"""build-shards samples/s over the plain read+write's, past the page cache (issue 17)."""
+CPU_GOAL_MS = 5.0
+"""CPU ms a sample of the whole build (this process and its pool workers)."""
 MB = 1e6
 
 
@@ -80,14 +84,14 @@ def input_paths(plan: BuildPlan) -> list[list[str]]:
 
 
 def plain_copy(samples: list[list[str]], out: Path, to_disk: bool = False,
-               sha256: bool = False) -> int:
+               algorithm: Hash | None = None) -> int:
     """Read each sample's input files and write their bytes to ``out``; bytes written.
 
     ``to_disk``: write as the build writes its shards (a :class:`WritebackFile`, so the
-    disk writes while the copy goes on, and an fsync at the end); ``sha256``: also hash
-    what is written, as the build does."""
+    disk writes while the copy goes on, and an fsync at the end); ``algorithm``: also
+    checksum what is written, as the build does."""
     written = 0
-    with WritebackFile(out, sha256=sha256) if to_disk else open(out, "wb") as f:
+    with WritebackFile(out, algorithm) if to_disk else open(out, "wb") as f:
         for paths in samples:
             for path in paths:
                 with open(path, "rb") as src:
@@ -191,7 +195,7 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
         out.unlink()
         timed(lambda: plain_copy(samples, out, to_disk=True), on_disk)
         out.unlink()
-        timed(lambda: plain_copy(samples, out, to_disk=True, sha256=True), hashed)
+        timed(lambda: plain_copy(samples, out, to_disk=True, algorithm=DEFAULT_HASH), hashed)
         shutil.rmtree(work / "shards", ignore_errors=True)
         summary = timed(lambda: run_build_shards(raw, work, options, progress=False,
                                                  command="bench"), build)
@@ -199,13 +203,16 @@ def compare(name: str, raw: Path, work: Path, options: ShardOptions, repeat: int
     assert summary.samples == n, (summary.samples, n)
     print(f"{name}: {n} samples, {read / MB / n:.2f} MB read per sample, {plan.depth_source}")
     rows = (("plain read+write", plain, read), ("plain, to disk", on_disk, read),
-            ("  + sha256", hashed, read), ("build-shards", build, summary.bytes))
+            (f"  + {DEFAULT_HASH}", hashed, read), ("build-shards", build, summary.bytes))
     for label, t, out in rows:
         print(f"  {label:17s}: {n / t.seconds:7.1f} samples/s  in {read / MB / t.seconds:7.1f} "
               f"MB/s  out {out / MB / t.seconds:7.1f} MB/s  cpu {1e3 * t.cpu / n:5.1f} ms/sample"
               f"  (rounds: {' '.join(f'{n / r:.0f}' for r in t.rounds)})")
+    cpu_ms = 1e3 * build.cpu / n
+    print(f"  build-shards CPU {cpu_ms:.1f} ms/sample (goal <= {CPU_GOAL_MS}: "
+          f"{'met' if cpu_ms <= CPU_GOAL_MS else 'not met'})")
     for label, bound in (("plain read+write", plain), ("plain, to disk", on_disk),
-                         ("plain, to disk + sha256", hashed)):
+                         (f"plain, to disk + {DEFAULT_HASH}", hashed)):
         ratio = bound.seconds / build.seconds
         per_round = sorted(p / b for p, b in zip(bound.rounds, build.rounds))
         verdict = f" (goal >= {GOAL}: {'met' if ratio >= GOAL else 'not met'})" \

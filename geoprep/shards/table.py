@@ -23,6 +23,34 @@ def _list_column(arrays: Sequence[np.ndarray], kind: pa.DataType) -> pa.Array:
                                     pa.array(values, kind.value_type))
 
 
+def _binary_column(items: Sequence[bytes | None]) -> pa.Array:
+    """A binary column of ``items`` (None = null): one ``bytes.join`` into its data
+    buffer, wrapped without a copy. ``pa.array`` grew the buffer value by value: ~1.6x
+    the time for a window's images."""
+    lengths = np.array([0 if v is None else len(v) for v in items], dtype=np.int64)
+    if lengths.sum() >= 2 ** 31:  # int32 offsets: a window this large is left to pa.array
+        return pa.array(items, pa.binary())
+    offsets = np.zeros(len(items) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    valid = np.array([v is not None for v in items])
+    validity = None if valid.all() else pa.py_buffer(np.packbits(valid, bitorder="little"))
+    data = pa.py_buffer(b"".join(v for v in items if v is not None))
+    return pa.Array.from_buffers(pa.binary(), len(items), [validity, pa.py_buffer(offsets), data])
+
+
+def _struct_column(values: Sequence[dict | None], kind: pa.StructType) -> pa.Array:
+    """A struct column from one dict (or None = null) per row, built member by member
+    (binary members by :func:`_binary_column`)."""
+    members = []
+    for member in kind:
+        items = [None if v is None else v[member.name] for v in values]
+        members.append(_binary_column(items) if pa.types.is_binary(member.type)
+                       else pa.array(items, member.type))
+    nulls = np.array([v is None for v in values])
+    return pa.StructArray.from_arrays(members, fields=list(kind),
+                                      mask=pa.array(nulls) if nulls.any() else None)
+
+
 def records_table(records: Sequence[dict[str, Any]], schema: pa.Schema,
                   where: str | Path) -> pa.Table:
     """An Arrow table of ``schema`` with one row per record (in order), checked by
@@ -37,6 +65,8 @@ def records_table(records: Sequence[dict[str, Any]], schema: pa.Schema,
         values = [r[field.name] for r in records]
         if field.name in LIST_FIELDS:
             columns.append(_list_column(values, field.type))
+        elif pa.types.is_struct(field.type):
+            columns.append(_struct_column(values, field.type))
         else:
             columns.append(pa.array(values, field.type))
     table = pa.Table.from_arrays(columns, schema=schema)
