@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -25,6 +26,7 @@ from geoprep.io.atomic import storage_errno
 from geoprep.io.lock import LOCK_FILE, workdir_lock
 from geoprep.io.staging import staging_path
 from geoprep.kitti.calib import load_calibration
+from geoprep.kitti.timestamps import format_timestamp, read_timestamps
 from geoprep.shards.manifest import read_manifest
 from geoprep.shards.source import resolve_shards
 from geoprep.stages.oracle import synth_workdir
@@ -166,18 +168,103 @@ def test_repeated_or_backward_oxts_timestamps_are_refused(fresh):
     one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{stamps}:3:", "back in time")
 
 
-@pytest.mark.parametrize("stage", ["depth", "build-shards"])
-def test_a_frame_lost_to_its_oxts_timestamp_is_skipped_naming_that_file(fresh, stage):
+def _delete_line(path: Path, index: int) -> None:
+    lines = path.read_text().rstrip("\n").split("\n")
+    del lines[index]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _gravity_rows(work: Path) -> dict[int, dict]:
+    """frame -> its row of ``gravity.parquet`` (column -> value)."""
+    table = pq.read_table(work / "gravity.parquet").to_pylist()
+    return {row["frame"]: row for row in table}
+
+
+def test_a_line_deleted_from_the_oxts_timestamps_is_found_at_its_gap(fresh):
+    """Deleting line 3 shifts no later packet's time: ``fail`` names the file, the line
+    after the gap and the gap; ``skip`` records frame 2 and every other packet keeps its
+    clean row (its true time; only the LiDAR check of frame 3 changes, its scan's motion
+    now interpolated without packet 2)."""
+    raw, work = fresh
+    clean = _gravity_rows(work)
+    stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
+    _delete_line(stamps, 2)
+    one_line_error(cli("gravity", raw, "-w", work, "-q"),
+                   f"{stamps}:3: 1 timestamp line(s) missing (gap of ", "ms after line 2)")
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), f"{stamps}:3:")
+    result = cli("gravity", raw, "-w", work, "-q", "--on-error", "skip")
+    assert result.exit_code == 0, result.output
+    rows = _gravity_rows(work)
+    own = [c for c in clean[0] if not c.startswith("lidar")]
+    assert sorted(rows) == [0, 1, 3] and "timestamp_ns" in own
+    assert all(rows[f][c] == clean[f][c] for f in rows for c in own)
+    skipped = json.loads((work / "gravity.report.json").read_text())["skipped"]
+    assert [(s["path"], s["line"]) for s in skipped] == [(str(stamps), 3)], skipped
+    assert skipped[0]["reason"].startswith("no timestamp line for frame 2: 1 timestamp line(s)")
+    result = cli("depth", raw, "-w", work, "--on-error", "skip", "--workers", "1", "-q")
+    assert result.exit_code == 0, result.output
+    skipped = json.loads((work / "depth/report.json").read_text())["skipped"]
+    assert {s["path"] for s in skipped} == {str(stamps)}, skipped
+
+
+@pytest.mark.parametrize("index", [0, FRAMES - 1])
+def test_an_oxts_timestamps_file_short_without_a_gap_is_refused_under_both_policies(fresh, index):
+    """A line lost at the start or at the end leaves no gap: which one it was cannot be
+    told, so no packet's time can be trusted and even ``skip`` refuses (the drive)."""
     raw, work = fresh
     stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
-    stamps.write_text("\n".join(stamps.read_text().split("\n")[:FRAMES - 1]) + "\n")
-    extra = ["--workers", "1"] if stage == "depth" else [*BUILD, "--mode", "stereo"]
-    result = cli(stage, raw, "-w", work, "--on-error", "skip", *extra)
+    _delete_line(stamps, index)
+    for policy in ("fail", "skip"):
+        for stage in (["gravity"], ["build-shards", *BUILD]):
+            one_line_error(cli(*stage, raw, "-w", work, "-q", "--on-error", policy),
+                           f"{stamps}: ", f"1 timestamp line(s) missing ({FRAMES - 1} lines "
+                           f"for {FRAMES} frames) and no gap")
+
+
+def test_a_dropped_oxts_packet_with_all_its_lines_still_works(fresh):
+    """A real drive's gap: a packet dropped by the logger leaves a 2-period step in the
+    times with as many lines as packets; it is no error and changes no other row."""
+    raw, work = fresh
+    stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
+    lines = stamps.read_text().rstrip("\n").split("\n")
+    ns = read_timestamps(stamps).ns
+    for i in range(2, FRAMES):  # packets 2.. logged one period later: a gap after line 2
+        lines[i] = format_timestamp(int(ns[i]) + 100_000_000)
+    stamps.write_text("\n".join(lines) + "\n")
+    result = cli("gravity", raw, "-w", work, "-q")
     assert result.exit_code == 0, result.output
-    report = work / ("depth/report.json" if stage == "depth" else "shards/manifest.json")
-    skipped = json.loads(report.read_text())["skipped"]
-    assert any(s["path"] == str(stamps) and "no timestamp line" in s["reason"]
-               for s in skipped), skipped
+    rows = _gravity_rows(work)
+    assert sorted(rows) == list(range(FRAMES))
+    assert [rows[f]["timestamp_ns"] for f in range(FRAMES)] == [int(ns[0]), int(ns[1])] + [
+        int(ns[i]) + 100_000_000 for i in range(2, FRAMES)]
+    assert cli("depth", raw, "-w", work, "-q", "--workers", "1").exit_code == 0
+
+
+def _depth_pngs(work: Path) -> dict[str, bytes]:
+    return {p.relative_to(work).as_posix(): p.read_bytes()
+            for p in sorted(work.glob("depth/*/proj_depth/*/*/*.png"))}
+
+
+@pytest.mark.parametrize("name", ["timestamps.txt", "timestamps_start.txt", "timestamps_end.txt"])
+def test_a_line_deleted_from_a_velodyne_timestamps_file_shifts_no_scan(fresh, name):
+    """A middle line deleted: the later scans keep their true times (their depth maps are
+    the clean ones), the scan at the gap falls back with a warning naming the file. The
+    first line deleted: the three files disagree and the stage refuses."""
+    raw, work = fresh
+    assert cli("depth", raw, "-w", work, "-q", "--workers", "1").exit_code == 0
+    clean = _depth_pngs(work)
+    stamps = drive_dir(raw) / "velodyne_points" / name
+    original = stamps.read_text()
+    _delete_line(stamps, 1)
+    result = cli("depth", raw, "-w", work, "--workers", "1", "--force")
+    assert result.exit_code == 0, result.output
+    assert f"{name} (1 scan(s)) without a time" in result.output
+    changed = {k for k, v in _depth_pngs(work).items() if clean[k] != v}
+    assert changed and all(k.endswith("0000000001.png") for k in changed), changed
+    stamps.write_text(original)
+    _delete_line(stamps, 0)
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1", "--force"),
+                   str(stamps), "is not inside its spin")
 
 
 @pytest.mark.parametrize("name", ["timestamps.txt", "timestamps_start.txt"])

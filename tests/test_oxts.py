@@ -90,3 +90,68 @@ def test_miscounted_packets_that_sum_to_the_right_total_are_caught(sample_copy):
     b.write_text(" ".join(tokens_b + ["4"]))
     with pytest.raises(GeoprepError, match=r"0000000020.txt:1: expected 30 fields, found 29"):
         read_oxts(sample_copy / "2011_09_26" / DRIVE)
+
+
+def _stamps(drive):
+    path = drive / "oxts" / "timestamps.txt"
+    return path, path.read_text().rstrip("\n").split("\n")
+
+
+def test_a_deleted_timestamp_line_is_placed_at_its_gap(sample_copy):
+    """Line 78 of the real drive deleted: ``fail`` names the file, the line after the gap
+    and the gap; ``skip`` leaves packet 77 out and every later packet keeps its true time."""
+    drive = sample_copy / "2011_09_26" / DRIVE
+    path, lines = _stamps(drive)
+    truth = read_timestamps(path).ns
+    del lines[77]
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(GeoprepError, match=r"timestamps.txt:78: 1 timestamp line\(s\) missing "
+                                           r"\(gap of 2\d\d ms after line 77\)$"):
+        read_oxts(drive)
+    table = read_oxts(drive, on_error="skip")
+    assert table.frames.tolist() == [f for f in range(154) if f != 77]
+    np.testing.assert_array_equal(table.timestamps_ns, np.delete(truth, 77))
+    assert [(s.line, s.reason.split(":")[0]) for s in table.skipped] == [
+        (78, "no timestamp line for frame 77")]
+    assert list(table.lost) == [77]
+
+
+def test_a_dropped_packet_gap_with_every_line_present_is_no_error(sample_copy):
+    """Real drives drop OXTS packets: the times jump by two periods but the file has a
+    line per packet. Nothing is refused and every time is the file's."""
+    drive = sample_copy / "2011_09_26" / DRIVE
+    path, lines = _stamps(drive)
+    del lines[40]  # packet 40 never logged: later packets renumbered, one file fewer
+    path.write_text("\n".join(lines) + "\n")
+    (drive / "oxts" / "data" / "0000000153.txt").unlink()
+    table = read_oxts(drive)
+    assert len(table) == 153 and table.skipped == ()
+    np.testing.assert_array_equal(table.timestamps_ns, read_timestamps(path).ns)
+
+
+def test_missing_lines_the_gaps_do_not_account_for_are_refused_under_both_policies(sample_copy):
+    """A dropped packet's gap (after line 40) and a line deleted at line 101: one line is
+    missing and two gaps could hold it, so no packet after line 40 has a time to trust."""
+    drive = sample_copy / "2011_09_26" / DRIVE
+    path, lines = _stamps(drive)
+    del lines[40]  # a real gap (packet dropped), files renumbered: 153 packets
+    (drive / "oxts" / "data" / "0000000153.txt").unlink()
+    del lines[100]  # and a line deleted: 152 lines for 153 packets, 2 gaps
+    path.write_text("\n".join(lines) + "\n")
+    for policy in ("fail", "skip"):
+        with pytest.raises(GeoprepError, match=r"timestamps.txt:41: 1 timestamp line\(s\) "
+                                               r"missing \(152 lines for 153 frames\), but the "
+                                               r"gaps .* hold 2 .*no frame's time can be trusted"):
+            read_oxts(drive, on_error=policy)
+
+
+@pytest.mark.parametrize("index", [0, 153])
+def test_a_line_lost_at_either_end_is_refused_under_both_policies(sample_copy, index):
+    drive = sample_copy / "2011_09_26" / DRIVE
+    path, lines = _stamps(drive)
+    del lines[index]
+    path.write_text("\n".join(lines) + "\n")
+    for policy in ("fail", "skip"):
+        with pytest.raises(GeoprepError, match=r"timestamps.txt: 1 timestamp line\(s\) missing "
+                                               r"\(153 lines for 154 frames\) and no gap"):
+            read_oxts(drive, on_error=policy)

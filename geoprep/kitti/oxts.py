@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from geoprep.errors import GeoprepError, OnError, Skipped
+from geoprep.errors import GeoprepError, OnError, Policy, Skipped
 from geoprep.kitti.files import list_frame_files, read_files
-from geoprep.kitti.timestamps import MISSING, read_timestamps
+from geoprep.kitti.timestamps import MISSING, align_lines, read_timestamps
 from geoprep.schemas import load_schema
 
 OXTS_FIELDS: tuple[str, ...] = tuple(f["name"] for f in load_schema("kitti_oxts")["fields"])
@@ -121,59 +121,68 @@ def parse_packets(contents: list[bytes], paths: list[str]) -> np.ndarray:
 def read_oxts(drive_dir: str | Path, on_error: OnError = "fail") -> OxtsTable:
     """Read every OXTS packet of a drive with its timestamp.
 
+    Line ``f`` of ``oxts/timestamps.txt`` holds the time of packet ``f``. A file with
+    fewer lines than packets is laid on them by :func:`align_lines`: lines missing at
+    gaps in the times are a bad timestamp of those packets (the later packets keep
+    their true times); a short file whose missing lines cannot be placed is refused
+    under either policy, since no packet's time could be trusted.
+
     Args:
         drive_dir: a KITTI drive folder (holding ``oxts/``).
         on_error: ``fail`` raises on the first bad packet or timestamp; ``skip`` leaves
             it out and records it in :attr:`OxtsTable.skipped`.
 
     Raises:
-        GeoprepError: no OXTS data, or (``fail``) a bad packet or timestamp.
+        GeoprepError: no OXTS data, a short timestamps file that cannot be aligned, or
+            (``fail``) a bad packet or timestamp.
     """
     drive_dir = Path(drive_dir)
     folder = drive_dir / "oxts" / "data"
     frames, names = list_frame_files(folder, ".txt")
     if not names:
         raise GeoprepError("drive has no OXTS packets (oxts/data/*.txt missing or empty)", folder)
-    stamps = read_timestamps(drive_dir / "oxts" / "timestamps.txt")
+    stamps_path = drive_dir / "oxts" / "timestamps.txt"
+    stamps = align_lines(read_timestamps(stamps_path), int(frames[-1]) + 1)
+    if not stamps.located:
+        raise stamps.error
+    policy = Policy(on_error)
+    lost: dict[int, Skipped] = {}
     contents = read_files(folder, names)
     paths = [f"{folder}/{name}" for name in names]
     try:
         values = parse_packets(contents, paths)
         keep = np.ones(len(paths), dtype=bool)
-        bad: dict[int, Skipped] = {}
     except GeoprepError:
-        if on_error == "fail":
-            raise
-        values, keep, bad = _parse_skipping(contents, paths)
-    lost = {int(frames[i]): record for i, record in bad.items()}
+        values, keep = _parse_skipping(contents, paths, frames, policy, lost)
 
-    in_range = frames < len(stamps)
-    ts = np.full(frames.size, MISSING, dtype=np.int64)
-    ts[in_range] = stamps.ns[frames[in_range]]
+    ts = stamps.ns[frames]
+    untimed = set(stamps.missing.tolist())
     for i in np.flatnonzero(keep & (ts == MISSING)):
-        reason = ("blank timestamp" if in_range[i]
-                  else f"no timestamp line (file has {len(stamps)} lines)")
-        error = GeoprepError(f"{reason} for frame {frames[i]}", stamps.path,
-                             int(frames[i]) + 1 if in_range[i] else None)
-        if on_error == "fail":
-            raise error
+        frame = int(frames[i])
+        if frame in untimed:
+            policy.reject(stamps.error, skip_reason=f"no timestamp line for frame {frame}: "
+                                                    f"{stamps.error.reason}")
+        else:
+            policy.reject(GeoprepError(f"blank timestamp for frame {frame}", stamps_path,
+                                       int(stamps.line_of[frame])))
         keep[i] = False
-        lost[int(frames[i])] = Skipped.from_error(error)
+        lost[frame] = policy.skipped[-1]
     return OxtsTable(drive_dir=drive_dir, frames=frames[keep], values=values[keep],
                      timestamps_ns=ts[keep], skipped=tuple(lost[f] for f in sorted(lost)),
                      lost=lost)
 
 
-def _parse_skipping(contents: list[bytes], paths: list[str]
-                    ) -> tuple[np.ndarray, np.ndarray, dict[int, Skipped]]:
-    """Values, kept mask and index -> skip record of each bad packet."""
+def _parse_skipping(contents: list[bytes], paths: list[str], frames: np.ndarray,
+                    policy: Policy, lost: dict[int, Skipped]) -> tuple[np.ndarray, np.ndarray]:
+    """Values and kept mask of every packet, each bad one rejected by ``policy`` (the
+    first raises under ``fail``) and its record put in ``lost`` under its frame."""
     values = np.full((len(paths), N_FIELDS), np.nan)
     keep = np.zeros(len(paths), dtype=bool)
-    skipped = {}
     for i, (content, path) in enumerate(zip(contents, paths)):
         try:
             values[i] = _check_packet(content, path)
             keep[i] = True
         except GeoprepError as error:
-            skipped[i] = Skipped.from_error(error)
-    return values, keep, skipped
+            policy.reject(error)
+            lost[int(frames[i])] = policy.skipped[-1]
+    return values, keep

@@ -8,58 +8,101 @@ from pathlib import Path
 
 import numpy as np
 
-from geoprep.errors import OnError, Skipped
+from geoprep.errors import GeoprepError, OnError, Skipped
 from geoprep.geometry.scan_depth import NOMINAL_SPIN_PERIOD, ScanMotion
 from geoprep.kitti.calib import Calibration
 from geoprep.kitti.discovery import DriveRef
 from geoprep.kitti.oxts import OxtsTable, read_oxts
-from geoprep.kitti.timestamps import MISSING, read_timestamps
-
-
-def _timestamps_or_empty(path: Path) -> np.ndarray:
-    """(F,) ns of an optional Velodyne timestamps file; none if the file is absent.
-
-    Raises:
-        GeoprepError: the file exists but is malformed (never silently uncompensated).
-    """
-    if not path.exists():
-        return np.zeros(0, dtype=np.int64)
-    return read_timestamps(path).ns
-
-
-def spin_periods(drive: DriveRef) -> np.ndarray:
-    """(F,) seconds per spin from ``timestamps_end - timestamps_start`` (NaN where unknown)."""
-    folder = drive.path / "velodyne_points"
-    start = _timestamps_or_empty(folder / "timestamps_start.txt")
-    end = _timestamps_or_empty(folder / "timestamps_end.txt")
-    n = min(start.size, end.size)
-    valid = (start[:n] != MISSING) & (end[:n] != MISSING)
-    return np.where(valid, (end[:n] - start[:n]) / 1e9, np.nan)
+from geoprep.kitti.timestamps import MISSING, Alignment, align_lines, read_timestamps
 
 
 VELODYNE_TIMESTAMPS = ("timestamps.txt", "timestamps_start.txt", "timestamps_end.txt")
 
 
-def _uncovered_warning(drive: DriveRef) -> str | None:
-    """A warning naming each present Velodyne timestamps file that leaves scans without a
-    time (a blank line, or the file ends before them): those scans fall back to the
-    packet time or the median spin period, which is said, not silent."""
-    scans = drive.frames("velodyne_points")
+def velodyne_times(drive: DriveRef) -> dict[str, Alignment]:
+    """Each present Velodyne timestamps file (name -> its lines laid on the scans by
+    :func:`align_lines`: lines missing at gaps in the times leave those scans without a
+    time, the later scans keep theirs), checked against the others by :func:`check_spins`.
+
+    Raises:
+        GeoprepError: a present file is malformed (never silently uncompensated), its
+            missing lines cannot be placed, or the files disagree.
+    """
     folder = drive.path / "velodyne_points"
+    scans = drive.frames("velodyne_points")
+    count = int(scans[-1]) + 1 if scans.size else 0
+    times = {name: align_lines(read_timestamps(folder / name), count)
+             for name in VELODYNE_TIMESTAMPS if (folder / name).exists()}
+    check_spins(folder, {name: a.ns for name, a in times.items()})
+    return times
+
+
+def check_spins(folder: Path, ns: dict[str, np.ndarray]) -> None:
+    """Refuse trigger, start and end times that disagree: each scan's trigger must lie
+    inside its spin, less than one spin period (the median trigger step) from its start
+    and its end. A line lost at the start of one file moves all its times by one spin,
+    which no file shows alone.
+
+    Args:
+        folder: the ``velodyne_points`` folder. ns: file name -> (F,) int64 ns per scan
+            (``MISSING`` unknown); the check runs where all three files are present.
+
+    Raises:
+        GeoprepError: naming the three files and the line of the first scan outside.
+    """
+    if not all(name in ns for name in VELODYNE_TIMESTAMPS):
+        return
+    n = min(v.size for v in ns.values())
+    trig, start, end = (ns[name][:n] for name in VELODYNE_TIMESTAMPS)
+    lines = np.flatnonzero(trig != MISSING)
+    if lines.size < 2:
+        return
+    period = float(np.median(np.diff(trig[lines]) / np.diff(lines)))
+    known = (trig != MISSING) & (start != MISSING) & (end != MISSING)
+    inside = (start < trig) & (trig < end) & (trig - start < period) & (end - trig < period)
+    bad = np.flatnonzero(known & ~inside)
+    if bad.size:
+        frame = int(bad[0])
+        names = [str(folder / name) for name in VELODYNE_TIMESTAMPS[1:]]
+        raise GeoprepError(f"the trigger time of scan {frame} is not inside its spin "
+                           f"({names[0]} .. {names[1]}, line {frame + 1}; spin period "
+                           f"{period / 1e6:.1f} ms): the files disagree (a line lost at the "
+                           "start of one of them?)", folder / VELODYNE_TIMESTAMPS[0], frame + 1)
+
+
+def spin_periods(drive: DriveRef, times: dict[str, Alignment] | None = None) -> np.ndarray:
+    """(F,) seconds per spin from ``timestamps_end - timestamps_start`` (NaN where unknown).
+
+    Args:
+        times: :func:`velodyne_times` of ``drive`` if already read.
+    """
+    times = velodyne_times(drive) if times is None else times
+    empty = np.zeros(0, dtype=np.int64)
+    start, end = (times[name].ns if name in times else empty
+                  for name in VELODYNE_TIMESTAMPS[1:])
+    n = min(start.size, end.size)
+    valid = (start[:n] != MISSING) & (end[:n] != MISSING)
+    return np.where(valid, (end[:n] - start[:n]) / 1e9, np.nan)
+
+
+def _uncovered_warning(drive: DriveRef, times: dict[str, Alignment]) -> str | None:
+    """A warning naming each present Velodyne timestamps file that leaves scans without a
+    time (a blank or missing line, or the file ends before them): those scans fall back
+    to the packet time or the median spin period, which is said, not silent."""
+    scans = drive.frames("velodyne_points")
     gaps = []
-    for name in VELODYNE_TIMESTAMPS:
-        if not scans.size or not (folder / name).exists():
+    for name, aligned in times.items():
+        if not scans.size:
             continue
-        ns = _timestamps_or_empty(folder / name)
-        inside = scans < ns.size
-        count = int((~inside).sum() + (ns[scans[inside]] == MISSING).sum())
+        inside = scans < aligned.ns.size
+        count = int((~inside).sum() + (aligned.ns[scans[inside]] == MISSING).sum())
         if count:
             gaps.append(f"{name} ({count} scan(s))")
     if not gaps:
         return None
-    return (f"{drive.name}: velodyne_points/ {', '.join(gaps)} without a time (blank line or "
-            "past the file's end): compensated with the OXTS packet time and the median "
-            "spin period")
+    return (f"{drive.name}: velodyne_points/ {', '.join(gaps)} without a time (blank line, "
+            "line missing at a gap in the times, or past the file's end): compensated with "
+            "the OXTS packet time and the median spin period")
 
 
 @dataclass
@@ -81,11 +124,11 @@ class DriveMotion:
     @classmethod
     def of(cls, drive: DriveRef, oxts: OxtsTable) -> DriveMotion:
         """From packets already read and the drive's Velodyne timestamp files."""
-        folder = drive.path / "velodyne_points"
-        lost = oxts.lost
-        triggers = _timestamps_or_empty(folder / "timestamps.txt")
-        return cls(oxts=oxts, periods=spin_periods(drive), triggers_ns=triggers,
-                   lost_frames=lost, warning=_uncovered_warning(drive))
+        times = velodyne_times(drive)
+        triggers = (times["timestamps.txt"].ns if "timestamps.txt" in times
+                    else np.zeros(0, dtype=np.int64))
+        return cls(oxts=oxts, periods=spin_periods(drive, times), triggers_ns=triggers,
+                   lost_frames=oxts.lost, warning=_uncovered_warning(drive, times))
 
     def motion(self, frame: int, calib: Calibration, at_packet_time: bool = False
                ) -> ScanMotion | None:

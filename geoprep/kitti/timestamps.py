@@ -134,3 +134,85 @@ def format_timestamp(ns: int) -> str:
     text = str(np.datetime64(int(ns), "ns"))
     day, clock = text.split("T")
     return f"{day} {clock}"
+
+
+GAP_FACTOR = 1.5
+"""A step of at least this many periods between two timestamp lines is a gap."""
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """A timestamps file laid against its sensor's frames (line ``f`` holds frame ``f``).
+
+    Attributes:
+        ns: (max(count, L),) int64 ns per frame; ``MISSING`` where no time is known.
+        line_of: (max(count, L),) int64 1-based line of each frame's time (0: missing).
+        missing: (M,) int64 frames whose line is missing at a gap in the times.
+        error: why lines are missing, naming the file (and the line after the first
+            gap); None when the file has a line for every frame.
+        located: whether the missing lines were placed at gaps (False: the file is
+            short with no gap to place them, so ``ns`` is the file as read).
+    """
+
+    ns: np.ndarray
+    line_of: np.ndarray
+    missing: np.ndarray
+    error: GeoprepError | None
+    located: bool
+
+
+def align_lines(stamps: Timestamps, count: int) -> Alignment:
+    """Place the lines of ``stamps`` on ``count`` frames when the file is short.
+
+    The rule: a file with L >= ``count`` lines is taken as it is (a dropped packet leaves
+    a gap in the times with as many lines as packets). A shorter file lost lines; they
+    are located at the gaps of >= ``GAP_FACTOR`` periods (the lower median step between
+    non-blank lines), each holding round(step / period) - 1 missing lines. If the gaps
+    hold exactly ``count - L`` lines, the alignment is unambiguous: every line after a
+    gap moves to its true frame and ``missing`` lists the frames at the gaps. With no
+    gap, lines lost at the start or the end cannot be told apart (``located`` False).
+
+    Raises:
+        GeoprepError: the gaps hold another number of lines than are missing: no
+            frame's time can be trusted (names the file and the line after the first gap).
+    """
+    lines = stamps.ns.size
+    short = count - lines
+    none = np.zeros(0, dtype=np.int64)
+    as_read = np.arange(1, lines + 1)
+    if short <= 0:
+        return Alignment(stamps.ns, as_read, none, None, True)
+    valid = np.flatnonzero(stamps.ns != MISSING)
+    steps = np.diff(stamps.ns[valid]).astype(np.float64)
+    spans = np.diff(valid)
+    extra = np.zeros(steps.size, dtype=np.int64)
+    period = 0.0
+    if steps.size >= 2:
+        rates = np.sort(steps / spans)
+        period = float(rates[(rates.size - 1) // 2])
+        extra = np.floor(steps / period - spans + (2 - GAP_FACTOR)).clip(0).astype(np.int64)
+    gaps = np.flatnonzero(extra)
+    summary = f"{short} timestamp line(s) missing ({lines} lines for {count} frames)"
+    if not gaps.size:
+        return Alignment(stamps.ns, as_read, none, GeoprepError(
+            f"{summary} and no gap in the times to place them: lines lost at the start "
+            "cannot be told from lines lost at the end", stamps.path), located=False)
+    first = int(gaps[0])
+    after = int(valid[first]) + 1  # 1-based line before the first gap
+    where = f"gap of {steps[first] / 1e6:.0f} ms after line {after}" + (
+        f", and {gaps.size - 1} more gap(s)" if gaps.size > 1 else "")
+    if int(extra.sum()) != short:
+        raise GeoprepError(
+            f"{summary}, but the gaps of >= {GAP_FACTOR}x the period ({period / 1e6:.0f} ms) "
+            f"hold {int(extra.sum())} ({where}): no frame's time can be trusted",
+            stamps.path, int(valid[first + 1]) + 1)
+    shift = np.zeros(lines, dtype=np.int64)
+    shift[valid[gaps + 1]] = extra[gaps]
+    frame_of_line = np.arange(lines) + np.cumsum(shift)
+    ns = np.full(count, MISSING, dtype=np.int64)
+    ns[frame_of_line] = stamps.ns
+    line_of = np.zeros(count, dtype=np.int64)
+    line_of[frame_of_line] = as_read
+    error = GeoprepError(f"{short} timestamp line(s) missing ({where})", stamps.path,
+                         int(valid[first + 1]) + 1)
+    return Alignment(ns, line_of, np.flatnonzero(line_of == 0), error, True)
