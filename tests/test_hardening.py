@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -566,3 +567,146 @@ def test_an_interrupted_publish_is_recovered(built):
     folder.rename(old)  # as if killed between the fallback's two renames
     assert build(raw, work).exit_code == 0
     assert not old.exists() and cli("verify", folder).exit_code == 0
+
+
+# issue 14 (b): what the fault suite found in train and evaluate -------------------------
+
+TINY_TRAIN = ["--height", "64", "--width", "64", "--batch-size", "2", "--max-steps", "1",
+              "--keep-checkpoints", "0", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, source):
+    """(shards, run folder) of one clean training step, shared (tests mutate copies)."""
+    root = tmp_path_factory.mktemp("trained")
+    raw, work = source
+    shutil.copytree(work, root / "work")
+    assert build(raw, root / "work").exit_code == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    result = cli("train", root / "work" / "shards", *TINY_TRAIN, "--workers", "0",
+                 "--out", root / "run")
+    torch.set_num_threads(threads)
+    assert result.exit_code == 0, result.output
+    return root / "work" / "shards", root / "run"
+
+
+def _copy_run(trained, tmp_path) -> tuple[Path, Path]:
+    shards, run = trained
+    shutil.copytree(run, tmp_path / "run")
+    return shards, tmp_path / "run"
+
+
+@pytest.mark.parametrize("workers", ["0", "1"])
+def test_a_corrupt_image_in_a_shard_is_one_line_naming_the_shard(trained, tmp_path, capfd,
+                                                                 workers):
+    """A flipped byte in a PNG inside a shard: the error names the shard and the record,
+    libpng prints nothing (the CRCs are checked first), and a DataLoader worker's error
+    is not printed with the worker's traceback."""
+    shards, _ = trained
+    shutil.copytree(shards, tmp_path / "shards")
+    shard = sorted((tmp_path / "shards").glob("train/*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[8423] ^= 5  # inside the first record's left image
+    shard.write_bytes(bytes(data))
+    capfd.readouterr()
+    result = cli("train", tmp_path / "shards", *TINY_TRAIN, "--workers", workers,
+                 "--out", tmp_path / "run")
+    one_line_error(result, f"{shard}: ", "frame 1 side l: PNG corrupt: CRC mismatch")
+    assert capfd.readouterr().err == ""
+
+
+def test_a_shard_string_that_is_not_utf8_is_one_line_naming_the_shard(trained, tmp_path):
+    """A flipped byte in a record's drive name used to end in a UnicodeDecodeError
+    traceback from pyarrow."""
+    shards, _ = trained
+    shutil.copytree(shards, tmp_path / "shards")
+    shard = sorted((tmp_path / "shards").glob("train/*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[data.index(b"2011_01_01_drive") + 12] ^= 0xE5  # 'r' -> 0x97: not UTF-8
+    shard.write_bytes(bytes(data))
+    one_line_error(cli("train", tmp_path / "shards", *TINY_TRAIN, "--workers", "0",
+                       "--out", tmp_path / "run"), str(shard), "cannot read records")
+
+
+def test_a_flipped_byte_in_a_checkpoint_is_refused_not_loaded(trained, tmp_path):
+    """torch's reader checks no CRC: a flipped weight byte used to resume and evaluate
+    silently with another weight."""
+    shards, run = _copy_run(trained, tmp_path)
+    last = run / "checkpoints" / "last.pt"
+    data = bytearray(last.read_bytes())
+    data[49991] ^= 66  # inside a weight tensor
+    last.write_bytes(bytes(data))
+    one_line_error(cli("evaluate", run, shards, "--split", "train", "--pictures", "0", "-q"),
+                   str(last), "fails its CRC")
+    one_line_error(cli("train", shards, *TINY_TRAIN[:6], "--max-steps", "2", "--quiet",
+                       "--resume", "--out", run), str(last), "fails its CRC")
+
+
+def _rewrite(last: Path, edit) -> None:
+    state = torch.load(last, weights_only=True)
+    edit(state)
+    torch.save(state, last)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s.update(config=s["config"][:40]), "checkpoint's config is not JSON"),
+    (lambda s: s.update(config="[1, 2]"), "checkpoint's config is a JSON list, not an object"),
+    (lambda s: s.update(config=json.dumps({k: v for k, v in json.loads(s["config"]).items()
+                                           if k != "width"})),
+     "checkpoint's config lacks width (the network's shape and input)"),
+    (lambda s: s.update(config=s["config"].replace('"width": 64', '"width": "x"')),
+     "config field 'width' must be an integer, got 'x'"),
+    (lambda s: s.update(config=s["config"].replace('"height": 64', '"height": -1')),
+     "config field 'height' must be positive"),
+    (lambda s: s.update(config=s["config"].replace('"max_disp": 0.3', '"max_disp": 1e308')),
+     "min_disp < max_disp <= 1"),
+    (lambda s: s.update(config=s["config"].replace('"mode": "stereo"', '"mode": "x"')),
+     "config field 'mode' must be one of stereo, mono"),
+    (lambda s: s["model"].update({k: v.half() for k, v in list(s["model"].items())[:1]}),
+     "is torch.float16, the network's is torch.float32"),
+    (lambda s: s["model"].update(extra=torch.zeros(2)), "checkpoint does not fit the network"),
+    (lambda s: s.update(epoch=-1), "checkpoint's 'epoch' must be an integer >= 0, got -1"),
+    (lambda s: s.update(rng="x"), "checkpoint's rng, config or optimizer entry"),
+])
+def test_a_damaged_checkpoint_is_one_line_for_evaluate_and_resume(trained, tmp_path, edit,
+                                                                  message):
+    """Each used to be a traceback (JSONDecodeError, TypeError, cv2 or torch errors) or a
+    silent cast (float16 weights loaded into float32)."""
+    shards, run = _copy_run(trained, tmp_path)
+    last = run / "checkpoints" / "last.pt"
+    _rewrite(last, edit)
+    one_line_error(cli("evaluate", run, shards, "--split", "train", "--pictures", "0", "-q"),
+                   str(last), message)
+    one_line_error(cli("train", shards, *TINY_TRAIN[:6], "--max-steps", "2", "--quiet",
+                       "--resume", "--out", run), str(last))
+
+
+def test_empty_predictions_and_ground_truth_files_are_one_line(tmp_path):
+    """np.load raises EOFError on an empty file, which click turned into "Aborted!"."""
+    from geoprep.io.eval_npz import write_eval_npz
+    line = "2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"
+    (tmp_path / "split.txt").write_text(line + "\n")
+    np.save(tmp_path / "p.npy", np.full((1, 8, 16), 0.1, np.float32))
+    write_eval_npz(tmp_path / "gt.npz", [line], [np.full((8, 16), 5.0, np.float32)])
+    for empty in ("p.npy", "gt.npz"):
+        (tmp_path / empty).rename(tmp_path / f"{empty}.good")
+        (tmp_path / empty).write_bytes(b"")
+        result = cli("evaluate", "--predictions", tmp_path / "p.npy", "--ground-truth",
+                     tmp_path / "gt.npz", "--split-file", tmp_path / "split.txt", "--crop",
+                     "none", "-q", "--out", tmp_path / "e.json")
+        one_line_error(result, str(tmp_path / empty))
+        (tmp_path / f"{empty}.good").replace(tmp_path / empty)
+
+
+def test_a_corrupt_ground_truth_png_is_named_with_no_libpng_noise(tmp_path, capfd):
+    from geoprep.io.depth_png import encode_depth_png, read_depth_png
+    path = tmp_path / "0000000069.png"
+    data = bytearray(encode_depth_png(np.full((8, 16), 5.0)))
+    data[45] ^= 1  # inside IDAT's data
+    path.write_bytes(bytes(data))
+    capfd.readouterr()
+    with pytest.raises(GeoprepError, match=re.escape(f"{path}: PNG corrupt: CRC mismatch in "
+                                                      "chunk b'IDAT'")):
+        read_depth_png(path)
+    assert capfd.readouterr().err == ""

@@ -94,6 +94,16 @@ def show_progress(quiet: bool) -> bool:
     return not quiet and sys.stderr.isatty()
 
 
+def one_line(error: GeoprepError) -> str:
+    """``str(error)``; for an error re-raised by torch's DataLoader from a worker process
+    (its text is the worker's traceback, ending in the error itself), that last line."""
+    text = str(error)
+    if "\nOriginal Traceback" not in text:
+        return text
+    last = text.rstrip().splitlines()[-1]
+    return last.removeprefix(f"{GeoprepError.__module__}.{GeoprepError.__qualname__}: ")
+
+
 def handles_errors(command: F) -> F:
     """Print a GeoprepError, or a storage failure (disk full, quota, read-only), as one
     line on stderr and exit with status 1."""
@@ -102,7 +112,7 @@ def handles_errors(command: F) -> F:
         try:
             return command(*args, **kwargs)
         except GeoprepError as error:
-            typer.echo(f"error: {error}", err=True)
+            typer.echo(f"error: {one_line(error)}", err=True)
             raise typer.Exit(1) from None
         except OSError as exc:
             code = storage_errno(exc)

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
+from geoprep.io.png_check import check_png
 
 SCALE = 256.0
 MAX_DEPTH = 65535 / SCALE
@@ -33,11 +34,17 @@ def read_depth_units(path: str | Path) -> np.ndarray:
     """(H, W) uint16 KITTI units (depth * 256, 0 = no measurement) of a depth PNG.
 
     Raises:
-        GeoprepError: missing, unreadable, or not a 16-bit single-channel PNG.
+        GeoprepError: missing, unreadable, corrupt (structure and CRCs are checked before
+            decoding, so that libpng prints nothing), or not a 16-bit single-channel PNG.
     """
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise GeoprepError(f"depth PNG missing or unreadable ({exc.strerror})", path) from None
+    check_png(data, path)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise GeoprepError("depth PNG missing or unreadable", path)
+        raise GeoprepError("depth PNG not decodable", path)
     if image.dtype != np.uint16 or image.ndim != 2:
         raise GeoprepError(f"not a KITTI depth PNG (uint16, one channel): got {image.dtype} "
                            f"with shape {image.shape}", path)

@@ -11,6 +11,7 @@ monodepth2's ``gt_depths.npz``.
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 from zipfile import BadZipFile
 
@@ -76,7 +77,7 @@ def read_eval_npz(path: Path) -> tuple[list[str] | None, list[np.ndarray]]:
         if "allow_pickle" in str(exc):
             raise GeoprepError(f"this is {MONODEPTH2_PICKLED}", path) from None
         raise GeoprepError(f"not a ground-truth npz ({exc})", path) from None
-    except (BadZipFile, OSError) as exc:
-        raise GeoprepError(f"not an npz file ({exc})", path) from None
+    except (BadZipFile, OSError, EOFError, zlib.error) as exc:  # EOFError: an empty file
+        raise GeoprepError(f"not an npz file ({exc or 'empty'})", path) from None
     raise GeoprepError("neither geoprep's ground truth (key 'samples') nor monodepth2's (key "
                        f"'data'): keys {sorted(keys)}", path)

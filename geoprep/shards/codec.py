@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
-from geoprep.io.png_check import read_png_checked
+from geoprep.io.png_check import check_png, read_png_checked
 from geoprep.shards.schema import Codec
 
 JPEG_QUALITY = 95
@@ -96,7 +96,8 @@ def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
     view, which would cost a copy).
 
     Raises:
-        GeoprepError: undecodable bytes, or a decoded size other than ``size``.
+        GeoprepError: undecodable bytes (a PNG's structure and CRCs are checked first, so
+            that libpng prints nothing), or a decoded size other than ``size``.
     """
     width, height = size
     if codec == "raw":
@@ -105,6 +106,8 @@ def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
                                where)
         rgb = np.frombuffer(data, np.uint8).reshape(height, width, 3)
         return rgb if resize_to is None else resize_image(rgb, resize_to)
+    if codec == "png":
+        check_png(data, where)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise GeoprepError(f"{codec} image not decodable", where)
@@ -115,7 +118,9 @@ def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
 
 
 def decode_mask(data: bytes, size: tuple[int, int], where: str | Path = "") -> np.ndarray:
-    """(H, W) uint8 category ids from stored mask PNG bytes of ``size`` (W, H)."""
+    """(H, W) uint8 category ids from stored mask PNG bytes of ``size`` (W, H) (structure
+    and CRCs checked first)."""
+    check_png(data, where)
     mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if mask is None or mask.ndim != 2 or mask.shape != (size[1], size[0]):
         raise GeoprepError(f"mask not decodable as {size[0]}x{size[1]} single-channel PNG",

@@ -16,6 +16,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import torch.distributed as dist
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
@@ -48,10 +49,10 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     return (rank if rank is not None else (dist.get_rank() if active else 0)), world
 
 
-def _in_order(records: Iterator[dict[str, Any]], order: np.ndarray) -> Iterator[dict[str, Any]]:
+def _in_order(records: Iterator[Any], order: np.ndarray) -> Iterator[Any]:
     """The records of a sequential stream in ``order`` (positions in the stream), holding
     only those read but not yet emitted (fewer than the shuffle buffer)."""
-    pending: dict[int, dict[str, Any]] = {}
+    pending: dict[int, Any] = {}
     read = 0
     for position in order:
         while position not in pending:
@@ -152,10 +153,17 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _records(self, runs: list[Segment]) -> Iterator[dict[str, Any]]:
+    def _records(self, runs: list[Segment]) -> Iterator[tuple[str, dict[str, Any]]]:
+        """(shard URI, record) of each record of ``runs``, in stream order."""
         for run in runs:
             with ShardReader(self.shards[run.shard]) as reader:
-                yield from reader.iter_records(run.start, run.stop)
+                try:
+                    for record in reader.iter_records(run.start, run.stop):
+                        yield reader.shard.uri, record
+                except (UnicodeDecodeError, pa.ArrowException) as exc:  # a damaged shard
+                    raise GeoprepError(f"cannot read records {run.start}:{run.stop}: "
+                                       f"{' '.join(str(exc).split())[:200]}",
+                                       reader.shard.uri) from None
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
@@ -172,9 +180,12 @@ class ShardDataset(IterableDataset):
         records = itertools.islice(_in_order(self._records(runs), order), delivered[worker],
                                    min(len(order), batches * self.batch_size))
         batch: list[dict[str, Any]] = []
-        for record in records:
-            batch.append(decode_sample(record, self.codec, self.views, self.depth,
-                                       self.resize_to))
+        for uri, record in records:
+            try:
+                batch.append(decode_sample(record, self.codec, self.views, self.depth,
+                                           self.resize_to))
+            except GeoprepError as error:  # name the shard, then the record in it
+                raise GeoprepError(f"{error.path}: {error.reason}", uri) from None
             if len(batch) == self.batch_size:
                 yield collate(batch)
                 batch = []

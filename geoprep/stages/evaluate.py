@@ -22,7 +22,7 @@ from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.shards.source import filesystem, read_manifest_at, shards_category_map
-from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_checkpoint
+from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_checkpoint, load_weights
 from geoprep.train.figures import qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
 from geoprep.train.model import DepthNet
@@ -52,12 +52,9 @@ def checkpoint_of(target: Path) -> Path:
 def load_model(checkpoint: Path, device: torch.device) -> tuple[DepthNet, TrainConfig]:
     """The trained network (eval mode) and its run's config."""
     state = load_checkpoint(checkpoint, map_location=device)
-    config = TrainConfig.from_json(state["config"])
+    config = TrainConfig.of_checkpoint(state, checkpoint)
     model = DepthNet(outputs=2 if config.mode == "stereo" else 1, min_disp=config.min_disp, max_disp=config.max_disp)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        raise GeoprepError(f"checkpoint does not fit the network: {str(exc).splitlines()[0]}", checkpoint) from exc
+    load_weights(model, state["model"], checkpoint)
     return model.to(device).eval(), config
 
 

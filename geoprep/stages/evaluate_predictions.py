@@ -58,8 +58,8 @@ def load_predictions(path: Path) -> np.ndarray:
         reason = ("holds pickled objects, which geoprep never loads; save a numeric array "
                   "with np.save") if "allow_pickle" in str(exc) else f"not an .npy array ({exc})"
         raise GeoprepError(reason, path) from None
-    except OSError as exc:
-        raise GeoprepError(f"not an .npy array ({exc})", path) from None
+    except (OSError, EOFError) as exc:  # EOFError: an empty file
+        raise GeoprepError(f"not an .npy array ({exc or 'empty'})", path) from None
     if not isinstance(preds, np.ndarray) or preds.dtype.kind not in "fiu":
         raise GeoprepError("expected a numeric .npy array of predictions", path)
     if preds.ndim == 4 and preds.shape[1] == 1:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -46,17 +47,37 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         torch.save(state, tmp)
 
 
+def check_archive(path: Path) -> None:
+    """Check the CRC-32 of every member of a torch checkpoint (a zip archive): torch's
+    own reader does not, so a flipped byte in a weight would load silently.
+
+    Raises:
+        GeoprepError: naming ``path``: not a zip archive, or a member that fails its CRC.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except Exception as exc:  # zipfile raises BadZipFile, OSError, EOFError, zlib errors...
+        first = (str(exc).splitlines() or ["empty or truncated file"])[0][:200]
+        raise GeoprepError(f"not a loadable state-dict checkpoint ({type(exc).__name__}: "
+                           f"{first})", path) from None
+    if bad is not None:
+        raise GeoprepError(f"checkpoint corrupt: member {bad!r} fails its CRC", path)
+
+
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read and check a checkpoint.
 
     Raises:
-        GeoprepError: missing, empty, not a torch file, not loadable as weights only
-            (pickled objects), not a dict, lacking REQUIRED keys / the format tag, or
-            with non-finite weights.
+        GeoprepError: missing, empty, not a torch zip file or one whose CRCs fail
+            (:func:`check_archive`), not loadable as weights only (pickled objects), not
+            a dict, lacking REQUIRED keys / the format tag, with non-finite weights, or
+            entries of the wrong type.
     """
     path = Path(path)
     if not path.is_file():
         raise GeoprepError("checkpoint not found", path)
+    check_archive(path)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises pickle, zip and runtime errors alike
@@ -76,4 +97,33 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     if bad is not None:
         raise GeoprepError(f"checkpoint's weight {bad!r} holds NaN or inf (the run diverged: "
                            "resume from an earlier checkpoint or lower the learning rate)", path)
+    wrong = next((k for k in ("epoch", "batch", "step") if type(state[k]) is not int
+                  or state[k] < 0), None)
+    if wrong is not None:
+        raise GeoprepError(f"checkpoint's {wrong!r} must be an integer >= 0, got "
+                           f"{state[wrong]!r:.40}", path)
+    if not isinstance(state["rng"], torch.Tensor) or state["rng"].dtype != torch.uint8 \
+            or not isinstance(state["config"], str) or not isinstance(state["optimizer"], dict):
+        raise GeoprepError("checkpoint's rng, config or optimizer entry is not what a geoprep "
+                           "run writes (a uint8 tensor, a JSON string, a state dict)", path)
     return state
+
+
+def load_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], path: Path) -> None:
+    """Load a checkpoint's ``model`` state dict into ``model``, refusing any difference of
+    names, shapes or dtypes (``load_state_dict`` would cast another dtype silently).
+
+    Raises:
+        GeoprepError: naming ``path`` and the first weight that does not fit.
+    """
+    expected = model.state_dict()
+    cast = next((k for k, v in weights.items() if k in expected and v.dtype != expected[k].dtype),
+                None)
+    if cast is not None:
+        raise GeoprepError(f"checkpoint's weight {cast!r} is {weights[cast].dtype}, the network's "
+                           f"is {expected[cast].dtype}", path)
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as exc:
+        raise GeoprepError(f"checkpoint does not fit the network: "
+                           f"{' '.join(str(exc).split())[:200]}", path) from None

@@ -29,8 +29,9 @@ from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
 from geoprep.train.batch import check_batch, to_device
-from geoprep.train.checkpoint import (last_checkpoint, load_checkpoint, prune_epoch_checkpoints,
-                                      save_checkpoint)
+from geoprep.train.checkpoint import (last_checkpoint, load_checkpoint, load_weights,
+                                      prune_epoch_checkpoints, save_checkpoint)
+from geoprep.train.config_check import check_config_values
 from geoprep.train.distributed import autocast, barrier, grad_scaler, mean_over_ranks, placement, wrap
 from geoprep.train.figures import loss_curve, qualitative_panel, resample_sparse
 from geoprep.train.inference import predict_depth
@@ -132,7 +133,20 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
-        data = json.loads(text)
+        """The config of ``text`` (a checkpoint's or config.json's); a field it lacks takes
+        its default (runs of earlier versions).
+
+        Raises:
+            GeoprepError: not a JSON object, an unknown field, or a value of the wrong
+                type or range (:func:`check_config_values`); no path (the caller's).
+        """
+        try:
+            data = json.loads(text)
+        except (TypeError, ValueError) as exc:
+            raise GeoprepError(f"config is not JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise GeoprepError(f"config is a JSON {type(data).__name__}, not an object")
+        check_config_values(data, {f.name: str(f.type) for f in fields(cls)})
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
@@ -141,6 +155,18 @@ class TrainConfig:
             if key in data:
                 data[key] = tuple(data[key])
         return cls(**data)
+
+    @classmethod
+    def of_checkpoint(cls, state: dict[str, Any], path: Path) -> TrainConfig:
+        """The config a checkpoint (read by ``load_checkpoint``) holds.
+
+        Raises:
+            GeoprepError: naming ``path``: the config is not one (see :meth:`from_json`).
+        """
+        try:
+            return cls.from_json(state["config"])
+        except GeoprepError as error:
+            raise GeoprepError(f"checkpoint's {error.reason}", path) from None
 
     def sigl_spec(self) -> SiglSpec | None:
         """The SIGL categories as ids of the category map, or None when SIGL is off."""
@@ -277,12 +303,16 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
     epochs_log: list[dict[str, Any]] = []
     if resume:
         state = load_checkpoint(last, map_location=device)
-        _check_resumable(TrainConfig.from_json(state["config"]), config, last)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
+        _check_resumable(TrainConfig.of_checkpoint(state, last), config, last)
+        load_weights(model, state["model"], last)
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+            torch.set_rng_state(state["rng"].cpu())
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise GeoprepError(f"checkpoint's optimizer or rng state does not fit: "
+                               f"{' '.join(str(exc).split())[:200]}", last) from None
         if "scaler" in state:
             scaler.load_state_dict(state["scaler"])
-        torch.set_rng_state(state["rng"].cpu())
         epoch0, batch0, step = int(state["epoch"]), int(state["batch"]), int(state["step"])
         steps_log = [r for r in read_jsonl(out / "steps.jsonl") if r["step"] <= step]
         epochs_log = [r for r in read_jsonl(out / "epochs.jsonl") if r["epoch"] < epoch0]
