@@ -176,14 +176,14 @@ def test_a_bad_depth_map_standing_in_for_a_scan_is_named_and_skipped(built, tmp_
     small = depth_png_path(other, drive, 3, 2)
     cv2.imwrite(str(small), np.ones((4, 6), np.uint16))
     from dataclasses import replace
-    with pytest.raises(GeoprepError, match="unreadable") as failed:
+    with pytest.raises(GeoprepError, match="not a PNG file") as failed:
         run_build_shards(no_scans, other, replace(OPTIONS, on_error="fail"), progress=False,
                          command="test")
     assert failed.value.path == garbage
     summary = run_build_shards(no_scans, other, replace(OPTIONS, on_error="skip"),
                                progress=False, command="test")
     reasons = {(Path(s["path"]), s["sample"].split()[-1]): s["reason"] for s in summary.skipped}
-    assert "unreadable" in reasons[(garbage, "l")]
+    assert "not a PNG file" in reasons[(garbage, "l")]
     assert "is 6x4, the camera's image" in reasons[(small, "r")]
     assert summary.samples == len(_records(work)) - 2
 
