@@ -1,10 +1,12 @@
 import calendar
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from geoprep.errors import GeoprepError
-from geoprep.kitti.timestamps import MISSING, format_timestamp, read_timestamps
+from geoprep.kitti.timestamps import (MISSING, Timestamps, align_lines, format_timestamp,
+                                      read_timestamps)
 
 
 def _expected_ns(text: str) -> int:
@@ -57,3 +59,42 @@ def test_malformed_line_named(tmp_path):
     path.write_text("2011-09-26 13:04:32.349659964\n2011/09/26 13:04:32\n")
     with pytest.raises(GeoprepError, match=r"timestamps.txt:2: not a timestamp"):
         read_timestamps(path)
+
+
+def _stamps(ns) -> Timestamps:
+    return Timestamps(Path("t.txt"), np.asarray(ns, dtype=np.int64))
+
+
+_P = 100_000_000
+_TIMES = 10 ** 18 + np.arange(10) * _P + np.array([0, 3, -2, 5, 1, -4, 2, 0, 3, 1]) * 10 ** 6
+
+
+def test_align_lines_places_missing_lines_at_the_gaps():
+    kept = [0, 1, 3, 4, 5, 8, 9]  # lines 2, 6 and 7 deleted: two gaps, holding 1 and 2
+    aligned = align_lines(_stamps(_TIMES[kept]), 10)
+    assert aligned.located and aligned.missing.tolist() == [2, 6, 7]
+    np.testing.assert_array_equal(aligned.ns[kept], _TIMES[kept])
+    assert (aligned.ns[[2, 6, 7]] == MISSING).all()
+    assert aligned.line_of.tolist() == [1, 2, 0, 3, 4, 5, 0, 0, 6, 7]
+    assert str(aligned.error).startswith("t.txt:3: 3 timestamp line(s) missing (gap of 2")
+    assert str(aligned.error).endswith("ms after line 2, and 1 more gap(s))")
+
+
+def test_align_lines_keeps_a_blank_line_and_a_full_file_as_they_are():
+    blank = _TIMES.copy()
+    blank[4] = MISSING
+    full = align_lines(_stamps(blank), 10)
+    assert full.error is None and (full.ns == blank).all()
+    short = align_lines(_stamps(np.delete(blank, 7)), 10)  # a blank line and a deleted one
+    assert short.missing.tolist() == [7] and short.ns[4] == MISSING
+    assert short.line_of[[4, 6, 7, 8]].tolist() == [5, 7, 0, 8]
+
+
+def test_align_lines_refuses_what_it_cannot_place():
+    dropped = np.delete(_TIMES, 5)  # a real dropped packet: a gap, 9 lines for 9 packets
+    assert align_lines(_stamps(dropped), 9).error is None
+    with pytest.raises(GeoprepError, match=r"t.txt:3: 1 timestamp line\(s\) missing \(8 lines "
+                                           r"for 9 frames\), but the gaps .* hold 2"):
+        align_lines(_stamps(np.delete(dropped, 2)), 9)
+    tail = align_lines(_stamps(_TIMES[1:]), 10)  # no gap: start or end cannot be told
+    assert not tail.located and "no gap in the times" in str(tail.error)
