@@ -629,6 +629,45 @@ def test_a_shard_string_that_is_not_utf8_is_one_line_naming_the_shard(trained, t
                        "--out", tmp_path / "run"), str(shard), "cannot read records")
 
 
+def test_a_library_error_of_several_lines_is_printed_as_one(trained, tmp_path):
+    """pyarrow's message for a damaged page header spans two lines."""
+    shards, _ = trained
+    shutil.copytree(shards, tmp_path / "shards")
+    shard = sorted((tmp_path / "shards").glob("train/*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[10] ^= 2  # the first page header
+    shard.write_bytes(bytes(data))
+    one_line_error(cli("train", tmp_path / "shards", *TINY_TRAIN, "--workers", "0",
+                       "--out", tmp_path / "run"), str(shard), "cannot read records")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m.reshape(-1), "'depth_00000' must be an (H, W) depth map of numbers"),
+    (lambda m: m.astype(bool), "'depth_00000' must be an (H, W) depth map of numbers, got bool"),
+    (lambda m: np.where(m > 0, np.nan, m), "'depth_00000' holds 64 NaN, infinite or negative"),
+    (lambda m: -m, "'depth_00000' holds 64 NaN, infinite or negative depth(s)"),
+])
+def test_ground_truth_maps_that_are_not_depth_are_refused(tmp_path, edit, message):
+    """A 1-D map used to end in a TypeError traceback, NaN or negative depths in metrics
+    that silently left those pixels out."""
+    from geoprep.io.eval_npz import write_eval_npz
+    line = "2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"
+    (tmp_path / "split.txt").write_text(line + "\n")
+    np.save(tmp_path / "p.npy", np.full((1, 8, 16), 0.1, np.float32))
+    depth = np.zeros((8, 16), np.float32)
+    depth[::2] = 5.0
+    gt = tmp_path / "gt.npz"
+    write_eval_npz(gt, [line], [depth])
+    with np.load(gt) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["depth_00000"] = edit(arrays["depth_00000"])
+    np.savez(gt, **arrays)
+    result = cli("evaluate", "--predictions", tmp_path / "p.npy", "--ground-truth", gt,
+                 "--split-file", tmp_path / "split.txt", "--crop", "none", "-q",
+                 "--out", tmp_path / "e.json")
+    one_line_error(result, f"{gt}: ", message)
+
+
 def test_a_flipped_byte_in_a_checkpoint_is_refused_not_loaded(trained, tmp_path):
     """torch's reader checks no CRC: a flipped weight byte used to resume and evaluate
     silently with another weight."""

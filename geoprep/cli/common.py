@@ -95,13 +95,14 @@ def show_progress(quiet: bool) -> bool:
 
 
 def one_line(error: GeoprepError) -> str:
-    """``str(error)``; for an error re-raised by torch's DataLoader from a worker process
-    (its text is the worker's traceback, ending in the error itself), that last line."""
+    """``str(error)`` on one line: for an error re-raised by torch's DataLoader from a
+    worker process (its text is the worker's traceback, ending in the error itself), that
+    last line; a library's multi-line message quoted in a reason, joined by spaces."""
     text = str(error)
-    if "\nOriginal Traceback" not in text:
-        return text
-    last = text.rstrip().splitlines()[-1]
-    return last.removeprefix(f"{GeoprepError.__module__}.{GeoprepError.__qualname__}: ")
+    if "\nOriginal Traceback" in text:
+        last = text.rstrip().splitlines()[-1]
+        text = last.removeprefix(f"{GeoprepError.__module__}.{GeoprepError.__qualname__}: ")
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
 def handles_errors(command: F) -> F:

@@ -54,21 +54,23 @@ def read_eval_npz(path: Path) -> tuple[list[str] | None, list[np.ndarray]]:
     """The split lines (None for monodepth2's ``data``, which has none) and the maps.
 
     Raises:
-        GeoprepError: not an npz, neither format, or a pickled monodepth2 file.
+        GeoprepError: not an npz, neither format, a pickled monodepth2 file, or a map
+            that is not one (:func:`_checked_map`).
     """
     try:
         with np.load(path, allow_pickle=False) as data:
             keys = set(data.files)
             if "samples" in keys:
                 samples = [str(s) for s in data["samples"]]
-                maps = [data[f"depth_{i:05d}"] for i in range(len(samples))]
-                return samples, maps
+                names = [f"depth_{i:05d}" for i in range(len(samples))]
+                return samples, [_checked_map(data[k], k, path) for k in names]
             if "data" in keys:
                 stack = data["data"]
                 if stack.ndim != 3:
                     raise GeoprepError(f"key 'data' must hold (N, H, W) maps, got {stack.shape}",
                                        path)
-                return None, list(stack.astype(np.float32))
+                return None, [_checked_map(m, f"data[{i}]", path).astype(np.float32)
+                              for i, m in enumerate(stack)]
     except FileNotFoundError:
         raise GeoprepError("ground-truth npz missing", path) from None
     except KeyError as exc:
@@ -81,3 +83,19 @@ def read_eval_npz(path: Path) -> tuple[list[str] | None, list[np.ndarray]]:
         raise GeoprepError(f"not an npz file ({exc or 'empty'})", path) from None
     raise GeoprepError("neither geoprep's ground truth (key 'samples') nor monodepth2's (key "
                        f"'data'): keys {sorted(keys)}", path)
+
+
+def _checked_map(depth: np.ndarray, key: str, path: Path) -> np.ndarray:
+    """``depth`` if it is an (H, W) map of metres (0 = none): numeric, finite, >= 0.
+
+    Raises:
+        GeoprepError: naming ``path`` and ``key``: another rank or dtype, NaN/inf or a
+            negative depth (which the protocol's masks would drop silently).
+    """
+    if depth.ndim != 2 or depth.dtype.kind not in "fiu":
+        raise GeoprepError(f"{key!r} must be an (H, W) depth map of numbers, got {depth.dtype} "
+                           f"with shape {depth.shape}", path)
+    bad = int((~np.isfinite(depth) | (depth < 0)).sum())
+    if bad:
+        raise GeoprepError(f"{key!r} holds {bad} NaN, infinite or negative depth(s)", path)
+    return depth
