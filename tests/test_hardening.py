@@ -642,14 +642,17 @@ def test_a_library_error_of_several_lines_is_printed_as_one(trained, tmp_path):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda m: m.reshape(-1), "'depth_00000' must be an (H, W) depth map of numbers"),
-    (lambda m: m.astype(bool), "'depth_00000' must be an (H, W) depth map of numbers, got bool"),
+    (lambda m: m.reshape(-1), "'depth_00000' must be an (H, W) float depth map in metres"),
+    (lambda m: m.astype(bool), "'depth_00000' must be an (H, W) float depth map in metres, "
+                               "got bool"),
+    (lambda m: (m * 256).astype(np.uint16), "got uint16 with shape (8, 16) (integers: KITTI's "
+                                            "PNG units, depth * 256?"),
     (lambda m: np.where(m > 0, np.nan, m), "'depth_00000' holds 64 NaN, infinite or negative"),
     (lambda m: -m, "'depth_00000' holds 64 NaN, infinite or negative depth(s)"),
 ])
 def test_ground_truth_maps_that_are_not_depth_are_refused(tmp_path, edit, message):
-    """A 1-D map used to end in a TypeError traceback, NaN or negative depths in metrics
-    that silently left those pixels out."""
+    """A 1-D map used to end in a TypeError traceback; NaN or negative depths, and integer
+    maps (KITTI's PNG units by mistake), in metrics that differed silently."""
     from geoprep.io.eval_npz import write_eval_npz
     line = "2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"
     (tmp_path / "split.txt").write_text(line + "\n")

@@ -86,15 +86,18 @@ def read_eval_npz(path: Path) -> tuple[list[str] | None, list[np.ndarray]]:
 
 
 def _checked_map(depth: np.ndarray, key: str, path: Path) -> np.ndarray:
-    """``depth`` if it is an (H, W) map of metres (0 = none): numeric, finite, >= 0.
+    """``depth`` if it is an (H, W) map of metres (0 = none): floating point, finite, >= 0.
 
     Raises:
-        GeoprepError: naming ``path`` and ``key``: another rank or dtype, NaN/inf or a
+        GeoprepError: naming ``path`` and ``key``: another rank, an integer or other
+            dtype (integers are likely KITTI's PNG units, depth * 256), NaN/inf or a
             negative depth (which the protocol's masks would drop silently).
     """
-    if depth.ndim != 2 or depth.dtype.kind not in "fiu":
-        raise GeoprepError(f"{key!r} must be an (H, W) depth map of numbers, got {depth.dtype} "
-                           f"with shape {depth.shape}", path)
+    if depth.ndim != 2 or depth.dtype.kind != "f":
+        hint = (" (integers: KITTI's PNG units, depth * 256? the npz holds float metres)"
+                if depth.dtype.kind in "iu" else "")
+        raise GeoprepError(f"{key!r} must be an (H, W) float depth map in metres, got "
+                           f"{depth.dtype} with shape {depth.shape}{hint}", path)
     bad = int((~np.isfinite(depth) | (depth < 0)).sum())
     if bad:
         raise GeoprepError(f"{key!r} holds {bad} NaN, infinite or negative depth(s)", path)
