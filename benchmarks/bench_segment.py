@@ -13,7 +13,7 @@ with the appended upsampling + argmax; onnxruntime runs the whole graph even whe
 for the logits only), the baseline this benchmark used before 2026-12-17.
 Prints frames/s of each arm (best and median over the rounds), geoprep's overhead (goals:
 <= 25% for the demo segmenter on a 2-core machine, <= 5% for PSPNet-50), the median of
-the per-round overheads, and ms/frame per stage. Usage:
+the per-round overheads, CPU seconds a frame of each, and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
@@ -99,19 +99,26 @@ def main() -> None:
         batches = [inputs[i:i + args.batch] for i in range(0, len(inputs), args.batch)]
         output = bare.get_outputs()[0].name
 
+        cpu = {"bare": [], "geoprep": []}  # CPU seconds of this process, all threads
+
         def bare_arm(session=bare) -> float:
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             for batch in batches:
                 session.run([output], {model.input_name: batch})
+            if session is bare:
+                cpu["bare"].append(time.process_time() - start_cpu)
             return time.perf_counter() - start
 
         def geoprep_arm() -> tuple[float, dict[str, float]]:
             shutil.rmtree(work / "work", ignore_errors=True)
+            start_cpu = time.process_time()
             summary = run_segment(synth.root, work / "work", options, progress=False)
+            cpu["geoprep"].append(time.process_time() - start_cpu)
             return summary.pipeline_seconds, summary.stage_seconds
 
         bare.run([output], {model.input_name: batches[0]})  # warm-up
         geoprep_arm()
+        cpu["geoprep"].clear()
         n = len(images)
         print(f"model {args.model.name} ({model.providers[0]}, I/O binding "
               f"{'on: ' + model.binder.device if model.binder else 'off'}), {n} frames "
@@ -142,6 +149,10 @@ def main() -> None:
               f"vs median {100 * (statistics.median(ours_s) / statistics.median(bare_s) - 1):+.1f}%"
               f", median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
               "PSPNet-50 <= +5%)")
+        bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in ("bare", "geoprep"))
+        print(f"  CPU seconds a frame (this process, all threads; less sensitive to other "
+              f"jobs than wall time): bare {bare_cpu / n:.3f}, geoprep {ours_cpu / n:.3f} "
+              f"(median), overhead {100 * (ours_cpu / bare_cpu - 1):+.1f}%")
         if graph_s:
             print(f"  overhead over the bare loop on geoprep's session: median per round "
                   f"{100 * statistics.median(o / g - 1 for o, g in zip(ours_s, graph_s)):+.1f}%")
