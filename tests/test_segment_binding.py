@@ -191,3 +191,27 @@ def test_one_infinite_logit_is_an_error_and_huge_finite_ones_are_not(tmp_path):
     huge = np.full((1, 3, 8, 8), 3e38, np.float32)  # the graph's sum overflows
     huge[0, 1] = 3.3e38
     assert (predict_classes(model, huge) == 1).all()
+
+
+def test_cli_no_io_binding_reaches_the_session_and_changes_no_byte(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import geoprep.stages.segment as stage
+    from geoprep.cli import app
+
+    raw = run_synth(tmp_path / "raw", frames=2, size=(128, 64), seed=4, progress=False).root
+    seen, real = [], stage.run_segment
+
+    def recording(raw_root, workdir, options, **kwargs):
+        seen.append(options.io_binding)
+        summary = real(raw_root, workdir, options, **kwargs)
+        assert (cached_model(options.spec).binder is not None) == options.io_binding
+        return summary
+
+    monkeypatch.setattr(stage, "run_segment", recording)
+    for flag, work in (([], "on"), (["--no-io-binding"], "off")):
+        result = CliRunner().invoke(app, ["segment", str(raw), "--model", "demo", "-w",
+                                          str(tmp_path / work), "--threads", "1", "-q", *flag])
+        assert result.exit_code == 0, result.output
+    assert seen == [True, False]
+    assert mask_bytes(tmp_path / "on") == mask_bytes(tmp_path / "off") != {}

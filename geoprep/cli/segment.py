@@ -129,9 +129,9 @@ def segment(
         model=model_path(model), cameras=cameras_of(camera),
         batch=batch, threads=threads,
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
-        io_binding=io_binding, overrides=overrides, fixed_mode=fixed_mode.value, save_classes=save_classes,
-        preview=preview, force=force, on_error=on_error.value, io_workers=io_workers,
-        workers=workers, scheduler=scheduler)
+        io_binding=io_binding, overrides=overrides, fixed_mode=fixed_mode.value,
+        save_classes=save_classes, preview=preview, force=force, on_error=on_error.value,
+        io_workers=io_workers, workers=workers, scheduler=scheduler)
     with workdir_lock(wd, "segment"):
         summary = run_segment(root, wd, options, progress=show_progress(quiet))
         record_raw_root(wd, root)
