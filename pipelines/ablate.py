@@ -54,7 +54,7 @@ from geoprep.stages.train import run_train  # noqa: E402
 from geoprep.train.checkpoint import load_checkpoint  # noqa: E402
 from geoprep.train.inference import predict_depth  # noqa: E402
 from geoprep.train.shard_batches import ShardBatches, training_batch  # noqa: E402
-from geoprep.train.trainer import TrainConfig  # noqa: E402
+from geoprep.train.trainer import LR_SCHEDULES, TrainConfig  # noqa: E402
 
 VFC = ("flat", "vehicle", "construction")
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
@@ -69,7 +69,7 @@ def variant_config(name: str, args: argparse.Namespace, seed: int) -> TrainConfi
                        horizontal=tuple(c for c in cats if c == "flat"),
                        vertical=tuple(c for c in cats if c != "flat"), sigl_weight=args.sigl_weight,
                        min_region_pixels=64, epochs=10**6, max_steps=args.steps, batch_size=args.batch_size,
-                       height=height, width=width, lr=args.lr, seed=seed,
+                       height=height, width=width, lr=args.lr, lr_schedule=args.lr_schedule, seed=seed,
                        photometric_at_scale=args.photometric_at_scale)
 
 
@@ -214,6 +214,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lr-schedule", default="step", choices=LR_SCHEDULES)
     parser.add_argument("--sigl-weight", type=float, default=0.01)
     parser.add_argument("--photometric-at-scale", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--seeds", default="0,1,2")
@@ -249,7 +250,7 @@ def main() -> None:
     train_drives = args.drives - args.test_drives
     note = (f"{train_drives} training drives x {args.frames} frames x 2 sides, {args.test_drives} held-out "
             f"test drives (left frames: {constant.images} images); {args.steps} steps of batch "
-            f"{args.batch_size} at {args.resize}, lr {args.lr}, SIGL weight {args.sigl_weight}, "
+            f"{args.batch_size} at {args.resize}, lr {args.lr} ({args.lr_schedule}), SIGL weight {args.sigl_weight}, "
             f"photometric at each scale: {args.photometric_at_scale}; seeds {args.seeds}; better form: {better}; "
             f"dense synthetic depth truth, Garg crop, cap 80 m; {cpu:.1f} CPU minutes in the runs (training + "
             f"scoring), {wall:.1f} wall minutes this call ({args.jobs} job(s) x {args.threads} thread(s), "

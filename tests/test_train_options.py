@@ -4,6 +4,7 @@ schedule and view synthesis at each output's own scale (Godard et al. 2017)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -20,15 +21,25 @@ from tests.train_batches import one_thread, samples  # noqa: F401  (one_thread: 
 H, W = 64, 128
 
 
+def test_step_schedule_is_the_default_and_drops_tenfold_for_the_last_quarter(tmp_path):
+    config = TrainConfig(lr=1e-3, height=H, width=W, batch_size=2, max_steps=4, epochs=3,
+                         checkpoint_every=1000, sigl=False)
+    assert config.lr_schedule == "step"
+    assert [learning_rate(config, s, 8) for s in range(8)] == pytest.approx([1e-3] * 6 + [1e-4] * 2)
+    result = train(config, MemoryBatches(samples(4, H, W), 2), tmp_path / "run", progress=False)
+    group = load_checkpoint(result.checkpoint)["optimizer"]["param_groups"][0]
+    assert result.steps == 4 and group["lr"] == pytest.approx(1e-4)  # step 3 of 4 is in the last quarter
+
+
 def test_cosine_schedule_runs_from_lr_to_zero_and_the_trainer_applies_it(tmp_path):
     config = TrainConfig(lr=2e-3, lr_schedule="cosine", height=H, width=W, batch_size=2, max_steps=5,
                          epochs=3, checkpoint_every=1000, sigl=False)
     assert learning_rate(config, 0, 10) == pytest.approx(2e-3)
     assert learning_rate(config, 5, 10) == pytest.approx(1e-3)
     assert learning_rate(config, 10, 10) == pytest.approx(0.0, abs=1e-15)
-    assert learning_rate(TrainConfig(lr=2e-3), 7, 10) == 2e-3
+    assert learning_rate(replace(config, lr_schedule="constant"), 9, 10) == 2e-3
     with pytest.raises(GeoprepError, match="lr_schedule"):
-        TrainConfig(lr_schedule="step")
+        TrainConfig(lr_schedule="linear")
     result = train(config, MemoryBatches(samples(4, H, W), 2), tmp_path / "run", progress=False)
     group = load_checkpoint(result.checkpoint)["optimizer"]["param_groups"][0]
     assert result.steps == 5 and group["lr"] == pytest.approx(learning_rate(config, 4, 5))

@@ -47,6 +47,12 @@ class LoggerChoice(str, Enum):
     tensorboard = "tensorboard"
 
 
+class ScheduleChoice(str, Enum):
+    constant = "constant"
+    step = "step"
+    cosine = "cosine"
+
+
 class DeviceChoice(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -127,6 +133,11 @@ def train(
                      "dates) are resized to it on the fly in the DataLoader workers.")] = 192,
     width: Annotated[int, typer.Option(min=64, help="Input width (see --height).")] = 640,
     lr: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
+    lr_schedule: Annotated[ScheduleChoice, typer.Option(
+        help="step: --lr for the first 3/4 of the run's steps (--max-steps, else all "
+             "epochs), --lr x 0.1 for the last quarter (monodepth2's decay; it gained AbsRel "
+             "in every short run we measured, see pipelines/ablation_results.md). constant: "
+             "--lr throughout. cosine: from --lr to 0.")] = ScheduleChoice.step,
     device: Annotated[DeviceChoice, typer.Option(
         help="cpu, or cuda (cuda:LOCAL_RANK under torchrun: `torchrun --no-python "
              "--nproc_per_node N geoprep train ...` trains with DistributedDataParallel, --batch-size per GPU).")
@@ -193,7 +204,8 @@ def train(
         sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, photometric_at_scale=photometric_at_scale, epochs=epochs, max_steps=max_steps,
-        batch_size=batch_size, height=height, width=width, lr=lr, seed=seed, device=device.value,
+        batch_size=batch_size, height=height, width=width, lr=lr, lr_schedule=lr_schedule.value, seed=seed,
+        device=device.value,
         precision=precision.value, keep_checkpoints=keep_checkpoints)
     run = out or workdir_path(workdir) / RUNS_DIR / run_name(mode.value, sigl, seed)
     writer = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes the run folder

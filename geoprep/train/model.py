@@ -13,6 +13,13 @@ the range (0.15: 2 m, a 48-pixel shift at width 320). View synthesis only has a 
 gradient within a pixel or two of the true disparity; from mid-range the photometric
 error of textured images is flat, and the disparity drifts to ``min_disp``, where the
 sigmoid saturates and the network stops learning (the demo's collapse to 300 m).
+
+The convolutions below the heads are He-initialised (``kaiming_normal_``, fan-in, zero
+bias); the heads' weights start small (:data:`HEAD_INIT_STD`). torch's default init
+(uniform, a = sqrt(5): variance gain 1/3) shrank the signal about 15x through the five
+encoder stages of this normalisation-free network: the untrained output barely depended
+on the image, and even a supervised loss could not fit one batch for 100 steps (see
+pipelines/ablation_results.md, "Trainer fixes").
 """
 
 from __future__ import annotations
@@ -31,6 +38,9 @@ DIVISOR = 32
 """Input height and width must be multiples of this (five stride-2 stages)."""
 ENCODER_WIDTHS = (16, 32, 64, 96, 128)
 DECODER_WIDTHS = (16, 24, 32, 64, 96)
+HEAD_INIT_STD = 1e-3
+"""Std of the heads' initial weights: small, so the untrained disparity is nearly ``init_disp``
+everywhere, while the layers below (He-initialised) carry the image to the heads."""
 _MEAN, _STD = 0.45, 0.225  # monodepth2's input normalisation
 
 
@@ -72,8 +82,14 @@ class DepthNet(nn.Module):
             below = DECODER_WIDTHS[i]
         self.heads = nn.ModuleList(nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(DECODER_WIDTHS[s], outputs, 3))
                                    for s in range(SCALES))
+        for module in (self.encoder, self.reduce, self.fuse):
+            for conv in module.modules():
+                if isinstance(conv, nn.Conv2d):
+                    nn.init.kaiming_normal_(conv.weight, nonlinearity="relu")
+                    nn.init.zeros_(conv.bias)
         share = (init_disp - min_disp) / (max_disp - min_disp)
         for head in self.heads:
+            nn.init.normal_(head[1].weight, std=HEAD_INIT_STD)
             nn.init.constant_(head[1].bias, math.log(share / (1 - share)))
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:

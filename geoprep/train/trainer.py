@@ -42,8 +42,10 @@ from geoprep.train.sigl_window import STRIDE, WINDOW
 from geoprep.train.sources import BatchSource
 from geoprep.train.tensorboard_log import TensorBoardLog
 
-LR_SCHEDULES = ("constant", "cosine")
-"""``cosine``: lr * (1 + cos(pi * step / total)) / 2 over the run's total steps."""
+LR_SCHEDULES = ("constant", "step", "cosine")
+"""``step``: lr for the first 3/4 of the run's total steps, lr * 0.1 after (monodepth2's
+decay at epoch 15 of 20); ``cosine``: lr * (1 + cos(pi * step / total)) / 2."""
+STEP_DECAY_AT, STEP_DECAY = 0.75, 0.1
 DEFAULT_REGION = "window"
 """``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every",
@@ -75,7 +77,8 @@ class TrainConfig:
     of upsampling every output to the input (monodepth2). device: ``cpu`` or ``cuda``; precision: ``fp32``, ``bf16`` or ``fp16``
     (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). lr: Adam's learning rate;
-    lr_schedule: ``constant`` or ``cosine`` (to 0 over the run's steps). checkpoint_every: steps.
+    lr_schedule: ``constant``, ``step`` (x0.1 for the last quarter of the run's steps) or
+    ``cosine`` (to 0 over the run's steps), see :data:`LR_SCHEDULES`. checkpoint_every: steps.
     keep_checkpoints: how many ``epoch_NNN.pt`` to keep (the newest; ``last.pt`` always).
     """
 
@@ -103,7 +106,7 @@ class TrainConfig:
     height: int = 192
     width: int = 640
     lr: float = 1e-4
-    lr_schedule: str = "constant"
+    lr_schedule: str = "step"
     seed: int = 0
     device: str = "cpu"
     precision: str = "fp32"
@@ -179,6 +182,8 @@ def learning_rate(config: TrainConfig, step: int, total: int) -> float:
     """The learning rate of step ``step`` (0-based) of ``total`` under ``config.lr_schedule``."""
     if config.lr_schedule == "constant" or total <= 0:
         return config.lr
+    if config.lr_schedule == "step":
+        return config.lr * (STEP_DECAY if step >= STEP_DECAY_AT * total else 1.0)
     return config.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total))
 
 
