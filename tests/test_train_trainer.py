@@ -55,10 +55,15 @@ def test_short_stereo_sigl_run_lowers_the_loss_and_writes_every_artefact(tmp_pat
 
 def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path, data):
     source = MemoryBatches(data, 2, seed=3)
-    whole = train(config(mode="mono", epochs=2, sigl=True), source, tmp_path / "whole", progress=False)
-    part = train(config(mode="mono", epochs=2, max_steps=5), source, tmp_path / "part", progress=False)
+    # constant lr: the step and cosine schedules are planned over the call's total steps, so
+    # stopping at --max-steps 5 and resuming to all epochs would re-plan them
+    whole = train(config(mode="mono", epochs=2, sigl=True, lr_schedule="constant"), source, tmp_path / "whole",
+                  progress=False)
+    part = train(config(mode="mono", epochs=2, max_steps=5, lr_schedule="constant"), source, tmp_path / "part",
+                 progress=False)
     assert part.steps == 5 and load_checkpoint(part.checkpoint)["batch"] == 1
-    resumed = train(config(mode="mono", epochs=2), source, tmp_path / "part", resume=True, progress=False)
+    resumed = train(config(mode="mono", epochs=2, lr_schedule="constant"), source, tmp_path / "part", resume=True,
+                    progress=False)
     assert resumed.steps == whole.steps == 8
     a, b = load_checkpoint(whole.checkpoint), load_checkpoint(resumed.checkpoint)
     assert a["model"].keys() == b["model"].keys()

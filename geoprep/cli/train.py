@@ -135,9 +135,10 @@ def train(
     lr: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
     lr_schedule: Annotated[ScheduleChoice, typer.Option(
         help="step: --lr for the first 3/4 of the run's steps (--max-steps, else all "
-             "epochs), --lr x 0.1 for the last quarter (monodepth2's decay; it gained AbsRel "
-             "in every short run we measured, see pipelines/ablation_results.md). constant: "
-             "--lr throughout. cosine: from --lr to 0.")] = ScheduleChoice.step,
+             "epochs), --lr x 0.1 for the last quarter (monodepth2's decay; a constant lr "
+             "leaves the held-out error swinging from step to step, see "
+             "pipelines/ablation_results.md). constant: --lr throughout. cosine: from --lr "
+             "to 0. A run resumed with another --max-steps re-plans step and cosine.")] = ScheduleChoice.step,
     device: Annotated[DeviceChoice, typer.Option(
         help="cpu, or cuda (cuda:LOCAL_RANK under torchrun: `torchrun --no-python "
              "--nproc_per_node N geoprep train ...` trains with DistributedDataParallel, --batch-size per GPU).")

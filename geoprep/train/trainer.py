@@ -78,7 +78,9 @@ class TrainConfig:
     (autocast forward, see :mod:`geoprep.train.distributed`). height, width: the input size the source must deliver. max_steps: stop
     after this many steps in all (a budget; None = all epochs). lr: Adam's learning rate;
     lr_schedule: ``constant``, ``step`` (x0.1 for the last quarter of the run's steps) or
-    ``cosine`` (to 0 over the run's steps), see :data:`LR_SCHEDULES`. checkpoint_every: steps.
+    ``cosine`` (to 0 over the run's steps), see :data:`LR_SCHEDULES`; both are planned over the
+    call's total steps (``max_steps``, else all epochs), so a run resumed with another
+    ``max_steps`` re-plans them. checkpoint_every: steps.
     keep_checkpoints: how many ``epoch_NNN.pt`` to keep (the newest; ``last.pt`` always).
     """
 
