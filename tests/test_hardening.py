@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -15,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -25,6 +27,7 @@ from geoprep.io.atomic import storage_errno
 from geoprep.io.lock import LOCK_FILE, workdir_lock
 from geoprep.io.staging import staging_path
 from geoprep.kitti.calib import load_calibration
+from geoprep.kitti.timestamps import format_timestamp, read_timestamps
 from geoprep.shards.manifest import read_manifest
 from geoprep.shards.source import resolve_shards
 from geoprep.stages.oracle import synth_workdir
@@ -166,18 +169,103 @@ def test_repeated_or_backward_oxts_timestamps_are_refused(fresh):
     one_line_error(cli("gravity", raw, "-w", work, "-q"), f"{stamps}:3:", "back in time")
 
 
-@pytest.mark.parametrize("stage", ["depth", "build-shards"])
-def test_a_frame_lost_to_its_oxts_timestamp_is_skipped_naming_that_file(fresh, stage):
+def _delete_line(path: Path, index: int) -> None:
+    lines = path.read_text().rstrip("\n").split("\n")
+    del lines[index]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _gravity_rows(work: Path) -> dict[int, dict]:
+    """frame -> its row of ``gravity.parquet`` (column -> value)."""
+    table = pq.read_table(work / "gravity.parquet").to_pylist()
+    return {row["frame"]: row for row in table}
+
+
+def test_a_line_deleted_from_the_oxts_timestamps_is_found_at_its_gap(fresh):
+    """Deleting line 3 shifts no later packet's time: ``fail`` names the file, the line
+    after the gap and the gap; ``skip`` records frame 2 and every other packet keeps its
+    clean row (its true time; only the LiDAR check of frame 3 changes, its scan's motion
+    now interpolated without packet 2)."""
+    raw, work = fresh
+    clean = _gravity_rows(work)
+    stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
+    _delete_line(stamps, 2)
+    one_line_error(cli("gravity", raw, "-w", work, "-q"),
+                   f"{stamps}:3: 1 timestamp line(s) missing (gap of ", "ms after line 2)")
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1"), f"{stamps}:3:")
+    result = cli("gravity", raw, "-w", work, "-q", "--on-error", "skip")
+    assert result.exit_code == 0, result.output
+    rows = _gravity_rows(work)
+    own = [c for c in clean[0] if not c.startswith("lidar")]
+    assert sorted(rows) == [0, 1, 3] and "timestamp_ns" in own
+    assert all(rows[f][c] == clean[f][c] for f in rows for c in own)
+    skipped = json.loads((work / "gravity.report.json").read_text())["skipped"]
+    assert [(s["path"], s["line"]) for s in skipped] == [(str(stamps), 3)], skipped
+    assert skipped[0]["reason"].startswith("no timestamp line for frame 2: 1 timestamp line(s)")
+    result = cli("depth", raw, "-w", work, "--on-error", "skip", "--workers", "1", "-q")
+    assert result.exit_code == 0, result.output
+    skipped = json.loads((work / "depth/report.json").read_text())["skipped"]
+    assert {s["path"] for s in skipped} == {str(stamps)}, skipped
+
+
+@pytest.mark.parametrize("index", [0, FRAMES - 1])
+def test_an_oxts_timestamps_file_short_without_a_gap_is_refused_under_both_policies(fresh, index):
+    """A line lost at the start or at the end leaves no gap: which one it was cannot be
+    told, so no packet's time can be trusted and even ``skip`` refuses (the drive)."""
     raw, work = fresh
     stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
-    stamps.write_text("\n".join(stamps.read_text().split("\n")[:FRAMES - 1]) + "\n")
-    extra = ["--workers", "1"] if stage == "depth" else [*BUILD, "--mode", "stereo"]
-    result = cli(stage, raw, "-w", work, "--on-error", "skip", *extra)
+    _delete_line(stamps, index)
+    for policy in ("fail", "skip"):
+        for stage in (["gravity"], ["build-shards", *BUILD]):
+            one_line_error(cli(*stage, raw, "-w", work, "-q", "--on-error", policy),
+                           f"{stamps}: ", f"1 timestamp line(s) missing ({FRAMES - 1} lines "
+                           f"for {FRAMES} frames) and no gap")
+
+
+def test_a_dropped_oxts_packet_with_all_its_lines_still_works(fresh):
+    """A real drive's gap: a packet dropped by the logger leaves a 2-period step in the
+    times with as many lines as packets; it is no error and changes no other row."""
+    raw, work = fresh
+    stamps = drive_dir(raw) / "oxts" / "timestamps.txt"
+    lines = stamps.read_text().rstrip("\n").split("\n")
+    ns = read_timestamps(stamps).ns
+    for i in range(2, FRAMES):  # packets 2.. logged one period later: a gap after line 2
+        lines[i] = format_timestamp(int(ns[i]) + 100_000_000)
+    stamps.write_text("\n".join(lines) + "\n")
+    result = cli("gravity", raw, "-w", work, "-q")
     assert result.exit_code == 0, result.output
-    report = work / ("depth/report.json" if stage == "depth" else "shards/manifest.json")
-    skipped = json.loads(report.read_text())["skipped"]
-    assert any(s["path"] == str(stamps) and "no timestamp line" in s["reason"]
-               for s in skipped), skipped
+    rows = _gravity_rows(work)
+    assert sorted(rows) == list(range(FRAMES))
+    assert [rows[f]["timestamp_ns"] for f in range(FRAMES)] == [int(ns[0]), int(ns[1])] + [
+        int(ns[i]) + 100_000_000 for i in range(2, FRAMES)]
+    assert cli("depth", raw, "-w", work, "-q", "--workers", "1").exit_code == 0
+
+
+def _depth_pngs(work: Path) -> dict[str, bytes]:
+    return {p.relative_to(work).as_posix(): p.read_bytes()
+            for p in sorted(work.glob("depth/*/proj_depth/*/*/*.png"))}
+
+
+@pytest.mark.parametrize("name", ["timestamps.txt", "timestamps_start.txt", "timestamps_end.txt"])
+def test_a_line_deleted_from_a_velodyne_timestamps_file_shifts_no_scan(fresh, name):
+    """A middle line deleted: the later scans keep their true times (their depth maps are
+    the clean ones), the scan at the gap falls back with a warning naming the file. The
+    first line deleted: the three files disagree and the stage refuses."""
+    raw, work = fresh
+    assert cli("depth", raw, "-w", work, "-q", "--workers", "1").exit_code == 0
+    clean = _depth_pngs(work)
+    stamps = drive_dir(raw) / "velodyne_points" / name
+    original = stamps.read_text()
+    _delete_line(stamps, 1)
+    result = cli("depth", raw, "-w", work, "--workers", "1", "--force")
+    assert result.exit_code == 0, result.output
+    assert f"{name} (1 scan(s)) without a time" in result.output
+    changed = {k for k, v in _depth_pngs(work).items() if clean[k] != v}
+    assert changed and all(k.endswith("0000000001.png") for k in changed), changed
+    stamps.write_text(original)
+    _delete_line(stamps, 0)
+    one_line_error(cli("depth", raw, "-w", work, "-q", "--workers", "1", "--force"),
+                   str(stamps), "is not inside its spin")
 
 
 @pytest.mark.parametrize("name", ["timestamps.txt", "timestamps_start.txt"])
@@ -479,3 +567,146 @@ def test_an_interrupted_publish_is_recovered(built):
     folder.rename(old)  # as if killed between the fallback's two renames
     assert build(raw, work).exit_code == 0
     assert not old.exists() and cli("verify", folder).exit_code == 0
+
+
+# issue 14 (b): what the fault suite found in train and evaluate -------------------------
+
+TINY_TRAIN = ["--height", "64", "--width", "64", "--batch-size", "2", "--max-steps", "1",
+              "--keep-checkpoints", "0", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, source):
+    """(shards, run folder) of one clean training step, shared (tests mutate copies)."""
+    root = tmp_path_factory.mktemp("trained")
+    raw, work = source
+    shutil.copytree(work, root / "work")
+    assert build(raw, root / "work").exit_code == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    result = cli("train", root / "work" / "shards", *TINY_TRAIN, "--workers", "0",
+                 "--out", root / "run")
+    torch.set_num_threads(threads)
+    assert result.exit_code == 0, result.output
+    return root / "work" / "shards", root / "run"
+
+
+def _copy_run(trained, tmp_path) -> tuple[Path, Path]:
+    shards, run = trained
+    shutil.copytree(run, tmp_path / "run")
+    return shards, tmp_path / "run"
+
+
+@pytest.mark.parametrize("workers", ["0", "1"])
+def test_a_corrupt_image_in_a_shard_is_one_line_naming_the_shard(trained, tmp_path, capfd,
+                                                                 workers):
+    """A flipped byte in a PNG inside a shard: the error names the shard and the record,
+    libpng prints nothing (the CRCs are checked first), and a DataLoader worker's error
+    is not printed with the worker's traceback."""
+    shards, _ = trained
+    shutil.copytree(shards, tmp_path / "shards")
+    shard = sorted((tmp_path / "shards").glob("train/*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[8423] ^= 5  # inside the first record's left image
+    shard.write_bytes(bytes(data))
+    capfd.readouterr()
+    result = cli("train", tmp_path / "shards", *TINY_TRAIN, "--workers", workers,
+                 "--out", tmp_path / "run")
+    one_line_error(result, f"{shard}: ", "frame 1 side l: PNG corrupt: CRC mismatch")
+    assert capfd.readouterr().err == ""
+
+
+def test_a_shard_string_that_is_not_utf8_is_one_line_naming_the_shard(trained, tmp_path):
+    """A flipped byte in a record's drive name used to end in a UnicodeDecodeError
+    traceback from pyarrow."""
+    shards, _ = trained
+    shutil.copytree(shards, tmp_path / "shards")
+    shard = sorted((tmp_path / "shards").glob("train/*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[data.index(b"2011_01_01_drive") + 12] ^= 0xE5  # 'r' -> 0x97: not UTF-8
+    shard.write_bytes(bytes(data))
+    one_line_error(cli("train", tmp_path / "shards", *TINY_TRAIN, "--workers", "0",
+                       "--out", tmp_path / "run"), str(shard), "cannot read records")
+
+
+def test_a_flipped_byte_in_a_checkpoint_is_refused_not_loaded(trained, tmp_path):
+    """torch's reader checks no CRC: a flipped weight byte used to resume and evaluate
+    silently with another weight."""
+    shards, run = _copy_run(trained, tmp_path)
+    last = run / "checkpoints" / "last.pt"
+    data = bytearray(last.read_bytes())
+    data[49991] ^= 66  # inside a weight tensor
+    last.write_bytes(bytes(data))
+    one_line_error(cli("evaluate", run, shards, "--split", "train", "--pictures", "0", "-q"),
+                   str(last), "fails its CRC")
+    one_line_error(cli("train", shards, *TINY_TRAIN[:6], "--max-steps", "2", "--quiet",
+                       "--resume", "--out", run), str(last), "fails its CRC")
+
+
+def _rewrite(last: Path, edit) -> None:
+    state = torch.load(last, weights_only=True)
+    edit(state)
+    torch.save(state, last)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s.update(config=s["config"][:40]), "checkpoint's config is not JSON"),
+    (lambda s: s.update(config="[1, 2]"), "checkpoint's config is a JSON list, not an object"),
+    (lambda s: s.update(config=json.dumps({k: v for k, v in json.loads(s["config"]).items()
+                                           if k != "width"})),
+     "checkpoint's config lacks width (the network's shape and input)"),
+    (lambda s: s.update(config=s["config"].replace('"width": 64', '"width": "x"')),
+     "config field 'width' must be an integer, got 'x'"),
+    (lambda s: s.update(config=s["config"].replace('"height": 64', '"height": -1')),
+     "config field 'height' must be positive"),
+    (lambda s: s.update(config=s["config"].replace('"max_disp": 0.3', '"max_disp": 1e308')),
+     "min_disp < max_disp <= 1"),
+    (lambda s: s.update(config=s["config"].replace('"mode": "stereo"', '"mode": "x"')),
+     "config field 'mode' must be one of stereo, mono"),
+    (lambda s: s["model"].update({k: v.half() for k, v in list(s["model"].items())[:1]}),
+     "is torch.float16, the network's is torch.float32"),
+    (lambda s: s["model"].update(extra=torch.zeros(2)), "checkpoint does not fit the network"),
+    (lambda s: s.update(epoch=-1), "checkpoint's 'epoch' must be an integer >= 0, got -1"),
+    (lambda s: s.update(rng="x"), "checkpoint's rng, config or optimizer entry"),
+])
+def test_a_damaged_checkpoint_is_one_line_for_evaluate_and_resume(trained, tmp_path, edit,
+                                                                  message):
+    """Each used to be a traceback (JSONDecodeError, TypeError, cv2 or torch errors) or a
+    silent cast (float16 weights loaded into float32)."""
+    shards, run = _copy_run(trained, tmp_path)
+    last = run / "checkpoints" / "last.pt"
+    _rewrite(last, edit)
+    one_line_error(cli("evaluate", run, shards, "--split", "train", "--pictures", "0", "-q"),
+                   str(last), message)
+    one_line_error(cli("train", shards, *TINY_TRAIN[:6], "--max-steps", "2", "--quiet",
+                       "--resume", "--out", run), str(last))
+
+
+def test_empty_predictions_and_ground_truth_files_are_one_line(tmp_path):
+    """np.load raises EOFError on an empty file, which click turned into "Aborted!"."""
+    from geoprep.io.eval_npz import write_eval_npz
+    line = "2011_09_26/2011_09_26_drive_0002_sync 0000000069 l"
+    (tmp_path / "split.txt").write_text(line + "\n")
+    np.save(tmp_path / "p.npy", np.full((1, 8, 16), 0.1, np.float32))
+    write_eval_npz(tmp_path / "gt.npz", [line], [np.full((8, 16), 5.0, np.float32)])
+    for empty in ("p.npy", "gt.npz"):
+        (tmp_path / empty).rename(tmp_path / f"{empty}.good")
+        (tmp_path / empty).write_bytes(b"")
+        result = cli("evaluate", "--predictions", tmp_path / "p.npy", "--ground-truth",
+                     tmp_path / "gt.npz", "--split-file", tmp_path / "split.txt", "--crop",
+                     "none", "-q", "--out", tmp_path / "e.json")
+        one_line_error(result, str(tmp_path / empty))
+        (tmp_path / f"{empty}.good").replace(tmp_path / empty)
+
+
+def test_a_corrupt_ground_truth_png_is_named_with_no_libpng_noise(tmp_path, capfd):
+    from geoprep.io.depth_png import encode_depth_png, read_depth_png
+    path = tmp_path / "0000000069.png"
+    data = bytearray(encode_depth_png(np.full((8, 16), 5.0)))
+    data[45] ^= 1  # inside IDAT's data
+    path.write_bytes(bytes(data))
+    capfd.readouterr()
+    with pytest.raises(GeoprepError, match=re.escape(f"{path}: PNG corrupt: CRC mismatch in "
+                                                      "chunk b'IDAT'")):
+        read_depth_png(path)
+    assert capfd.readouterr().err == ""
