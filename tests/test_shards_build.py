@@ -302,3 +302,25 @@ def test_missing_stage_outputs_name_the_command(built, tmp_path):
     with pytest.raises(GeoprepError, match="no masks for .*drive_0001_sync image_02: run "
                                            "`geoprep segment --camera 2 --model pspnet.onnx -w"):
         run_build_shards(raw, empty, OPTIONS, progress=False)
+
+
+def test_a_group_of_shards_reads_each_scan_once_with_the_same_depths(built, tmp_path,
+                                                                     monkeypatch):
+    """The two sides of a frame land in different shards; a group reads the scan once."""
+    from geoprep.shards import records
+    from geoprep.shards.shard_job import group_shards
+    from geoprep.stages.shards import plan_build
+    raw, work, _ = built
+    plan = plan_build(raw, work, OPTIONS, folder=tmp_path / "shards")
+    jobs = [s for job in plan.shards for s in job.samples]
+    alone = [records.window_depths([j])[0] for j in jobs]
+    reads = []
+    load = records.load_velodyne
+    monkeypatch.setattr(records, "load_velodyne", lambda path: reads.append(path) or load(path))
+    grouped = records.ScanDepths(jobs)
+    together = [d for i in range(len(jobs)) for d in grouped.window(i, i + 1)]
+    assert len(reads) == len(set(reads)) == len({j.scan.path for j in jobs}) < len(jobs)
+    for (ia, va), (ib, vb) in zip(alone, together):
+        assert np.array_equal(ia, ib) and np.array_equal(va, vb)
+    groups = group_shards(plan.shards, processes=1)
+    assert [j for g in groups for j in g.jobs] == plan.shards and len(groups) >= 2

@@ -109,33 +109,65 @@ def _scan_depths(jobs: Sequence[SampleJob]) -> list[Depth]:
     return out
 
 
-def window_depths(jobs: Sequence[SampleJob]) -> list[Depth | GeoprepError]:
-    """The LiDAR ground truth of each job at native size, or the error that stops it:
-    read from its depth PNG if given, else projected by the projection core (as
-    ``geoprep depth`` does), each scan among ``jobs`` read and compensated once for
-    all the cameras that use it (a frame's two sides).
-
-    Errors: an unreadable depth PNG of the wrong size, or a bad scan (for every job of
-    that scan).
+class ScanDepths:
+    """The LiDAR ground truth of ``jobs`` (one or more shards' samples, in build order),
+    asked for window by window: each scan is read and compensated once for every job
+    among ``jobs`` that uses it (a frame's two sides, which the drive interleaving puts
+    apart, often in other shards); the depths of later jobs are held until their
+    window asks for them. A camera's depth does not depend on the others computed with
+    it (:func:`~geoprep.geometry.scan_depth.scan_depths_points`), so the bytes are those
+    of one scan per window.
     """
-    out: dict[int, Depth | GeoprepError] = {}
-    by_scan: dict[str, list[int]] = {}
-    for i, job in enumerate(jobs):
-        if job.depth_png is None:
-            by_scan.setdefault(job.scan.path, []).append(i)
-            continue
-        try:
-            out[i] = _png_depth(job.depth_png, job.depth_size)
-        except GeoprepError as error:
-            out[i] = error
-    for members in by_scan.values():
-        try:
-            depths: list[Depth | GeoprepError] = list(_scan_depths([jobs[i] for i in members]))
-        except GeoprepError as error:
-            depths = [error] * len(members)
-        for i, depth in zip(members, depths):
-            out[i] = depth
-    return [out[i] for i in range(len(jobs))]
+
+    def __init__(self, jobs: Sequence[SampleJob]):
+        self.jobs = jobs
+        self._users: dict[str, list[int]] = {}  # scan -> its jobs not yet computed
+        for i, job in enumerate(jobs):
+            if job.depth_png is None:
+                self._users.setdefault(job.scan.path, []).append(i)
+        self._held: dict[int, Depth | GeoprepError] = {}
+
+    def window(self, start: int, stop: int) -> list[Depth | GeoprepError]:
+        """The depth of each of ``jobs[start:stop]`` (windows asked for in order), or
+        the error that stops it: read from its depth PNG if given, else projected by the
+        projection core (as ``geoprep depth`` does).
+
+        Errors: an unreadable depth PNG of the wrong size, or a bad scan (for every job
+        of that scan).
+        """
+        out: dict[int, Depth | GeoprepError] = {}
+        for i in range(start, stop):
+            job = self.jobs[i]
+            if i in out:
+                continue
+            if i in self._held:
+                out[i] = self._held.pop(i)
+            elif job.depth_png is not None:
+                try:
+                    out[i] = _png_depth(job.depth_png, job.depth_size)
+                except GeoprepError as error:
+                    out[i] = error
+            else:
+                members = self._users.pop(job.scan.path)
+                try:
+                    depths: list[Depth | GeoprepError] = list(
+                        _scan_depths([self.jobs[m] for m in members]))
+                except GeoprepError as error:
+                    depths = [error] * len(members)
+                for m, depth in zip(members, depths):
+                    if m < stop:
+                        out[m] = depth
+                    else:
+                        self._held[m] = depth
+        return [out[i] for i in range(start, stop)]
+
+
+def window_depths(jobs: Sequence[SampleJob]) -> list[Depth | GeoprepError]:
+    """The LiDAR ground truth of each job at native size, or the error that stops it
+    (:meth:`ScanDepths.window` over all of ``jobs``): each scan among ``jobs`` read and
+    compensated once for all the cameras that use it (a frame's two sides).
+    """
+    return ScanDepths(jobs).window(0, len(jobs))
 
 
 def _image(source: Source | None, job: SampleJob, encoding: Encoding,

@@ -10,17 +10,21 @@ import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from geoprep.errors import GeoprepError, Policy
+from geoprep.errors import GeoprepError, Policy, Skipped
 from geoprep.io.atomic import atomic_path
 from geoprep.io.digest import DEFAULT_HASH, Hash
-from geoprep.runner import Task, TaskRecords
+from geoprep.runner import Task, TaskRecords, TaskResult
 from geoprep.shards.formats import SUFFIX, Format, Hdf5Shard, ParquetShard
-from geoprep.shards.records import Encoding, SampleJob, build_record, window_depths
+from geoprep.shards.records import Encoding, SampleJob, ScanDepths, build_record
 from geoprep.shards.schema import Mode, record_schema
 from geoprep.shards.table import records_table
 
 WRITERS = {"parquet": ParquetShard, "hdf5": Hdf5Shard}
 DONE_DIR = ".done"
+GROUP_SAMPLES = 256
+"""Samples a group of shards (one task) aims at: the two sides of a frame lie about as
+many samples apart as the build has drives (the interleaving), so a group this long
+reads and compensates most scans once for both sides."""
 
 
 @dataclass(frozen=True)
@@ -59,13 +63,18 @@ class ShardJob:
         return Path(self.folder) / DONE_DIR / f"{self.name}.json"
 
 
-def shard_task(job: ShardJob, policy: Policy) -> dict:
-    """Write one shard atomically (runner task; its ``.done`` completion record is the
-    runner's); bad samples go to ``policy``.
+def shard_task(job: ShardJob, policy: Policy, depths: ScanDepths | None = None,
+               offset: int = 0) -> dict:
+    """Write one shard atomically; bad samples go to ``policy``.
+
+    ``depths``: the ground truth of a group of shards whose samples from ``offset`` on
+    are this shard's (default: of this shard alone).
 
     Returns:
         ``{"split", "name", "files": [manifest entries], "samples": n}``.
     """
+    if depths is None:
+        depths, offset = ScanDepths(job.samples), 0
     schema = record_schema(job.encoding.codec, job.mode)
     count = 0
     with contextlib.ExitStack() as stack:
@@ -76,7 +85,8 @@ def shard_task(job: ShardJob, policy: Policy) -> dict:
             window = job.samples[start:start + job.batch_rows]
             batch: list[dict] = []
             stored: dict[str, bytes] = {}  # image bytes of the window, by source path
-            for sample, depth in zip(window, window_depths(window)):
+            first = offset + start
+            for sample, depth in zip(window, depths.window(first, first + len(window))):
                 try:
                     if isinstance(depth, GeoprepError):
                         raise depth
@@ -95,6 +105,65 @@ def shard_task(job: ShardJob, policy: Policy) -> dict:
               "samples": count, "bytes": job.file(fmt).stat().st_size, job.hash: digest}
              for fmt, digest in zip(job.formats, digests)]
     return {"split": job.split, "name": job.name, "files": files, "samples": count}
+
+
+def shard_as_task(job: ShardJob) -> Task:
+    """The runner task of one shard (its key names its ``.done`` record)."""
+    return Task(key=job.name, units=len(job.samples), payload=job, fingerprint=job.fingerprint)
+
+
+@dataclass(frozen=True)
+class ShardGroup:
+    """Consecutive shards written by one task (picklable), so that a scan used by
+    samples of several of them is read and compensated once."""
+
+    jobs: tuple[ShardJob, ...]
+
+    @property
+    def key(self) -> str:
+        return self.jobs[0].name if len(self.jobs) == 1 else \
+            f"{self.jobs[0].name}..{self.jobs[-1].name}"
+
+
+def group_shards(jobs: list[ShardJob], processes: int) -> list[ShardGroup]:
+    """``jobs`` in plan order as groups of consecutive shards of about
+    :data:`GROUP_SAMPLES` samples, but at least two groups per process while there are
+    enough shards (so the pool stays busy)."""
+    if not jobs:
+        return []
+    samples = sum(len(j.samples) for j in jobs)
+    per_shard = max(1, samples // len(jobs))
+    size = max(1, min(-(-GROUP_SAMPLES // per_shard), len(jobs) // (2 * max(1, processes))))
+    return [ShardGroup(tuple(jobs[i:i + size])) for i in range(0, len(jobs), size)]
+
+
+def group_task(group: ShardGroup, policy: Policy) -> dict:
+    """Write the shards of ``group`` in order (runner task), each atomically and then its
+    ``.done`` completion record, as the runner writes a task's (a shard finished before a
+    failure later in the group is kept and reused by a re-run); bad samples go to a
+    policy of each shard's own.
+
+    Returns:
+        ``{"shards": [{"value": shard_task's value, "skipped": [skip JSON]}]}``.
+    """
+    depths = ScanDepths([s for job in group.jobs for s in job.samples])
+    out, offset = [], 0
+    for job in group.jobs:
+        own = Policy(policy.on_error)
+        value = shard_task(job, own, depths, offset)
+        offset += len(job.samples)
+        task = shard_as_task(job)
+        shard_records(Path(job.folder)).save(
+            task, TaskResult(task.key, task.units, value, tuple(own.skipped)))
+        out.append({"value": value, "skipped": [s.to_json() for s in own.skipped]})
+    return {"shards": out}
+
+
+def shard_results(group: ShardGroup, result: dict) -> list[TaskResult]:
+    """The per-shard results of a :func:`group_task` value."""
+    return [TaskResult(job.name, len(job.samples), one["value"],
+                       tuple(Skipped(**s) for s in one["skipped"]))
+            for job, one in zip(group.jobs, result["shards"])]
 
 
 def files_intact(task: Task, record: dict) -> bool:

@@ -52,7 +52,8 @@ from geoprep.shards.plan import (
 from geoprep.shards.records import Encoding, SampleJob, Source, relative
 from geoprep.shards.schema import SCHEMA_NAME, SCHEMA_VERSION, Codec, Mode
 from geoprep.runner import Backend, Task, TaskResult, remove_temp_files, run_tasks
-from geoprep.shards.shard_job import ShardJob, shard_records, shard_task
+from geoprep.shards.shard_job import (ShardJob, group_shards, group_task, shard_as_task,
+                                      shard_records, shard_results)
 from geoprep.stages.summary_lines import skipped_lines
 from geoprep.workdir import (
     depth_fingerprint,
@@ -476,13 +477,19 @@ def execute(jobs: list[ShardJob], options: ShardOptions, progress: bool) -> list
     (:func:`~geoprep.shards.allocator.reuse_freed_memory`); Dask workers are left as the
     cluster configured them.
     """
-    tasks = [Task(key=j.name, units=len(j.samples), payload=j, fingerprint=j.fingerprint)
-             for j in jobs]
-    folder = Path(jobs[0].folder) if jobs else Path()
-    return run_tasks(shard_task, tasks, options.on_error,
-                     Backend(options.workers, options.scheduler),
-                     records=shard_records(folder) if jobs else None, progress=progress,
-                     desc="build-shards", unit="sample", initializer=reuse_freed_memory)
+    if not jobs:
+        return []
+    records = shard_records(Path(jobs[0].folder))
+    done = {j.name: r for j in jobs if (r := records.load(shard_as_task(j))) is not None}
+    backend = Backend(options.workers, options.scheduler)
+    groups = group_shards([j for j in jobs if j.name not in done], backend.processes)
+    tasks = [Task(key=g.key, units=sum(len(j.samples) for j in g.jobs), payload=g)
+             for g in groups]
+    results = run_tasks(group_task, tasks, options.on_error, backend, progress=progress,
+                        desc="build-shards", unit="sample", initializer=reuse_freed_memory)
+    for group, result in zip(groups, results):
+        done.update((r.key, r) for r in shard_results(group, result.value))
+    return [done[j.name] for j in jobs]
 
 
 @dataclass(frozen=True)
