@@ -18,10 +18,10 @@ import numpy as np
 
 from geoprep.shards.allocator import reuse_freed_memory
 from geoprep.errors import Policy
-from geoprep.shards.shard_job import ShardJob, shard_task
+from geoprep.shards.shard_job import ShardJob, group_shards, group_task
 
 STAGES: tuple[tuple[str, str, str], ...] = (
-    ("depth (window_depths)", "geoprep.shards.shard_job", "window_depths"),
+    ("depth (ScanDepths.window)", "geoprep.shards.records", "ScanDepths.window"),
     ("  depth PNG read (cv2)", "cv2", "imread"),
     ("  scan read", "geoprep.shards.records", "load_velodyne"),
     ("  scan_depths_points", "geoprep.shards.records", "scan_depths_points"),
@@ -77,7 +77,8 @@ def _instrumented(totals: dict[str, np.ndarray]) -> Iterator[None]:
 
 def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
     """(wall, CPU) ms per sample of each stage, plus ``total`` (all of the inline writes),
-    for writing ``shards`` afresh (their folder is emptied first)."""
+    for writing ``shards`` afresh (their folder is emptied first), in the groups an
+    inline build writes them in (each scan read once per group)."""
     for folder in {Path(job.folder) for job in shards}:
         shutil.rmtree(folder, ignore_errors=True)
     reuse_freed_memory()  # as the build does inline and in its pool workers
@@ -85,8 +86,8 @@ def stage_timings(shards: list[ShardJob]) -> dict[str, np.ndarray]:
     samples = sum(len(job.samples) for job in shards)
     with _instrumented(totals):
         start = np.array([time.perf_counter(), time.process_time()])  # CPU of all threads
-        for job in shards:
-            shard_task(job, Policy("fail"))
+        for group in group_shards(shards, processes=1):
+            group_task(group, Policy("fail"))
         totals["total"] = np.array([time.perf_counter(), time.process_time()]) - start
     return {label: 1e3 * seconds / samples for label, seconds in totals.items()}
 
