@@ -20,6 +20,8 @@ from isal.isal_zlib import crc32
 from geoprep.errors import GeoprepError
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_HEAD = struct.Struct(">I4s").unpack_from  # a chunk's length and type
+_CRC = struct.Struct(">I").unpack_from
 COLOR_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 """PNG colour type -> channels (3 = palette, one index per pixel)."""
 
@@ -47,25 +49,27 @@ def check_png(data: bytes, path: str | Path) -> PngInfo:
     """
     if not data.startswith(SIGNATURE):
         raise GeoprepError("not a PNG file (bad signature)", path)
-    view = memoryview(data)
-    pos, kinds = len(SIGNATURE), []
-    while pos < len(data):
-        if pos + 12 > len(data):
-            raise GeoprepError(f"PNG truncated at byte {pos} of {len(data)}", path)
-        length, kind = struct.unpack_from(">I4s", data, pos)
+    view, size = memoryview(data), len(data)
+    pos, first, last = len(SIGNATURE), None, None  # first and last chunk types
+    while pos < size:  # kept tight: ~1 us a chunk of Python is most of the check's cost
+        if pos + 12 > size:
+            raise GeoprepError(f"PNG truncated at byte {pos} of {size}", path)
+        length, kind = _HEAD(data, pos)
         end = pos + 12 + length
-        if end > len(data):
+        if end > size:
             raise GeoprepError(f"PNG truncated: chunk {kind!r} at byte {pos} needs {length} "
-                               f"bytes, file has {len(data)}", path)
-        (crc,) = struct.unpack_from(">I", data, end - 4)
-        if crc32(view[pos + 4:end - 4]) != crc:
+                               f"bytes, file has {size}", path)
+        if crc32(view[pos + 4:end - 4]) != _CRC(data, end - 4)[0]:
             raise GeoprepError(f"PNG corrupt: CRC mismatch in chunk {kind!r} at byte {pos}",
                                path)
-        kinds.append(kind)
+        if first is None:
+            first = kind
+        last = kind
         pos = end
         if kind == b"IEND":
             break
-    if not kinds or kinds[0] != b"IHDR" or kinds[-1] != b"IEND":
+    if first != b"IHDR" or last != b"IEND":
+        kinds = [] if first is None else [first, last]
         raise GeoprepError(f"PNG incomplete: chunks {kinds[:1]}...{kinds[-1:]} (IHDR first, "
                            "IEND last expected)", path)
     if pos != len(data):
@@ -84,7 +88,8 @@ def read_png_checked(path: str | Path, size: tuple[int, int], channels: int,
         GeoprepError: missing, corrupt, or another size, depth or channel count.
     """
     try:
-        data = Path(path).read_bytes()
+        with open(path, "rb") as file:  # not Path(path).read_bytes(): a few us less
+            data = file.read()
     except FileNotFoundError:
         raise GeoprepError(f"{what} missing", path) from None
     info = check_png(data, path)
