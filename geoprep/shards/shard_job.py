@@ -1,7 +1,8 @@
-"""One shard as one runner task: build its records in batches, stream them into the
-Parquet and/or HDF5 file under a temporary name and rename when complete; the runner
-then writes its ``.done`` completion record (checksums, skipped samples), which lets a
-re-run skip the shard.
+"""Shards as runner tasks: a group of consecutive shards is one task (:func:`group_task`),
+which reads each scan once for all its samples in the group; each shard's records are
+built in batches and streamed into the Parquet and/or HDF5 file under a temporary name,
+renamed when complete, and then its ``.done`` completion record (checksums, skipped
+samples) is written, which lets a re-run skip the shard.
 """
 
 from __future__ import annotations
