@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.decode import collate, decode_sample, dense_depth
+from geoprep.shards.decode import decode_batch, decode_sample, dense_depth
 from geoprep.shards.manifest import MANIFEST, parse_manifest, read_manifest
 from geoprep.shards.reader import ShardReader, iter_records, shard_layout
 from geoprep.shards.source import resolve_shards
@@ -167,7 +167,7 @@ def test_decode_native_sample(shards):
     assert "depth" not in sparse and torch.equal(
         torch.from_numpy(dense_depth(sparse["depth_index"].numpy(), record["depth_value"],
                                      (160, 64))), sample["depth"])
-    batch = collate([sparse, sparse])
+    batch = decode_batch([record, record], "png", "both", depth="sparse")
     assert batch["image"].shape == (2, 3, 64, 160) and batch["frame"].dtype == torch.int64
     assert isinstance(batch["depth_index"], list) and batch["drive"] == [record["drive"]] * 2
 

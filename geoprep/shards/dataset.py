@@ -20,7 +20,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.decode import DepthLayout, collate, decode_sample
+from geoprep.shards.decode import DepthLayout, batch_fields, decode_batch
 from geoprep.shards.formats import Format
 from geoprep.shards.order import (
     Segment,
@@ -33,7 +33,7 @@ from geoprep.shards.order import (
     segments,
     shard_order,
 )
-from geoprep.shards.reader import ShardReader, shard_layout
+from geoprep.shards.reader import Row, ShardReader, shard_layout
 from geoprep.shards.schema import Mode
 from geoprep.shards.source import Location, resolve_shards
 
@@ -48,10 +48,11 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     return (rank if rank is not None else (dist.get_rank() if active else 0)), world
 
 
-def _in_order(records: Iterator[dict[str, Any]], order: np.ndarray) -> Iterator[dict[str, Any]]:
-    """The records of a sequential stream in ``order`` (positions in the stream), holding
-    only those read but not yet emitted (fewer than the shuffle buffer)."""
-    pending: dict[int, dict[str, Any]] = {}
+def _in_order(records: Iterator[Row], order: np.ndarray) -> Iterator[Row]:
+    """The rows of a sequential stream in ``order`` (positions in the stream), holding
+    only those read but not yet emitted (fewer than the shuffle buffer, and the blocks
+    they belong to)."""
+    pending: dict[int, Row] = {}
     read = 0
     for position in order:
         while position not in pending:
@@ -75,7 +76,8 @@ class ShardDataset(IterableDataset):
             manifest order, e.g. for evaluation).
         seed: with the epoch (and rank, worker), fixes the order; >= 0.
         shuffle_buffer: records held per worker for the within-shard shuffle (memory:
-            this many encoded records per worker).
+            the blocks, row groups or HDF5 slices, holding this many records read and
+            not yet batched, per worker).
         depth: ``dense`` (Hd, Wd) metres maps, or ``sparse`` index/value lists.
         views: which of the stored views to decode: ``stereo`` (image, image_stereo) or
             ``mono`` (image, image_prev, image_next, the poses) of a shard built with that
@@ -152,10 +154,13 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _records(self, runs: list[Segment]) -> Iterator[dict[str, Any]]:
+    def _rows(self, runs: list[Segment]) -> Iterator[Row]:
+        """The rows of ``runs`` in sequence order, reading only the decoded fields."""
+        fields = batch_fields(self.views)
         for run in runs:
             with ShardReader(self.shards[run.shard]) as reader:
-                yield from reader.iter_records(run.start, run.stop)
+                for block in reader.blocks(run.start, run.stop, fields):
+                    yield from (Row(block, i) for i in range(len(block["frame"])))
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
@@ -169,17 +174,10 @@ class ShardDataset(IterableDataset):
         worker = ((info.id if info is not None else 0) + first) % self._workers
         runs, order = self._plan(worker)
         batches = batch_counts(len(order), self.batch_size, self.drop_last)
-        records = itertools.islice(_in_order(self._records(runs), order), delivered[worker],
-                                   min(len(order), batches * self.batch_size))
-        batch: list[dict[str, Any]] = []
-        for record in records:
-            batch.append(decode_sample(record, self.codec, self.views, self.depth,
-                                       self.resize_to))
-            if len(batch) == self.batch_size:
-                yield collate(batch)
-                batch = []
-        if batch:
-            yield collate(batch)
+        rows = itertools.islice(_in_order(self._rows(runs), order), delivered[worker],
+                                min(len(order), batches * self.batch_size))
+        while batch := list(itertools.islice(rows, self.batch_size)):
+            yield decode_batch(batch, self.codec, self.views, self.depth, self.resize_to)
 
     # -- epochs and resume ------------------------------------------------------------
     def set_epoch(self, epoch: int) -> None:

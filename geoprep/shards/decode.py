@@ -1,5 +1,5 @@
-"""Records (from :mod:`geoprep.shards.reader`) -> training samples of torch tensors, and
-batches of them.
+"""Records or block rows (from :mod:`geoprep.shards.reader`) -> batches of torch tensors
+(:func:`decode_batch`), or one training sample (:func:`decode_sample`).
 
 A sample holds, for a shard of image size (W, H) and depth size (Wd, Hd):
 
@@ -28,15 +28,24 @@ have five image sizes - are padded: each per-pixel field is placed at the top le
 there" (0 for images and depth, 255 = void for masks). ``image_size`` and ``depth_size``
 give each sample's own extent, so ``depth[i, :depth_size[i, 1], :depth_size[i, 0]]`` is
 sample i's native map (and depth > 0 its validity mask, padding included).
+
+A batch is decoded straight into its (B, ...) tensors: each image is decoded (raw: a view
+of the read buffer) and written channels-first into its slot, each depth map scattered
+into its slot of a zeroed buffer; nothing is decoded per sample and then stacked. In a
+DataLoader worker those tensors are allocated in shared memory, as the DataLoader's own
+collate does, so the batch crosses to the main process without a copy.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from math import prod
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 import torch
+from torch.utils.data import get_worker_info
 
 from geoprep.errors import GeoprepError
 from geoprep.geometry.intrinsics import resized_intrinsics
@@ -48,66 +57,74 @@ DEPTH_SCALE = 256.0
 """Stored depth units per metre (KITTI depth PNG convention)."""
 IDENTITY = ("date", "drive", "frame", "side", "split")
 SPARSE_KEYS = ("depth_index", "depth_value")
-PAD_VALUES = {"mask": 255}
-"""Fill of padded pixels per key (0 for every other per-pixel field)."""
+MASK_PAD = 255
+"""Fill of padded mask pixels (void); 0 for every other per-pixel field."""
+POSE_FIELDS = ("T_prev_cur", "T_next_cur")
 
 
-def image_tensor(rgb: np.ndarray) -> torch.Tensor:
-    """(H, W, 3) uint8 (any strides) -> contiguous (3, H, W) uint8 tensor (one copy)."""
-    return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))
+def batch_fields(mode: Mode) -> tuple[str, ...]:
+    """The record fields :func:`decode_batch` reads for ``mode`` (the columns a reader
+    needs to fetch: no paths, no ``scan_path``, only the views' images)."""
+    return (IDENTITY + tuple(sorted(fields_required_by(mode))) + ("mask", "image_size",
+            "depth_size", "K", "gravity_cam", "baseline_m", "depth_index", "depth_value")
+            + (POSE_FIELDS if mode != "stereo" else ()))
+
+
+NUMPY_DTYPES = {torch.uint8: np.uint8, torch.float32: np.float32}
+
+
+def _allocate(shape: Sequence[int], dtype: torch.dtype, fill: int | None) -> torch.Tensor:
+    """A tensor for a batch, filled with ``fill`` unless None: inside a DataLoader worker
+    in shared memory, as the DataLoader's collate allocates it (sent to the main process
+    without a copy); else ordinary memory.
+
+    A zero fill writes nothing where the pages come zeroed: numpy's ``zeros`` (calloc),
+    and a new shared memory object (``_new_shared`` creates and truncates one, which POSIX
+    zero-fills). Zeroing a batch of dense KITTI depth maps (15 MB) page by page cost ~1 ms
+    a sample."""
+    shape = tuple(shape)
+    if get_worker_info() is None:
+        if fill == 0:
+            return torch.from_numpy(np.zeros(shape, NUMPY_DTYPES[dtype]))
+        out = torch.empty(shape, dtype=dtype)
+    else:
+        storage = torch.UntypedStorage._new_shared(prod(shape) * dtype.itemsize)
+        out = torch.empty(0, dtype=dtype).set_(storage, 0, shape)
+        if fill == 0:
+            return out
+    return out if fill is None else out.fill_(fill)
+
+
+def _planar(rgb: np.ndarray, out: np.ndarray) -> None:
+    """Write an (h, w, 3) uint8 image channels-first into ``out`` (3, >= h, >= w) at the
+    top left. Deinterleaved by OpenCV where the planes are contiguous (~1.5x numpy's
+    strided copy)."""
+    height, width = rgb.shape[:2]
+    if out.shape[1:] == (height, width) and rgb.flags.c_contiguous:
+        for channel in range(3):
+            cv2.extractChannel(rgb, channel, out[channel])
+    else:
+        out[:, :height, :width] = rgb.transpose(2, 0, 1)
+
+
+def _scatter_depth(out: np.ndarray, index: np.ndarray, value: np.ndarray) -> None:
+    """Depth * 256 ``value`` (M,) at row-major ``index`` (M,) of a (Hd, Wd) map, written
+    in metres into a zeroed ``out`` (>= Hd, >= Wd) at the top left (``out`` is (Hd,
+    Wd) unless padded)."""
+    metres = value.astype(np.float32) / DEPTH_SCALE
+    if out.flags.c_contiguous:
+        out.reshape(-1)[index] = metres
+    else:
+        out[np.divmod(index, out.shape[1])] = metres
 
 
 def dense_depth(index: np.ndarray, value: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(Hd, Wd) float32 metres from row-major ``index`` (M,) and depth * 256 ``value``
     (M,) at ``size`` (Wd, Hd); 0 where there is no measurement."""
     width, height = size
-    depth = np.zeros(width * height, np.float32)
-    depth[index] = value.astype(np.float32) / DEPTH_SCALE
-    return depth.reshape(height, width)
-
-
-def _present(record: dict[str, Any], name: str, mode: Mode, where: str) -> Any:
-    if record[name] is None:
-        raise GeoprepError(f"record field {name!r} is null but mode {mode} needs it", where)
-    return record[name]
-
-
-def decode_sample(record: dict[str, Any], codec: Codec, mode: Mode,
-                  depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None
-                  ) -> dict[str, Any]:
-    """A training sample (see the module docstring) from one record of a shard with
-    ``codec`` and ``mode``; images, mask and K resized to ``resize_to`` (W', H') where the
-    record is stored at another size.
-
-    Raises:
-        GeoprepError: undecodable image or mask, a size other than the record's, or a
-            null field the mode needs (names the sample).
-    """
-    where = f"{record['drive']} frame {record['frame']} side {record['side']}"
-    size = tuple(record["image_size"])
-    target = tuple(resize_to) if resize_to is not None and tuple(resize_to) != size else None
-    out: dict[str, Any] = {name: record[name] for name in IDENTITY}
-    for name in sorted(fields_required_by(mode)):
-        data = _present(record, name, mode, where)["bytes"]
-        out[name] = image_tensor(decode_image(data, codec, size, where, target))
-    mask = decode_mask(record["mask"]["bytes"], size, where)
-    out["mask"] = torch.from_numpy(mask if target is None else resize_mask(mask, target))
-    names = ("K", "gravity_cam") + (("T_prev_cur", "T_next_cur") if mode != "stereo" else ())
-    out.update({name: torch.from_numpy(np.asarray(_present(record, name, mode, where),
-                                                   np.float32)) for name in names})
-    if target is not None:
-        K = resized_intrinsics(out["K"].numpy(), size, target)
-        out["K"] = torch.from_numpy(K.astype(np.float32))
-    out["baseline_m"] = record["baseline_m"]
-    out["image_size"] = torch.tensor(target or size, dtype=torch.int64)
-    out["depth_size"] = torch.tensor(record["depth_size"], dtype=torch.int64)
-    index, value = record["depth_index"], record["depth_value"]
-    if depth == "dense":
-        out["depth"] = torch.from_numpy(dense_depth(index, value, record["depth_size"]))
-    else:
-        out["depth_index"] = torch.from_numpy(index.astype(np.int64))
-        out["depth_value"] = torch.from_numpy(value.astype(np.float32) / np.float32(DEPTH_SCALE))
-    return out
+    depth = np.zeros((height, width), np.float32)
+    _scatter_depth(depth, index, value)
+    return depth
 
 
 def pad_stack(arrays: Sequence[np.ndarray], fill: int | float = 0) -> np.ndarray:
@@ -123,22 +140,94 @@ def pad_stack(arrays: Sequence[np.ndarray], fill: int | float = 0) -> np.ndarray
     return out
 
 
-def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """A batch of B samples: tensors stacked to (B, ...) (per-pixel fields of different
-    sizes padded, see the module docstring), ``frame`` (B,) int64, ``baseline_m`` (B,)
-    float32; strings and sparse depth stay lists of length B.
+def _where(row: Mapping[str, Any]) -> str:
+    return f"{row['drive']} frame {row['frame']} side {row['side']}"
 
-    Stacks with numpy (the tensors share its memory): ``torch.stack`` of a few MB took
-    3 ms on one thread and 35 ms on two busy cores against 0.8 ms for ``np.stack``."""
-    out: dict[str, Any] = {}
-    for key in samples[0]:
-        values = [s[key] for s in samples]
-        if key in SPARSE_KEYS or isinstance(values[0], str):
-            out[key] = values
-        elif isinstance(values[0], torch.Tensor):
-            out[key] = torch.from_numpy(pad_stack([v.numpy() for v in values],
-                                                  PAD_VALUES.get(key, 0)))
-        else:
-            out[key] = torch.tensor(values, dtype=torch.float32 if key == "baseline_m"
-                                    else torch.int64)
+
+def _present(row: Mapping[str, Any], name: str, mode: Mode) -> Any:
+    if row[name] is None:
+        raise GeoprepError(f"record field {name!r} is null but mode {mode} needs it",
+                           _where(row))
+    return row[name]
+
+
+def decode_batch(rows: Sequence[Mapping[str, Any]], codec: Codec, mode: Mode,
+                 depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None
+                 ) -> dict[str, Any]:
+    """A batch of B samples (see the module docstring) from B records or block rows of a
+    shard with ``codec`` and ``mode``; images, mask and K resized to ``resize_to`` (W',
+    H') where a row is stored at another size.
+
+    Returns:
+        ``date``, ``drive``, ``side``, ``split``: lists of B str; ``frame`` (B,) int64;
+        per view ``image*`` (B, 3, H, W) uint8; ``mask`` (B, H, W) uint8; ``K`` (B, 3, 3),
+        ``gravity_cam`` (B, 3), ``T_prev_cur``, ``T_next_cur`` (B, 4, 4) (mono, both)
+        float32; ``baseline_m`` (B,) float32; ``image_size``, ``depth_size`` (B, 2)
+        int64; ``depth`` (B, Hd, Wd) float32, or ``depth_index`` / ``depth_value``:
+        lists of B (M_i,) int64 / float32 tensors.
+
+    Raises:
+        GeoprepError: undecodable image or mask, a size other than the row's, or a null
+            field the mode needs (names the sample).
+    """
+    count = len(rows)
+    stored = [tuple(r["image_size"]) for r in rows]
+    wanted = None if resize_to is None else (int(resize_to[0]), int(resize_to[1]))
+    targets = [None if wanted is None or wanted == size else wanted for size in stored]
+    sizes = [target or size for target, size in zip(targets, stored)]
+    width, height = max(w for w, _ in sizes), max(h for _, h in sizes)
+    ragged = len(set(sizes)) > 1
+    out: dict[str, Any] = {name: [r[name] for r in rows] for name in IDENTITY}
+    out["frame"] = torch.tensor(out["frame"], dtype=torch.int64)
+    for name in sorted(fields_required_by(mode)):
+        images = _allocate((count, 3, height, width), torch.uint8, 0 if ragged else None)
+        array = images.numpy()
+        for i, row in enumerate(rows):
+            data = _present(row, name, mode)["bytes"]
+            _planar(decode_image(data, codec, stored[i], _where(row), targets[i]), array[i])
+        out[name] = images
+    masks = _allocate((count, height, width), torch.uint8, MASK_PAD if ragged else None)
+    array = masks.numpy()
+    for i, row in enumerate(rows):
+        mask = decode_mask(row["mask"]["bytes"], stored[i], _where(row))
+        mask = mask if targets[i] is None else resize_mask(mask, targets[i])
+        array[i, :mask.shape[0], :mask.shape[1]] = mask
+    out["mask"] = masks
+    for name in ("K", "gravity_cam") + (POSE_FIELDS if mode != "stereo" else ()):
+        out[name] = torch.from_numpy(np.stack([np.asarray(_present(r, name, mode), np.float32)
+                                               for r in rows]))
+    for i, target in enumerate(targets):
+        if target is not None:
+            K = resized_intrinsics(out["K"][i].numpy(), stored[i], target)
+            out["K"][i] = torch.from_numpy(K.astype(np.float32))
+    out["baseline_m"] = torch.tensor([r["baseline_m"] for r in rows], dtype=torch.float32)
+    out["image_size"] = torch.tensor(sizes, dtype=torch.int64)
+    depth_sizes = [tuple(r["depth_size"]) for r in rows]
+    out["depth_size"] = torch.tensor(depth_sizes, dtype=torch.int64)
+    if depth == "dense":
+        maps = _allocate((count, max(h for _, h in depth_sizes), max(w for w, _ in depth_sizes)),
+                         torch.float32, 0)
+        array = maps.numpy()
+        for i, (row, (w, h)) in enumerate(zip(rows, depth_sizes)):
+            _scatter_depth(array[i, :h, :w], row["depth_index"], row["depth_value"])
+        out["depth"] = maps
+    else:
+        out["depth_index"] = [torch.from_numpy(r["depth_index"].astype(np.int64)) for r in rows]
+        out["depth_value"] = [torch.from_numpy(r["depth_value"].astype(np.float32)
+                                               / np.float32(DEPTH_SCALE)) for r in rows]
     return out
+
+
+def decode_sample(record: Mapping[str, Any], codec: Codec, mode: Mode,
+                  depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None
+                  ) -> dict[str, Any]:
+    """One training sample (see the module docstring) from one record: the batch of one
+    of :func:`decode_batch` without its batch axis (``frame`` int and ``baseline_m``
+    float as in the record).
+
+    Raises:
+        GeoprepError: as :func:`decode_batch`.
+    """
+    batch = decode_batch([record], codec, mode, depth, resize_to)
+    return {key: record[key] if key in ("frame", "baseline_m") else value[0]
+            for key, value in batch.items()}

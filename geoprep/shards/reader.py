@@ -14,6 +14,12 @@ A record is a dict keyed by the fields of ``schemas/shard_record.json``, with va
   ``depth_value``: (M,) uint16, depth * 256 (read-only views of the read buffer).
 
 Parquet and HDF5 shards of the same build give equal records.
+
+:meth:`ShardReader.blocks` is the batch decoder's path (``ShardDataset``): the rows of one
+read (a Parquet row group, an HDF5 slice) column-wise, only the fields asked for, with
+image and mask bytes as read-only uint8 views of the read buffer instead of Python
+``bytes`` (no copy, no per-row object); :class:`Row` is one row of a block, read like a
+record.
 """
 
 from __future__ import annotations
@@ -24,10 +30,12 @@ from typing import Any
 import h5py
 import numpy as np
 import pyarrow as pa
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from geoprep.errors import GeoprepError
 from geoprep.shards.schema import (
+    ENCODED_FIELDS,
     NULL_FREE,
     Codec,
     Mode,
@@ -44,6 +52,19 @@ HDF5_READ_ROWS = 32
 """Rows read per HDF5 slice (twice the writer's chunk rows)."""
 
 Columns = dict[str, list[Any]]
+"""Per-field row values of a block (see :meth:`ShardReader.blocks`)."""
+
+
+class Row:
+    """Row ``index`` of a block: ``row[field]`` is ``columns[field][index]``."""
+
+    __slots__ = ("columns", "index")
+
+    def __init__(self, columns: Columns, index: int):
+        self.columns, self.index = columns, index
+
+    def __getitem__(self, name: str) -> Any:
+        return self.columns[name][self.index]
 
 
 def _fixed(name: str, matrix: np.ndarray, valid: np.ndarray) -> list[Any]:
@@ -54,8 +75,19 @@ def _fixed(name: str, matrix: np.ndarray, valid: np.ndarray) -> list[Any]:
     return [row.reshape(shape) if ok else None for row, ok in zip(matrix, valid)]
 
 
-def _structs(data: Sequence[bytes], paths: Sequence[str], valid: np.ndarray) -> list[Any]:
-    return [{"bytes": b, "path": p} if ok else None for b, p, ok in zip(data, paths, valid)]
+def _structs(members: dict[str, Sequence[Any]], valid: np.ndarray) -> list[Any]:
+    """Per-row ``{member: value}`` dicts of a struct column (None where null)."""
+    names = list(members)
+    return [dict(zip(names, values)) if ok else None
+            for values, ok in zip(zip(*members.values()), valid)]
+
+
+def _binary_views(array: pa.Array) -> list[np.ndarray]:
+    """Per-row read-only uint8 views of a binary array's value buffer (no copy)."""
+    _, offsets, data = array.buffers()
+    bounds = np.frombuffer(offsets, np.int32, len(array) + 1, array.offset * 4)
+    values = np.frombuffer(data, np.uint8) if data is not None else np.empty(0, np.uint8)
+    return [values[a:b] for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist())]
 
 
 def _kind(kind: pa.DataType) -> str:
@@ -70,12 +102,14 @@ def _arrow_columns(table: pa.Table) -> Columns:
     """Per-field row values of an Arrow table of the record schema."""
     out: Columns = {}
     for field in table.schema:
-        array = table.column(field.name).combine_chunks()
+        column = table.column(field.name)  # one chunk per row group: no copy
+        array = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
         valid = array.is_valid().to_numpy(zero_copy_only=False)
         kind = _kind(field.type)
         if kind == "struct":
-            data, paths = (m.to_pylist() for m in array.flatten())
-            out[field.name] = _structs(data, paths, valid)
+            members = {m.name: (_binary_views(a) if pa.types.is_binary(m.type) else
+                                a.to_pylist()) for m, a in zip(field.type, array.flatten())}
+            out[field.name] = _structs(members, valid)
         elif kind == "fixed":
             k = field.type.list_size
             flat = array.values.slice(array.offset * k, len(array) * k)
@@ -90,18 +124,22 @@ def _arrow_columns(table: pa.Table) -> Columns:
     return out
 
 
-def _hdf5_columns(file: h5py.File, schema: pa.Schema, start: int, stop: int) -> Columns:
+def _hdf5_columns(file: h5py.File, fields: Sequence[pa.Field], start: int, stop: int
+                  ) -> Columns:
     """Per-field row values of rows ``start:stop`` of an HDF5 shard."""
     out: Columns = {}
     rows = slice(start, stop)
-    for field in schema:
+    for field in fields:
         name = field.name
         valid = (np.ones(stop - start, dtype=bool) if name in NULL_FREE
                  else file[f"valid/{name}"][rows])
         kind = _kind(field.type)
         if kind == "struct":
-            data = [v.tobytes() for v in file[f"{name}/bytes"][rows]]
-            out[name] = _structs(data, file[f"{name}/path"].asstr()[rows].tolist(), valid)
+            members = {m.name: (list(file[f"{name}/{m.name}"][rows])
+                                if pa.types.is_binary(m.type) else
+                                file[f"{name}/{m.name}"].asstr()[rows].tolist())
+                       for m in field.type}
+            out[name] = _structs(members, valid)
         elif kind == "fixed":
             out[name] = _fixed(name, file[name][rows], valid)
         elif kind == "list":
@@ -113,10 +151,35 @@ def _hdf5_columns(file: h5py.File, schema: pa.Schema, start: int, stop: int) -> 
     return out
 
 
-def _rows(columns: Columns) -> Iterator[dict[str, Any]]:
+def _selected(schema: pa.Schema, fields: Sequence[str] | None) -> list[pa.Field]:
+    """The fields of ``schema`` to read: ``fields`` (struct fields without their
+    ``path`` member: the decoder reads bytes only), or every field whole."""
+    if fields is None:
+        return list(schema)
+    out = []
+    for name in fields:
+        field = schema.field(name)
+        if pa.types.is_struct(field.type):
+            field = field.with_type(pa.struct([field.type.field("bytes")]))
+        out.append(field)
+    return out
+
+
+def _parquet_columns(fields: Sequence[pa.Field]) -> list[str]:
+    """Parquet column selections of ``fields`` (``name.member`` for struct members)."""
+    return [f"{f.name}.{m.name}" if pa.types.is_struct(f.type) else f.name
+            for f in fields for m in (f.type if pa.types.is_struct(f.type) else [None])]
+
+
+def _records(columns: Columns) -> Iterator[dict[str, Any]]:
+    """Records (image bytes as ``bytes``) of a block of every field."""
     names = list(columns)
     for values in zip(*columns.values()):
-        yield dict(zip(names, values))
+        record = dict(zip(names, values))
+        for name in ENCODED_FIELDS:
+            if record[name] is not None:
+                record[name] = {**record[name], "bytes": record[name]["bytes"].tobytes()}
+        yield record
 
 
 class ShardReader:
@@ -130,16 +193,25 @@ class ShardReader:
 
     def __init__(self, shard: ShardFile):
         self.shard = shard
+        local = isinstance(shard.fs, pafs.LocalFileSystem)
+        self._stream: pa.NativeFile | None = None
         try:
-            self._stream = shard.fs.open_input_file(shard.path)
             if shard.format == "parquet":
+                # local files memory-mapped: a quarter less time per row group than a
+                # buffered read (the column chunks are copied once, from the page cache)
+                self._stream = (pa.memory_map(shard.path) if local
+                                else shard.fs.open_input_file(shard.path))
                 self._parquet: pq.ParquetFile | None = pq.ParquetFile(self._stream)
                 self._hdf5: h5py.File | None = None
                 self.codec, self.mode = validate_table(self._parquet.schema_arrow, shard.uri)
                 self.num_rows = self._parquet.metadata.num_rows
             else:
                 self._parquet = None
-                self._hdf5 = h5py.File(self._stream, "r")
+                # local files through HDF5's own driver; others through the pyarrow
+                # stream (h5py calls back into Python for every read)
+                if not local:
+                    self._stream = shard.fs.open_input_file(shard.path)
+                self._hdf5 = h5py.File(self._stream if not local else shard.path, "r")
                 self.codec, self.mode, self.num_rows = validate_hdf5(self._hdf5, shard.uri)
         except (OSError, pa.ArrowInvalid) as exc:
             raise GeoprepError(f"cannot read {shard.format} shard: {exc}", shard.uri) from None
@@ -156,32 +228,47 @@ class ShardReader:
     def close(self) -> None:
         if self._hdf5 is not None:
             self._hdf5.close()
-        self._stream.close()
+        if self._stream is not None:
+            self._stream.close()
 
-    def _chunks(self, start: int, stop: int) -> Iterator[Columns]:
+    def _chunks(self, start: int, stop: int, fields: Sequence[str] | None
+                ) -> Iterator[Columns]:
+        selected = _selected(record_schema(self.codec, self.mode), fields)
         if self._parquet is not None:
+            columns = None if fields is None else _parquet_columns(selected)
             first = 0
             for group in range(self._parquet.metadata.num_row_groups):
                 count = self._parquet.metadata.row_group(group).num_rows
                 lo, hi = max(start, first), min(stop, first + count)
                 if lo < hi:
-                    table = self._parquet.read_row_group(group)
+                    table = self._parquet.read_row_group(group, columns=columns)
                     yield _arrow_columns(table.slice(lo - first, hi - lo))
                 first += count
         else:
-            schema = record_schema(self.codec, self.mode)
             for lo in range(start, stop, HDF5_READ_ROWS):
-                yield _hdf5_columns(self._hdf5, schema, lo, min(stop, lo + HDF5_READ_ROWS))
+                yield _hdf5_columns(self._hdf5, selected, lo, min(stop, lo + HDF5_READ_ROWS))
 
-    def iter_records(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
-        """Records ``start:stop`` in file order (see the module docstring for values)."""
+    def blocks(self, start: int = 0, stop: int | None = None,
+               fields: Sequence[str] | None = None) -> Iterator[Columns]:
+        """Rows ``start:stop`` in file order, a block per read: per-field row values as
+        in records, except that the struct fields (images, mask) hold their bytes as
+        ``(n,) uint8`` read-only views; ``fields``: the fields to read (struct fields
+        then without their ``path``), None: all.
+
+        Raises:
+            GeoprepError: an unreadable row group or slice (names the shard).
+        """
         stop = self.num_rows if stop is None else min(stop, self.num_rows)
         try:
-            for columns in self._chunks(start, stop):
-                yield from _rows(columns)
+            yield from self._chunks(start, stop, fields)
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
             raise GeoprepError(f"cannot read records {start}:{stop}: {exc}",
                                self.shard.uri) from None
+
+    def iter_records(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
+        """Records ``start:stop`` in file order (see the module docstring for values)."""
+        for columns in self.blocks(start, stop):
+            yield from _records(columns)
 
 
 def shard_layout(shards: Sequence[ShardFile]) -> tuple[list[int], Codec, Mode]:
