@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterator, Sequence
-from typing import Any
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import numpy as np
 import torch.distributed as dist
@@ -46,6 +47,27 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     active = dist.is_available() and dist.is_initialized()
     world = world_size if world_size is not None else (dist.get_world_size() if active else 1)
     return (rank if rank is not None else (dist.get_rank() if active else 0)), world
+
+
+T = TypeVar("T")
+_END = object()
+
+
+def _read_ahead(items: Iterator[T]) -> Iterator[T]:
+    """``items``, the next one produced in a thread while the caller works on the current
+    one: a block's file read (pyarrow releases the GIL) overlaps the previous block's
+    decoding. Same items, same order."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="geoprep-read")
+    try:
+        pending = pool.submit(next, items, _END)
+        while (item := pending.result()) is not _END:
+            pending = pool.submit(next, items, _END)
+            yield item  # type: ignore[misc]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        close = getattr(items, "close", None)
+        if close is not None:
+            close()
 
 
 def _in_order(records: Iterator[Row], order: np.ndarray) -> Iterator[Row]:
@@ -154,13 +176,17 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _rows(self, runs: list[Segment]) -> Iterator[Row]:
-        """The rows of ``runs`` in sequence order, reading only the decoded fields."""
+    def _blocks(self, runs: list[Segment]) -> Iterator[dict[str, list[Any]]]:
         fields = batch_fields(self.views)
         for run in runs:
             with ShardReader(self.shards[run.shard]) as reader:
-                for block in reader.blocks(run.start, run.stop, fields):
-                    yield from (Row(block, i) for i in range(len(block["frame"])))
+                yield from reader.blocks(run.start, run.stop, fields)
+
+    def _rows(self, runs: list[Segment]) -> Iterator[Row]:
+        """The rows of ``runs`` in sequence order, reading only the decoded fields, the
+        next block read ahead."""
+        for block in _read_ahead(self._blocks(runs)):
+            yield from (Row(block, i) for i in range(len(block["frame"])))
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
