@@ -6,6 +6,7 @@ shards, both formats, dense and sparse depth, and batches mixing image sizes."""
 
 from __future__ import annotations
 
+import shutil
 from typing import Any
 
 import cv2
@@ -159,3 +160,17 @@ def test_block_rows_decode_like_records_and_sparse_depth(shards):
         assert torch.equal(dense[sparse["depth_index"][i]], sparse["depth_value"][i])
     with pytest.raises(GeoprepError, match="frame 1 side l: record field 'image_stereo' is null"):
         decode_batch([{**records[0], "image_stereo": None}], "png", "stereo")
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_shard_that_cannot_be_read_stops_the_epoch_naming_it(shards, tmp_path, workers):
+    """The next block is read in a thread: its error still reaches the caller."""
+    root = tmp_path / "shards"
+    shutil.copytree(shards, root)
+    files = sorted((root / "train").glob("*.parquet"))
+    bad = files[-1]
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    ds = ShardDataset(root, batch_size=2, num_workers=workers, shuffle=False)
+    with pytest.raises(GeoprepError, match="cannot read parquet shard") as info:
+        list(ds.batches(0))
+    assert bad.name in str(info.value)
