@@ -23,11 +23,12 @@ the depth scattered into a zeroed map) and batch with torch's default collate. O
 unshuffled batch of each loader is checked bit-identical to geoprep's (folder-of-PNG
 excepted: it resizes the native PNGs itself).
 
-Printed: the floor (the same per-sample decode from records in memory; and decode +
-collate into batches), then per loader and DataLoader workers (``--workers``, default 0
-and 2) samples/s best / median over ``--rounds`` alternating rounds of one shuffled
-epoch each (worker start-up included), the ratio to geoprep's Parquet reader, and the
-median time to the first batch (from ``iter(loader)``; datasets made beforehand).
+Printed: per loader and DataLoader workers (``--workers``, default 0 and 2) samples/s
+best / median over ``--rounds`` alternating rounds of one shuffled epoch each (worker
+start-up included), the ratio to geoprep's Parquet reader, and the median time to the
+first batch (from ``iter(loader)``; datasets made beforehand); with them, at 0 workers,
+the floor: the same per-sample decode from the records' fields in memory, alone and
+with torch's collate into batches.
 
 The peers are benchmark-only dependencies, in their own venv (``import streaming``
 needs torchvision, and PyPI's torchvision does not import beside the CPU torch wheel of
@@ -79,6 +80,8 @@ ARRAYS = {"image_size": np.int32, "depth_size": np.int32, "K": np.float64,
 """The stored non-image fields and their dtypes (as in the shards)."""
 CAMERA = {"l": 2, "r": 3}
 FOLDER_GOAL = 5.0
+FLOOR = ("floor: decode", "floor: +collate")
+PEERS = ("HF datasets", "MDS", "webdataset")
 Epoch = Callable[[], Iterable[dict]]
 
 
@@ -245,20 +248,20 @@ def timed_epoch(loader: Iterable[dict]) -> tuple[float, float]:
     return count / (time.perf_counter() - start), first or 0.0
 
 
-def floor_rates(records: list[dict[str, Any]], rounds: int, batch: int) -> tuple[float, float]:
-    """Best samples/s of the per-sample decode from memory, and of decode + collate."""
+def floor_loaders(records: list[dict[str, Any]], batch: int
+                  ) -> dict[str, Callable[[int, bool], Iterable[dict]]]:
+    """The floor, in one process from the records' stored fields in memory: the per-sample
+    decode alone (batches of ``batch`` decoded samples, not stacked), and decode + collate."""
     fields = [stored_fields(r) for r in records]
-    decode, collate = 0.0, 0.0
-    for _ in range(rounds):
-        start = time.perf_counter()
-        samples = [decode_fields(f) for f in fields]
-        decode = max(decode, len(fields) / (time.perf_counter() - start))
-        start = time.perf_counter()
+
+    def decode(workers: int, shuffle: bool) -> Iterator[dict]:
         for i in range(0, len(fields), batch):
-            default_collate([decode_fields(f) for f in fields[i:i + batch]])
-        collate = max(collate, len(fields) / (time.perf_counter() - start))
-        del samples
-    return decode, collate
+            yield {"image": [decode_fields(f) for f in fields[i:i + batch]]}
+
+    def collate(workers: int, shuffle: bool) -> Iterator[dict]:
+        for i in range(0, len(fields), batch):
+            yield default_collate([decode_fields(f) for f in fields[i:i + batch]])
+    return {FLOOR[0]: decode, FLOOR[1]: collate}
 
 
 def check_identical(batches: dict[str, dict[str, Any]]) -> list[str]:
@@ -333,8 +336,9 @@ def main() -> None:
         firsts = {name: next(iter(make(0, False))) for name, make in loaders.items()
                   if name != "folder-of-PNG"}
         differ = check_identical(firsts)
-        decode_floor, collate_floor = floor_rates(records, args.rounds, batch)
-        settings = [(name, w) for w in args.workers for name in loaders]
+        loaders.update(floor_loaders(records, batch))
+        settings = [(name, w) for w in args.workers for name in loaders
+                    if name not in FLOOR or w == 0]
         for name, workers in settings:  # warm-up: page cache, worker imports
             timed_epoch(loaders[name](workers, True))
         rates: dict[tuple[str, int], list[float]] = {s: [] for s in settings}
@@ -353,32 +357,35 @@ def main() -> None:
         print(f"  skipped: {line}")
     print("  one unshuffled batch bit-identical across " + ", ".join(firsts) + ": "
           + ("yes" if not differ else "NO: " + "; ".join(differ)))
-    print(f"  floor, one process: decode from memory {decode_floor:.0f} samples/s; "
-          f"decode + collate {collate_floor:.0f}")
-    print(f"  {'loader':14s} {'workers':>7s} {'best':>7s} {'median':>7s} {'vs geoprep':>11s} "
+    print(f"  {'loader':16s} {'workers':>7s} {'best':>7s} {'median':>7s} {'vs geoprep':>11s} "
           f"{'1st batch s':>11s}")
+    best = {s: max(r) for s, r in rates.items()}
+    median = {s: statistics.median(r) for s, r in rates.items()}
     for name, workers in settings:
-        best, median = max(rates[name, workers]), statistics.median(rates[name, workers])
-        ours = statistics.median(rates["geoprep", workers])
-        print(f"  {name:14s} {workers:7d} {best:7.0f} {median:7.0f} {median / ours:11.2f} "
-              f"{statistics.median(ttfb[name, workers]):11.3f}")
+        first = "" if name in FLOOR else f"{statistics.median(ttfb[name, workers]):11.3f}"
+        print(f"  {name:16s} {workers:7d} {best[name, workers]:7.0f} {median[name, workers]:7.0f} "
+              f"{median[name, workers] / median['geoprep', workers]:11.2f} {first}")
+    print("  ratios, best / median:")
     for workers in args.workers:
-        peers = [n for n in ("HF datasets", "MDS", "webdataset") if n in loaders]
-        ours = statistics.median(rates["geoprep", workers])
+        ours = ("geoprep", workers)
+        peers = [(n, workers) for n in PEERS if n in loaders]
         if peers:
-            top = max(peers, key=lambda n: statistics.median(rates[n, workers]))
-            print(f"  {workers} workers: geoprep / fastest peer ({top}) "
-                  f"{ours / statistics.median(rates[top, workers]):.2f} (goal > 1)")
+            top = max(peers, key=lambda p: median[p])
+            print(f"  {workers} workers: geoprep / fastest peer ({top[0]}) "
+                  f"{best[ours] / max(best[p] for p in peers):.2f} / "
+                  f"{median[ours] / median[top]:.2f} (goal > 1)")
+            print(f"  {workers} workers: time to first batch, geoprep / MDS "
+                  f"{statistics.median(ttfb[ours]) / statistics.median(ttfb['MDS', workers]):.2f}"
+                  " (goal <= 1)" if ("MDS", workers) in ttfb else "")
         if workers == 0:
-            print(f"  0 workers: geoprep / decode + collate floor "
-                  f"{ours / collate_floor:.2f} (goal >= 0.80)")
-        if "folder-of-PNG" in loaders:
+            floor = (FLOOR[1], 0)
+            print(f"  0 workers: geoprep / decode + collate floor {best[ours] / best[floor]:.2f} / "
+                  f"{median[ours] / median[floor]:.2f} (goal >= 0.80)")
+        if ("folder-of-PNG", workers) in rates:
             print(f"  {workers} workers: geoprep / folder-of-PNG "
-                  f"{ours / statistics.median(rates['folder-of-PNG', workers]):.1f}x "
-                  f"(goal >= {FOLDER_GOAL:.0f}x)")
+                  f"{median[ours] / median['folder-of-PNG', workers]:.1f}x (goal >= {FOLDER_GOAL:.0f}x)")
     print(json.dumps({"rates": {f"{n}|{w}": r for (n, w), r in rates.items()},
-                      "first_batch_s": {f"{n}|{w}": t for (n, w), t in ttfb.items()},
-                      "floor": [decode_floor, collate_floor]}))
+                      "first_batch_s": {f"{n}|{w}": t for (n, w), t in ttfb.items()}}))
 
 
 if __name__ == "__main__":

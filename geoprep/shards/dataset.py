@@ -183,9 +183,11 @@ class ShardDataset(IterableDataset):
                 yield from reader.blocks(run.start, run.stop, fields)
 
     def _rows(self, runs: list[Segment]) -> Iterator[Row]:
-        """The rows of ``runs`` in sequence order, reading only the decoded fields, the
-        next block read ahead."""
-        for block in _read_ahead(self._blocks(runs)):
+        """The rows of ``runs`` in sequence order, reading only the decoded fields; without
+        DataLoader workers the next block is read ahead (with them, the workers overlap
+        reading and decoding, and a thread more each only contends for the cores)."""
+        blocks = self._blocks(runs)
+        for block in _read_ahead(blocks) if get_worker_info() is None else blocks:
             yield from (Row(block, i) for i in range(len(block["frame"])))
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
