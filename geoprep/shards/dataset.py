@@ -17,11 +17,12 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import numpy as np
+import pyarrow as pa
 import torch.distributed as dist
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.decode import DepthLayout, batch_fields, decode_batch
+from geoprep.shards.decode import DepthLayout, batch_fields, decode_batch, sample_name
 from geoprep.shards.formats import Format
 from geoprep.shards.order import (
     Segment,
@@ -70,11 +71,11 @@ def _read_ahead(items: Iterator[T]) -> Iterator[T]:
             close()
 
 
-def _in_order(records: Iterator[Row], order: np.ndarray) -> Iterator[Row]:
-    """The rows of a sequential stream in ``order`` (positions in the stream), holding
-    only those read but not yet emitted (fewer than the shuffle buffer, and the blocks
-    they belong to)."""
-    pending: dict[int, Row] = {}
+def _in_order(records: Iterator[Any], order: np.ndarray) -> Iterator[Any]:
+    """The items of a sequential stream in ``order`` (positions in the stream), holding
+    only those read but not yet emitted (fewer than the shuffle buffer; for rows, and
+    the blocks they belong to)."""
+    pending: dict[int, Any] = {}
     read = 0
     for position in order:
         while position not in pending:
@@ -176,19 +177,27 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _blocks(self, runs: list[Segment]) -> Iterator[dict[str, list[Any]]]:
+    def _blocks(self, runs: list[Segment]) -> Iterator[tuple[str, dict[str, list[Any]]]]:
+        """(shard URI, block) of each block of ``runs``, in stream order."""
         fields = batch_fields(self.views)
         for run in runs:
             with ShardReader(self.shards[run.shard]) as reader:
-                yield from reader.blocks(run.start, run.stop, fields)
+                try:
+                    for block in reader.blocks(run.start, run.stop, fields):
+                        yield reader.shard.uri, block
+                except (UnicodeDecodeError, pa.ArrowException) as exc:  # a damaged shard
+                    raise GeoprepError(f"cannot read records {run.start}:{run.stop}: "
+                                       f"{' '.join(str(exc).split())[:200]}",
+                                       reader.shard.uri) from None
 
-    def _rows(self, runs: list[Segment]) -> Iterator[Row]:
-        """The rows of ``runs`` in sequence order, reading only the decoded fields; without
-        DataLoader workers the next block is read ahead (with them, the workers overlap
-        reading and decoding, and a thread more each only contends for the cores)."""
+    def _rows(self, runs: list[Segment]) -> Iterator[tuple[str, Row]]:
+        """(shard URI, row) of the rows of ``runs`` in stream order, reading only the
+        decoded fields; without DataLoader workers the next block is read ahead (with
+        them, the workers overlap reading and decoding, and a thread more each only
+        contends for the cores)."""
         blocks = self._blocks(runs)
-        for block in _read_ahead(blocks) if get_worker_info() is None else blocks:
-            yield from (Row(block, i) for i in range(len(block["frame"])))
+        for uri, block in _read_ahead(blocks) if get_worker_info() is None else blocks:
+            yield from ((uri, Row(block, i)) for i in range(len(block["frame"])))
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
@@ -205,7 +214,13 @@ class ShardDataset(IterableDataset):
         rows = itertools.islice(_in_order(self._rows(runs), order), delivered[worker],
                                 min(len(order), batches * self.batch_size))
         while batch := list(itertools.islice(rows, self.batch_size)):
-            yield decode_batch(batch, self.codec, self.views, self.depth, self.resize_to)
+            try:
+                yield decode_batch([row for _, row in batch], self.codec, self.views,
+                                   self.depth, self.resize_to)
+            except GeoprepError as error:  # name the shard, then the record in it
+                uri = next((u for u, row in batch if sample_name(row) == str(error.path)),
+                           batch[0][0])
+                raise GeoprepError(f"{error.path}: {error.reason}", uri) from None
 
     # -- epochs and resume ------------------------------------------------------------
     def set_epoch(self, epoch: int) -> None:

@@ -140,14 +140,15 @@ def pad_stack(arrays: Sequence[np.ndarray], fill: int | float = 0) -> np.ndarray
     return out
 
 
-def _where(row: Mapping[str, Any]) -> str:
+def sample_name(row: Mapping[str, Any]) -> str:
+    """How errors name a record: ``<drive> frame <n> side <l|r>``."""
     return f"{row['drive']} frame {row['frame']} side {row['side']}"
 
 
 def _present(row: Mapping[str, Any], name: str, mode: Mode) -> Any:
     if row[name] is None:
         raise GeoprepError(f"record field {name!r} is null but mode {mode} needs it",
-                           _where(row))
+                           sample_name(row))
     return row[name]
 
 
@@ -184,12 +185,13 @@ def decode_batch(rows: Sequence[Mapping[str, Any]], codec: Codec, mode: Mode,
         array = images.numpy()
         for i, row in enumerate(rows):
             data = _present(row, name, mode)["bytes"]
-            _planar(decode_image(data, codec, stored[i], _where(row), targets[i]), array[i])
+            rgb = decode_image(data, codec, stored[i], sample_name(row), targets[i])
+            _planar(rgb, array[i])
         out[name] = images
     masks = _allocate((count, height, width), torch.uint8, MASK_PAD if ragged else None)
     array = masks.numpy()
     for i, row in enumerate(rows):
-        mask = decode_mask(row["mask"]["bytes"], stored[i], _where(row))
+        mask = decode_mask(row["mask"]["bytes"], stored[i], sample_name(row))
         mask = mask if targets[i] is None else resize_mask(mask, targets[i])
         array[i, :mask.shape[0], :mask.shape[1]] = mask
     out["mask"] = masks
