@@ -382,8 +382,9 @@ def main() -> None:
             print(f"  0 workers: geoprep / decode + collate floor {best[ours] / best[floor]:.2f} / "
                   f"{median[ours] / median[floor]:.2f} (goal >= 0.80)")
         if ("folder-of-PNG", workers) in rates:
-            print(f"  {workers} workers: geoprep / folder-of-PNG "
-                  f"{median[ours] / median['folder-of-PNG', workers]:.1f}x (goal >= {FOLDER_GOAL:.0f}x)")
+            ratio = median[ours] / median["folder-of-PNG", workers]
+            print(f"  {workers} workers: geoprep / folder-of-PNG {ratio:.1f}x "
+                  f"(goal >= {FOLDER_GOAL:.0f}x)")
     print(json.dumps({"rates": {f"{n}|{w}": r for (n, w), r in rates.items()},
                       "first_batch_s": {f"{n}|{w}": t for (n, w), t in ttfb.items()}}))
 
