@@ -89,7 +89,12 @@ def stored_mask(path: str | Path, image_size: tuple[int, int], resize: tuple[int
     return _encode(resize_mask(mask, resize), "png")
 
 
-def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
+def _bytes(data: bytes | np.ndarray) -> bytes:
+    """``data`` as ``bytes`` (the reader's blocks hold uint8 views of the read buffer)."""
+    return data if isinstance(data, bytes) else data.tobytes()
+
+
+def decode_image(data: bytes | np.ndarray, codec: Codec, size: tuple[int, int],
                  where: str | Path = "", resize_to: tuple[int, int] | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB from stored image bytes; ``size`` is the record's (W, H); with
     ``resize_to`` (W', H'), resized to it by :func:`resize_image` (before the BGR -> RGB
@@ -107,7 +112,7 @@ def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
         rgb = np.frombuffer(data, np.uint8).reshape(height, width, 3)
         return rgb if resize_to is None else resize_image(rgb, resize_to)
     if codec == "png":
-        check_png(data, where)
+        check_png(_bytes(data), where)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise GeoprepError(f"{codec} image not decodable", where)
@@ -117,10 +122,10 @@ def decode_image(data: bytes, codec: Codec, size: tuple[int, int],
     return (image if resize_to is None else resize_image(image, resize_to))[..., ::-1]
 
 
-def decode_mask(data: bytes, size: tuple[int, int], where: str | Path = "") -> np.ndarray:
+def decode_mask(data: bytes | np.ndarray, size: tuple[int, int], where: str | Path = "") -> np.ndarray:
     """(H, W) uint8 category ids from stored mask PNG bytes of ``size`` (W, H) (structure
     and CRCs checked first)."""
-    check_png(data, where)
+    check_png(_bytes(data), where)
     mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if mask is None or mask.ndim != 2 or mask.shape != (size[1], size[0]):
         raise GeoprepError(f"mask not decodable as {size[0]}x{size[1]} single-channel PNG",
