@@ -122,7 +122,8 @@ def decode_image(data: bytes | np.ndarray, codec: Codec, size: tuple[int, int],
     return (image if resize_to is None else resize_image(image, resize_to))[..., ::-1]
 
 
-def decode_mask(data: bytes | np.ndarray, size: tuple[int, int], where: str | Path = "") -> np.ndarray:
+def decode_mask(data: bytes | np.ndarray, size: tuple[int, int], where: str | Path = ""
+                ) -> np.ndarray:
     """(H, W) uint8 category ids from stored mask PNG bytes of ``size`` (W, H) (structure
     and CRCs checked first)."""
     check_png(_bytes(data), where)
