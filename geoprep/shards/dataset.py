@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterator, Sequence
-from typing import Any
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -21,7 +22,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.decode import DepthLayout, collate, decode_sample
+from geoprep.shards.decode import DepthLayout, batch_fields, decode_batch, sample_name
 from geoprep.shards.formats import Format
 from geoprep.shards.order import (
     Segment,
@@ -34,7 +35,7 @@ from geoprep.shards.order import (
     segments,
     shard_order,
 )
-from geoprep.shards.reader import ShardReader, shard_layout
+from geoprep.shards.reader import Row, ShardReader, shard_layout
 from geoprep.shards.schema import Mode
 from geoprep.shards.source import Location, resolve_shards
 
@@ -49,9 +50,31 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     return (rank if rank is not None else (dist.get_rank() if active else 0)), world
 
 
+T = TypeVar("T")
+_END = object()
+
+
+def _read_ahead(items: Iterator[T]) -> Iterator[T]:
+    """``items``, the next one produced in a thread while the caller works on the current
+    one: a block's file read (pyarrow releases the GIL) overlaps the previous block's
+    decoding. Same items, same order."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="geoprep-read")
+    try:
+        pending = pool.submit(next, items, _END)
+        while (item := pending.result()) is not _END:
+            pending = pool.submit(next, items, _END)
+            yield item  # type: ignore[misc]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        close = getattr(items, "close", None)
+        if close is not None:
+            close()
+
+
 def _in_order(records: Iterator[Any], order: np.ndarray) -> Iterator[Any]:
-    """The records of a sequential stream in ``order`` (positions in the stream), holding
-    only those read but not yet emitted (fewer than the shuffle buffer)."""
+    """The items of a sequential stream in ``order`` (positions in the stream), holding
+    only those read but not yet emitted (fewer than the shuffle buffer; for rows, and
+    the blocks they belong to)."""
     pending: dict[int, Any] = {}
     read = 0
     for position in order:
@@ -76,7 +99,8 @@ class ShardDataset(IterableDataset):
             manifest order, e.g. for evaluation).
         seed: with the epoch (and rank, worker), fixes the order; >= 0.
         shuffle_buffer: records held per worker for the within-shard shuffle (memory:
-            this many encoded records per worker).
+            the blocks, row groups or HDF5 slices, holding this many records read and
+            not yet batched, per worker).
         depth: ``dense`` (Hd, Wd) metres maps, or ``sparse`` index/value lists.
         views: which of the stored views to decode: ``stereo`` (image, image_stereo) or
             ``mono`` (image, image_prev, image_next, the poses) of a shard built with that
@@ -153,17 +177,27 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _records(self, runs: list[Segment]) -> Iterator[tuple[str, dict[str, Any]]]:
-        """(shard URI, record) of each record of ``runs``, in stream order."""
+    def _blocks(self, runs: list[Segment]) -> Iterator[tuple[str, dict[str, list[Any]]]]:
+        """(shard URI, block) of each block of ``runs``, in stream order."""
+        fields = batch_fields(self.views)
         for run in runs:
             with ShardReader(self.shards[run.shard]) as reader:
                 try:
-                    for record in reader.iter_records(run.start, run.stop):
-                        yield reader.shard.uri, record
+                    for block in reader.blocks(run.start, run.stop, fields):
+                        yield reader.shard.uri, block
                 except (UnicodeDecodeError, pa.ArrowException) as exc:  # a damaged shard
                     raise GeoprepError(f"cannot read records {run.start}:{run.stop}: "
                                        f"{' '.join(str(exc).split())[:200]}",
                                        reader.shard.uri) from None
+
+    def _rows(self, runs: list[Segment]) -> Iterator[tuple[str, Row]]:
+        """(shard URI, row) of the rows of ``runs`` in stream order, reading only the
+        decoded fields; without DataLoader workers the next block is read ahead (with
+        them, the workers overlap reading and decoding, and a thread more each only
+        contends for the cores)."""
+        blocks = self._blocks(runs)
+        for uri, block in _read_ahead(blocks) if get_worker_info() is None else blocks:
+            yield from ((uri, Row(block, i)) for i in range(len(block["frame"])))
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
@@ -177,20 +211,16 @@ class ShardDataset(IterableDataset):
         worker = ((info.id if info is not None else 0) + first) % self._workers
         runs, order = self._plan(worker)
         batches = batch_counts(len(order), self.batch_size, self.drop_last)
-        records = itertools.islice(_in_order(self._records(runs), order), delivered[worker],
-                                   min(len(order), batches * self.batch_size))
-        batch: list[dict[str, Any]] = []
-        for uri, record in records:
+        rows = itertools.islice(_in_order(self._rows(runs), order), delivered[worker],
+                                min(len(order), batches * self.batch_size))
+        while batch := list(itertools.islice(rows, self.batch_size)):
             try:
-                batch.append(decode_sample(record, self.codec, self.views, self.depth,
-                                           self.resize_to))
+                yield decode_batch([row for _, row in batch], self.codec, self.views,
+                                   self.depth, self.resize_to)
             except GeoprepError as error:  # name the shard, then the record in it
+                uri = next((u for u, row in batch if sample_name(row) == str(error.path)),
+                           batch[0][0])
                 raise GeoprepError(f"{error.path}: {error.reason}", uri) from None
-            if len(batch) == self.batch_size:
-                yield collate(batch)
-                batch = []
-        if batch:
-            yield collate(batch)
 
     # -- epochs and resume ------------------------------------------------------------
     def set_epoch(self, epoch: int) -> None:
