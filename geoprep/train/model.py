@@ -19,7 +19,7 @@ bias); the heads' weights start small (:data:`HEAD_INIT_STD`). torch's default i
 (uniform, a = sqrt(5): variance gain 1/3) shrank the signal about 15x through the five
 encoder stages of this normalisation-free network: the untrained output barely depended
 on the image, and even a supervised loss could not fit one batch for 100 steps (see
-pipelines/ablation_results.md, "Trainer fixes").
+pipelines/ablation_results.md, "The trainer fix").
 """
 
 from __future__ import annotations
