@@ -24,7 +24,8 @@ runs stopped part-way resume (runs are independent jobs; ``--jobs`` runs them in
 
 Usage:
   python pipelines/ablate.py OUT [--drives 8] [--test-drives 2] [--frames 12]
-      [--size 416x128] [--resize 256x64] [--steps 300] [--seeds 0,1,2] [--jobs 2] [--no-train]
+      [--size 416x128] [--resize 256x64] [--steps 300] [--lr 1e-3] [--lr-schedule step]
+      [--seeds 0,1,2] [--jobs 2] [--no-train]
 """
 
 from __future__ import annotations
