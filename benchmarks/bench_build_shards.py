@@ -10,10 +10,10 @@ page cache after the first round, nothing left to write back before each):
                 or, in the depth variant, the depth PNG), each time a record reads it,
                 and write their bytes into one output file; one process, no decoding,
                 no checks, no fsync (the goal's bound); again to disk, as the build
-                writes a shard (write-back started every 4 MB while copying, fsync at
+                writes a shard (4 MB at a time with direct I/O while copying, fsync at
                 the end), and to disk with the build's checksum (BLAKE3) of the output too
   build-shards  ``run_build_shards`` end to end (planning, --workers pool, native PNG
-                copy, mode both, Parquet, BLAKE3, write-back, fsync, manifest)
+                copy, mode both, Parquet, BLAKE3, direct I/O, fsync, manifest)
 and prints samples/s, input MB/s (the records' input bytes per second; the build reads
 an image once per window, plain once per use), the build's output MB/s, CPU ms per
 sample (this process and its pool workers) and the ratio of samples/s build/plain for
@@ -87,8 +87,9 @@ def plain_copy(samples: list[list[str]], out: Path, to_disk: bool = False,
                algorithm: Hash | None = None) -> int:
     """Read each sample's input files and write their bytes to ``out``; bytes written.
 
-    ``to_disk``: write as the build writes its shards (a :class:`WritebackFile`, so the
-    disk writes while the copy goes on, and an fsync at the end); ``algorithm``: also
+    ``to_disk``: write as the build writes its shards (a :class:`WritebackFile`: direct
+    I/O where the file system takes it, the disk writing while the copy goes on; an
+    fsync at the end); ``algorithm``: also
     checksum what is written, as the build does."""
     written = 0
     with WritebackFile(out, algorithm) if to_disk else open(out, "wb") as f:
@@ -96,8 +97,8 @@ def plain_copy(samples: list[list[str]], out: Path, to_disk: bool = False,
             for path in paths:
                 with open(path, "rb") as src:
                     written += f.write(src.read())
-        if to_disk:
-            f.flush()
+    if to_disk:  # as geoprep.io.atomic.atomic_path does
+        with open(out, "rb+") as f:
             os.fsync(f.fileno())
     return written
 

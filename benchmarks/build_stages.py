@@ -35,7 +35,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("Arrow table", "geoprep.shards.shard_job", "records_table"),
     ("Parquet write", "geoprep.shards.formats", "ParquetShard.write"),
     ("Parquet close", "geoprep.shards.formats", "ParquetShard.close"),
-    ("  file: hash + write(2)", "geoprep.io.writeback", "WritebackFile.write"),
+    ("  file: hash + copy", "geoprep.io.writeback", "WritebackFile.write"),
     ("fsync (shard)", "os", "fsync"),
 )
 """(label, module, attribute) of each timed stage; ``Class.method`` for methods."""

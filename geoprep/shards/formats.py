@@ -72,8 +72,9 @@ class ParquetShard:
 
     def __init__(self, path: Path, schema: pa.Schema, algorithm: Hash):
         # hashed while written: Parquet is written front to back, so no read-back (which
-        # cost ~0.15 ms a sample); its write-back overlaps the encoding (the fsync before
-        # the rename had idled a core for ~0.7 ms a sample, 2 workers on 2 cores)
+        # cost ~0.15 ms a sample); written to the disk (direct I/O) while it is encoded
+        # (the fsync before the rename had idled a core for ~0.7 ms a sample, 2 workers
+        # on 2 cores)
         self._sink = WritebackFile(path, algorithm)
         self._writer = pq.ParquetWriter(self._sink, schema, **_parquet_options(schema))
 
