@@ -97,14 +97,15 @@ def _allocate(shape: Sequence[int], dtype: torch.dtype, fill: int | None) -> tor
 
 def _planar(rgb: np.ndarray, out: np.ndarray) -> None:
     """Write an (h, w, 3) uint8 image channels-first into ``out`` (3, >= h, >= w) at the
-    top left. Deinterleaved by OpenCV where the planes are contiguous (~1.5x numpy's
-    strided copy)."""
+    top left. Deinterleaved in one pass by ``cv2.split`` into the planes where they are
+    contiguous (~3x numpy's strided copy, ~3x three ``extractChannel`` passes)."""
     height, width = rgb.shape[:2]
-    if out.shape[1:] == (height, width) and rgb.flags.c_contiguous:
-        for channel in range(3):
-            cv2.extractChannel(rgb, channel, out[channel])
-    else:
-        out[:, :height, :width] = rgb.transpose(2, 0, 1)
+    if out.shape[1:] == (height, width) and rgb.flags.c_contiguous and out.flags.c_contiguous:
+        planes = [out[0], out[1], out[2]]
+        written = cv2.split(rgb, planes)
+        if all(a.ctypes.data == b.ctypes.data for a, b in zip(written, planes)):
+            return  # OpenCV wrote into the planes (it would allocate others on a mismatch)
+    out[:, :height, :width] = rgb.transpose(2, 0, 1)
 
 
 def _scatter_depth(out: np.ndarray, index: np.ndarray, value: np.ndarray) -> None:

@@ -82,6 +82,22 @@ def _structs(members: dict[str, Sequence[Any]], valid: np.ndarray) -> list[Any]:
             for values, ok in zip(zip(*members.values()), valid)]
 
 
+def _numpy(array: pa.Array) -> np.ndarray:
+    """(n,) read-only view of a primitive array's values (no copy; values under nulls
+    are whatever the buffer holds). Read from the buffers: pyarrow's ``to_numpy`` imports
+    pandas, ~0.2 s in every new DataLoader worker."""
+    dtype = np.dtype(array.type.to_pandas_dtype())
+    return np.frombuffer(array.buffers()[1], dtype, len(array), array.offset * dtype.itemsize)
+
+
+def _valid(array: pa.Array) -> np.ndarray:
+    """(n,) bool: which rows of ``array`` are not null (from its validity bitmap)."""
+    if array.null_count == 0:
+        return np.ones(len(array), dtype=bool)
+    bits = np.unpackbits(np.frombuffer(array.buffers()[0], np.uint8), bitorder="little")
+    return bits[array.offset:array.offset + len(array)].astype(bool)
+
+
 def _binary_views(array: pa.Array) -> list[np.ndarray]:
     """Per-row read-only uint8 views of a binary array's value buffer (no copy)."""
     _, offsets, data = array.buffers()
@@ -104,7 +120,7 @@ def _arrow_columns(table: pa.Table) -> Columns:
     for field in table.schema:
         column = table.column(field.name)  # one chunk per row group: no copy
         array = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
-        valid = array.is_valid().to_numpy(zero_copy_only=False)
+        valid = _valid(array)
         kind = _kind(field.type)
         if kind == "struct":
             members = {m.name: (_binary_views(a) if pa.types.is_binary(m.type) else
@@ -113,11 +129,12 @@ def _arrow_columns(table: pa.Table) -> Columns:
         elif kind == "fixed":
             k = field.type.list_size
             flat = array.values.slice(array.offset * k, len(array) * k)
-            matrix = flat.to_numpy(zero_copy_only=False).reshape(len(array), k)
+            matrix = _numpy(flat).reshape(len(array), k)
             out[field.name] = _fixed(field.name, matrix, valid)
         elif kind == "list":
-            offsets = array.offsets.to_numpy()
-            values = array.values.to_numpy(zero_copy_only=False)
+            offsets = np.frombuffer(array.buffers()[1], np.int32, len(array) + 1,
+                                    array.offset * 4).tolist()
+            values = _numpy(array.values)
             out[field.name] = [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
         else:
             out[field.name] = array.to_pylist()
