@@ -34,6 +34,7 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from geoprep.errors import GeoprepError
+from geoprep.shards.parquet_pages import value_ranges
 from geoprep.shards.schema import (
     ENCODED_FIELDS,
     NULL_FREE,
@@ -212,12 +213,16 @@ class ShardReader:
         self.shard = shard
         local = isinstance(shard.fs, pafs.LocalFileSystem)
         self._stream: pa.NativeFile | None = None
+        self._mapped: memoryview | None = None
         try:
             if shard.format == "parquet":
                 # local files memory-mapped: a quarter less time per row group than a
                 # buffered read (the column chunks are copied once, from the page cache)
                 self._stream = (pa.memory_map(shard.path) if local
                                 else shard.fs.open_input_file(shard.path))
+                # the whole mapped file, for the values read in place (parquet_pages)
+                self._mapped = (memoryview(np.frombuffer(self._stream.read_buffer(), np.uint8))
+                                if local else None)
                 self._parquet: pq.ParquetFile | None = pq.ParquetFile(self._stream)
                 self._hdf5: h5py.File | None = None
                 self.codec, self.mode = validate_table(self._parquet.schema_arrow, shard.uri)
@@ -248,18 +253,44 @@ class ShardReader:
         if self._stream is not None:
             self._stream.close()
 
+    def _in_place(self, group: int, fields: Sequence[pa.Field]) -> dict[str, list[np.ndarray]]:
+        """Per struct field of ``fields`` (bytes member only), the bytes of each row of
+        row group ``group`` as views of the mapped file, where the column chunk allows
+        (:mod:`geoprep.shards.parquet_pages`; others are left to pyarrow)."""
+        if self._mapped is None:
+            return {}
+        metadata, schema = self._parquet.metadata, self._parquet.schema
+        if not hasattr(self, "_column_index"):
+            self._column_index = {schema.column(j).path: j for j in range(len(schema))}
+        rows, out = metadata.row_group(group).num_rows, {}
+        array = np.frombuffer(self._mapped, np.uint8)
+        for field in fields:
+            if pa.types.is_struct(field.type) and field.type.num_fields == 1:
+                j = self._column_index.get(f"{field.name}.bytes")
+                ranges = None if j is None else value_ranges(
+                    self._mapped, metadata.row_group(group).column(j), schema.column(j), rows)
+                if ranges is not None:
+                    out[field.name] = [array[a:b] for a, b in ranges]
+        return out
+
     def _chunks(self, start: int, stop: int, fields: Sequence[str] | None
                 ) -> Iterator[Columns]:
         selected = _selected(record_schema(self.codec, self.mode), fields)
         if self._parquet is not None:
-            columns = None if fields is None else _parquet_columns(selected)
             first = 0
             for group in range(self._parquet.metadata.num_row_groups):
                 count = self._parquet.metadata.row_group(group).num_rows
                 lo, hi = max(start, first), min(stop, first + count)
                 if lo < hi:
+                    # the decoder's fields: image and mask bytes in place where they can be
+                    direct = {} if fields is None else self._in_place(group, selected)
+                    rest = [f for f in selected if f.name not in direct]
+                    columns = None if fields is None else _parquet_columns(rest)
                     table = self._parquet.read_row_group(group, columns=columns)
-                    yield _arrow_columns(table.slice(lo - first, hi - lo))
+                    block = _arrow_columns(table.slice(lo - first, hi - lo))
+                    for name, views in direct.items():
+                        block[name] = [{"bytes": v} for v in views[lo - first:hi - first]]
+                    yield block
                 first += count
         else:
             for lo in range(start, stop, HDF5_READ_ROWS):

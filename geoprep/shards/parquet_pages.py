@@ -1,0 +1,180 @@
+"""Where a Parquet column chunk of uncompressed, plain-encoded byte arrays keeps each
+value, found from its page headers: the values as read-only uint8 views of the
+memory-mapped file, without decoding the pages.
+
+pyarrow's reader copies every value of a binary column into a new buffer: for a shard's
+raw images, the bulk of a record (~1.5 MB of 640x192 images), the one copy between the
+page cache and the batch that the reader does not need. The image and mask bytes
+columns of geoprep's shards are written uncompressed and PLAIN (``formats.py``), so each
+value lies in the file as a 4-byte length and its bytes; this module walks the pages of
+one column chunk (Thrift compact protocol page headers, RLE definition levels) and
+returns those byte ranges. Anything else - compression, another encoding, a dictionary,
+a null value, repetition, a page it does not know - gives None, and the caller reads the
+column through pyarrow as before. The files stay plain Parquet; only how geoprep reads
+them changes.
+
+Spec: https://github.com/apache/parquet-format (``parquet.thrift``, ``Encodings.md``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+DATA_PAGE, INDEX_PAGE, DATA_PAGE_V2 = 0, 1, 3
+"""Parquet ``PageType`` values (a dictionary page, 2, never comes: no dictionary)."""
+PLAIN, RLE = 0, 3
+"""Parquet ``Encoding`` values."""
+
+
+def _varint(data: memoryview, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        byte = data[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+
+
+def _zigzag(value: int) -> int:
+    return (value >> 1) ^ -(value & 1)
+
+
+def _read(data: memoryview, pos: int, kind: int) -> tuple[Any, int]:
+    """One Thrift compact-protocol value of type ``kind`` at ``pos``: (value, next
+    position); structs as {field id: value}, lists as lists, binary as bytes."""
+    if kind in (1, 2):  # a boolean field: the value is its type
+        return kind == 1, pos
+    if kind == 3:
+        return data[pos], pos + 1
+    if kind in (4, 5, 6):
+        value, pos = _varint(data, pos)
+        return _zigzag(value), pos
+    if kind == 7:
+        return None, pos + 8
+    if kind == 8:
+        size, pos = _varint(data, pos)
+        return bytes(data[pos:pos + size]), pos + size
+    if kind in (9, 10):  # list, set
+        size, element = data[pos] >> 4, data[pos] & 15
+        pos += 1
+        if size == 15:
+            size, pos = _varint(data, pos)
+        items = []
+        for _ in range(size):
+            if element in (1, 2):  # booleans in a list are a byte each
+                items.append(data[pos] == 1)
+                pos += 1
+            else:
+                item, pos = _read(data, pos, element)
+                items.append(item)
+        return items, pos
+    if kind == 11:  # map: only skipped
+        size, pos = _varint(data, pos)
+        if size:
+            types = data[pos]
+            pos += 1
+            for _ in range(size):
+                for part in (types >> 4, types & 15):
+                    pos = pos + 1 if part in (1, 2) else _read(data, pos, part)[1]
+        return None, pos
+    if kind == 12:
+        fields: dict[int, Any] = {}
+        last = 0
+        while (header := data[pos]) != 0:
+            pos += 1
+            delta, field_kind = header >> 4, header & 15
+            if delta:
+                last += delta
+            else:
+                raw, pos = _varint(data, pos)
+                last = _zigzag(raw)
+            fields[last], pos = _read(data, pos, field_kind)
+        return fields, pos + 1
+    raise ValueError(f"Thrift compact type {kind}")
+
+
+def _all_levels(data: memoryview, pos: int, end: int, count: int, width: int, level: int
+                ) -> bool:
+    """Whether the RLE / bit-packed hybrid run in ``data[pos:end]`` holds ``count``
+    levels of ``width`` bits, each equal to ``level``."""
+    seen = 0
+    while seen < count and pos < end:
+        header, pos = _varint(data, pos)
+        if header & 1 == 0:  # a run of one value
+            size = (width + 7) // 8
+            if int.from_bytes(data[pos:pos + size], "little") != level:
+                return False
+            seen, pos = seen + (header >> 1), pos + size
+        else:  # groups of 8 bit-packed values
+            nbytes = (header >> 1) * width
+            bits = np.unpackbits(np.frombuffer(data[pos:pos + nbytes], np.uint8),
+                                 bitorder="little").reshape(-1, width)
+            values = bits @ (1 << np.arange(width))
+            if np.any(values[:count - seen] != level):
+                return False
+            seen, pos = seen + len(values), pos + nbytes
+    return seen >= count
+
+
+def _page_values(data: memoryview, body: int, end: int, count: int, max_level: int,
+                 levels: int | None) -> list[tuple[int, int]] | None:
+    """(start, stop) of the ``count`` values of a page whose body spans ``body:end``;
+    ``levels``: the definition levels' length (v2 pages), None: prefixed (v1)."""
+    if max_level:
+        if levels is None:
+            levels, body = int.from_bytes(data[body:body + 4], "little"), body + 4
+        if not _all_levels(data, body, body + levels, count, max_level.bit_length(),
+                           max_level):
+            return None
+        body += levels
+    out = []
+    for _ in range(count):
+        size = int.from_bytes(data[body:body + 4], "little")
+        out.append((body + 4, body + 4 + size))
+        body += 4 + size
+    return out if body == end else None
+
+
+def value_ranges(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.ColumnSchema,
+                 rows: int) -> list[tuple[int, int]] | None:
+    """(start, stop) byte offsets in the file ``data`` of each of the ``rows`` values of
+    the column chunk ``chunk`` (of schema column ``column``), if it is an uncompressed
+    PLAIN byte-array chunk without nulls, repetition or dictionary; else None."""
+    if (chunk.compression != "UNCOMPRESSED" or chunk.physical_type != "BYTE_ARRAY"
+            or column.max_repetition_level or chunk.dictionary_page_offset is not None
+            or not set(chunk.encodings) <= {"PLAIN", "RLE"}):
+        return None
+    pos, end = chunk.data_page_offset, chunk.data_page_offset + chunk.total_compressed_size
+    out: list[tuple[int, int]] = []
+    try:
+        while pos < end:
+            header, pos = _read(data, pos, 12)
+            kind, size = header.get(1), header.get(3, 0)
+            if kind == DATA_PAGE and 5 in header:
+                page = header[5]
+                if page.get(2) != PLAIN or (column.max_definition_level and page.get(3) != RLE):
+                    return None
+                values = _page_values(data, pos, pos + size, page[1],
+                                      column.max_definition_level, None)
+            elif kind == DATA_PAGE_V2 and 8 in header:
+                page = header[8]
+                if page.get(4) != PLAIN or page.get(2, 0) or page.get(6, 0):
+                    return None
+                values = _page_values(data, pos, pos + size, page[1],
+                                      column.max_definition_level, page.get(5, 0))
+            elif kind == INDEX_PAGE:
+                values = []
+            else:
+                return None
+            if values is None:
+                return None
+            out.extend(values)
+            pos += size
+    except (IndexError, ValueError, KeyError, AttributeError):
+        return None
+    return out if pos == end and len(out) == rows else None
