@@ -3,6 +3,7 @@ determinism, and exact mid-epoch resume with and without DataLoader workers."""
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -11,6 +12,7 @@ import torch
 
 from geoprep.errors import GeoprepError
 from geoprep.shards.dataset import ShardDataset
+from geoprep.shards.reader import ShardReader
 from geoprep.shards.order import (
     buffer_order,
     part,
@@ -202,3 +204,66 @@ def test_a_dataloader_with_other_workers_is_refused(shards):
     with pytest.raises(GeoprepError, match="num_workers=0 but the dataset was made with "
                                            "num_workers=2"):
         next(iter(torch.utils.data.DataLoader(ds, batch_size=None)))
+
+
+def _shard_records(shard, run):
+    with ShardReader(shard) as reader:
+        yield from reader.iter_records(run.start, run.stop)
+
+
+def _streamed(stream, order):
+    """The records of a sequential stream through a shuffle buffer emitting positions
+    ``order``: how the reader read before it computed the order on positions."""
+    pending, read = {}, 0
+    for position in order:
+        while position not in pending:
+            pending[read] = next(stream)
+            read += 1
+        yield pending.pop(int(position))
+
+
+@pytest.mark.parametrize("seed, epoch, world, rank, workers, buffer, start, fmt", [
+    (0, 0, 1, 0, 0, 64, 0, "parquet"), (3, 1, 1, 0, 0, 4, 2, "parquet"),
+    (5, 2, 2, 1, 0, 5, 1, "hdf5"), (1, 0, 1, 0, 2, 4, 3, "parquet"),
+    (7, 3, 3, 2, 2, 2, 1, "parquet"), (2, 1, 2, 0, 2, 64, 0, "hdf5"),
+])
+def test_records_read_by_position_are_the_streaming_shuffle(shards, seed, epoch, world, rank,
+                                                            workers, buffer, start, fmt):
+    """Records fetched block by block as the position order needs them: the same batches
+    as streaming every worker's records through its shuffle buffer, for seeds, epochs,
+    ranks, workers, buffers, resume points and both formats."""
+    kwargs = {"batch_size": 2, "num_workers": workers, "seed": seed, "shuffle_buffer": buffer,
+              "rank": rank, "world_size": world, "fmt": fmt}
+    ds = ShardDataset(shards, **kwargs)
+    got = _keys(ds.batches(epoch, start=start))
+    ds.set_epoch(epoch)
+    streams = []
+    for worker in range(max(1, workers)):
+        runs, order = ds._plan(worker)
+        records = (r for run in runs for r in _shard_records(ds.shards[run.shard], run))
+        streams.append(_streamed(records, order))
+    expected = [[(r["drive"], r["frame"], r["side"]) for r in itertools.islice(streams[w], n)]
+                for w, n in round_robin(ds.worker_samples(), 2, False)]
+    assert got == expected[start:] and len(_flat(expected)) == sum(ds.worker_samples())
+
+
+def test_the_first_batch_reads_only_the_blocks_of_its_records(shards, monkeypatch):
+    """With the order computed on positions, the first batch waits only for the blocks
+    (here one per shard) its own records are in, plus the one read ahead - not for every
+    block up to its furthest record, as a stream through the shuffle buffer would."""
+    reads = []
+    block_at = ShardReader.block_at
+
+    def counted(self, *args, **kwargs):
+        reads.append(self.shard.uri)
+        return block_at(self, *args, **kwargs)
+
+    monkeypatch.setattr(ShardReader, "block_at", counted)
+    ds = ShardDataset(shards, batch_size=2, seed=1, shuffle_buffer=16)
+    runs, order = ds._plan(0)
+    batches = iter(ds.loader())
+    next(batches)
+    starts = np.cumsum([0] + [r.stop - r.start for r in runs])
+    own = {int(np.searchsorted(starts, p, "right")) - 1 for p in order[:2]}
+    streamed = int(np.searchsorted(starts, max(order[:2]), "right"))  # runs up to the furthest
+    assert len(set(reads)) <= len(own) + 1 < streamed

@@ -11,6 +11,7 @@ call :meth:`ShardDataset.advance` after each batch.
 
 from __future__ import annotations
 
+import bisect
 import itertools
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -35,7 +36,7 @@ from geoprep.shards.order import (
     segments,
     shard_order,
 )
-from geoprep.shards.reader import Row, ShardReader, shard_layout
+from geoprep.shards.reader import Columns, Row, ShardReader, shard_layout
 from geoprep.shards.schema import Mode
 from geoprep.shards.source import Location, resolve_shards
 
@@ -69,19 +70,6 @@ def _read_ahead(items: Iterator[T]) -> Iterator[T]:
         close = getattr(items, "close", None)
         if close is not None:
             close()
-
-
-def _in_order(records: Iterator[Any], order: np.ndarray) -> Iterator[Any]:
-    """The items of a sequential stream in ``order`` (positions in the stream), holding
-    only those read but not yet emitted (fewer than the shuffle buffer; for rows, and
-    the blocks they belong to)."""
-    pending: dict[int, Any] = {}
-    read = 0
-    for position in order:
-        while position not in pending:
-            pending[read] = next(records)
-            read += 1
-        yield pending.pop(int(position))
 
 
 class ShardDataset(IterableDataset):
@@ -177,27 +165,58 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _blocks(self, runs: list[Segment]) -> Iterator[tuple[str, dict[str, list[Any]]]]:
-        """(shard URI, block) of each block of ``runs``, in stream order."""
+    def _needed_blocks(self, runs: list[Segment], positions: list[int]
+                       ) -> Iterator[tuple[str, int, int, Columns]]:
+        """(shard URI, lo, hi, block) of the blocks that ``positions`` (positions in the
+        stream of ``runs``, in the order they are emitted) need, in the order they first
+        need them: a block (a row group, an HDF5 slice) is read when the first position
+        in it comes, and only if one does; ``lo:hi`` are its stream positions. A shard is
+        open from its first block read to its last."""
         fields = batch_fields(self.views)
-        for run in runs:
-            with ShardReader(self.shards[run.shard]) as reader:
+        starts = np.cumsum([0] + [run.stop - run.start for run in runs]).tolist()
+        readers: dict[int, ShardReader] = {}
+        spans: dict[int, list[tuple[int, int]]] = {}  # per run, the stream spans read
+        try:
+            for position in positions:
+                r = bisect.bisect_right(starts, position) - 1
+                if any(lo <= position < hi for lo, hi in spans.get(r, ())):
+                    continue
+                run, offset = runs[r], starts[r] - runs[r].start
+                if r not in readers:
+                    readers[r] = ShardReader(self.shards[run.shard])
+                reader = readers[r]
                 try:
-                    for block in reader.blocks(run.start, run.stop, fields):
-                        yield reader.shard.uri, block
+                    lo, hi, block = reader.block_at(position - offset, run.start, run.stop,
+                                                    fields)
                 except (UnicodeDecodeError, pa.ArrowException) as exc:  # a damaged shard
                     raise GeoprepError(f"cannot read records {run.start}:{run.stop}: "
                                        f"{' '.join(str(exc).split())[:200]}",
                                        reader.shard.uri) from None
+                spans.setdefault(r, []).append((lo + offset, hi + offset))
+                if sum(b - a for a, b in spans[r]) == run.stop - run.start:
+                    readers.pop(r).close()
+                yield reader.shard.uri, lo + offset, hi + offset, block
+        finally:
+            for reader in readers.values():
+                reader.close()
 
-    def _rows(self, runs: list[Segment]) -> Iterator[tuple[str, Row]]:
-        """(shard URI, row) of the rows of ``runs`` in stream order, reading only the
-        decoded fields; without DataLoader workers the next block is read ahead (with
-        them, the workers overlap reading and decoding, and a thread more each only
-        contends for the cores)."""
-        blocks = self._blocks(runs)
-        for uri, block in _read_ahead(blocks) if get_worker_info() is None else blocks:
-            yield from ((uri, Row(block, i)) for i in range(len(block["frame"])))
+    def _rows(self, runs: list[Segment], positions: list[int]) -> Iterator[tuple[str, Row]]:
+        """(shard URI, row) at each of ``positions`` of the stream of ``runs``, in that
+        order, holding only the rows of blocks read and not yet emitted. The order is
+        computed on positions, so the records themselves are read only as they are
+        needed (the first batch reads only its own blocks). Without DataLoader workers
+        the next block is read ahead in a thread (with them, the workers overlap
+        reading and decoding, and a thread more each only contends for the cores)."""
+        blocks = self._needed_blocks(runs, positions)
+        source = _read_ahead(blocks) if get_worker_info() is None else blocks
+        wanted = set(positions)
+        pending: dict[int, tuple[str, Row]] = {}
+        for position in positions:
+            if position not in pending:
+                uri, lo, hi, block = next(source)  # the block that holds ``position``
+                pending.update((q, (uri, Row(block, q - lo))) for q in range(lo, hi)
+                               if q in wanted)
+            yield pending.pop(position)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
@@ -211,8 +230,8 @@ class ShardDataset(IterableDataset):
         worker = ((info.id if info is not None else 0) + first) % self._workers
         runs, order = self._plan(worker)
         batches = batch_counts(len(order), self.batch_size, self.drop_last)
-        rows = itertools.islice(_in_order(self._rows(runs), order), delivered[worker],
-                                min(len(order), batches * self.batch_size))
+        positions = order[delivered[worker]:min(len(order), batches * self.batch_size)]
+        rows = self._rows(runs, positions.tolist())
         while batch := list(itertools.islice(rows, self.batch_size)):
             try:
                 yield decode_batch([row for _, row in batch], self.codec, self.views,

@@ -273,28 +273,40 @@ class ShardReader:
                     out[field.name] = [array[a:b] for a, b in ranges]
         return out
 
-    def _chunks(self, start: int, stop: int, fields: Sequence[str] | None
-                ) -> Iterator[Columns]:
-        selected = _selected(record_schema(self.codec, self.mode), fields)
-        if self._parquet is not None:
-            first = 0
-            for group in range(self._parquet.metadata.num_row_groups):
-                count = self._parquet.metadata.row_group(group).num_rows
-                lo, hi = max(start, first), min(stop, first + count)
-                if lo < hi:
-                    # the decoder's fields: image and mask bytes in place where they can be
-                    direct = {} if fields is None else self._in_place(group, selected)
-                    rest = [f for f in selected if f.name not in direct]
-                    columns = None if fields is None else _parquet_columns(rest)
-                    table = self._parquet.read_row_group(group, columns=columns)
-                    block = _arrow_columns(table.slice(lo - first, hi - lo))
-                    for name, views in direct.items():
-                        block[name] = [{"bytes": v} for v in views[lo - first:hi - first]]
-                    yield block
-                first += count
-        else:
+    def _spans(self, start: int, stop: int) -> Iterator[tuple[int, int, int]]:
+        """(read, lo, hi) of each read that rows ``start:stop`` take, in file order: a
+        Parquet row group, or an HDF5 slice of ``HDF5_READ_ROWS`` from ``start``, and the
+        rows ``lo:hi`` of it that are wanted."""
+        if self._parquet is None:
             for lo in range(start, stop, HDF5_READ_ROWS):
-                yield _hdf5_columns(self._hdf5, selected, lo, min(stop, lo + HDF5_READ_ROWS))
+                yield lo, lo, min(stop, lo + HDF5_READ_ROWS)
+            return
+        first = 0
+        for group in range(self._parquet.metadata.num_row_groups):
+            count = self._parquet.metadata.row_group(group).num_rows
+            lo, hi = max(start, first), min(stop, first + count)
+            if lo < hi:
+                yield group, lo, hi
+            first += count
+
+    def _read(self, read: int, lo: int, hi: int, fields: Sequence[str] | None) -> Columns:
+        """Rows ``lo:hi`` of one read of :meth:`_spans` (see :meth:`blocks`)."""
+        selected = _selected(record_schema(self.codec, self.mode), fields)
+        if self._parquet is None:
+            return _hdf5_columns(self._hdf5, selected, lo, hi)
+        first = lo - sum(self._parquet.metadata.row_group(g).num_rows for g in range(read))
+        # the decoder's fields: image and mask bytes in place where they can be
+        direct = {} if fields is None else self._in_place(read, selected)
+        rest = [f for f in selected if f.name not in direct]
+        columns = None if fields is None else _parquet_columns(rest)
+        table = self._parquet.read_row_group(read, columns=columns)
+        block = _arrow_columns(table.slice(first, hi - lo))
+        for name, views in direct.items():
+            block[name] = [{"bytes": v} for v in views[first:first + hi - lo]]
+        return block
+
+    def _named(self, start: int, stop: int, exc: Exception) -> GeoprepError:
+        return GeoprepError(f"cannot read records {start}:{stop}: {exc}", self.shard.uri)
 
     def blocks(self, start: int = 0, stop: int | None = None,
                fields: Sequence[str] | None = None) -> Iterator[Columns]:
@@ -308,10 +320,25 @@ class ShardReader:
         """
         stop = self.num_rows if stop is None else min(stop, self.num_rows)
         try:
-            yield from self._chunks(start, stop, fields)
+            for read, lo, hi in self._spans(start, stop):
+                yield self._read(read, lo, hi, fields)
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
-            raise GeoprepError(f"cannot read records {start}:{stop}: {exc}",
-                               self.shard.uri) from None
+            raise self._named(start, stop, exc) from None
+
+    def block_at(self, row: int, start: int, stop: int, fields: Sequence[str] | None = None
+                 ) -> tuple[int, int, Columns]:
+        """(lo, hi, block): the block of :meth:`blocks` ``(start, stop, fields)`` that
+        holds row ``row``, read alone (for reading records in an order other than the
+        file's, a read at a time).
+
+        Raises:
+            GeoprepError: as :meth:`blocks`.
+        """
+        try:
+            read, lo, hi = next(s for s in self._spans(start, stop) if s[1] <= row < s[2])
+            return lo, hi, self._read(read, lo, hi, fields)
+        except (OSError, pa.ArrowInvalid, KeyError) as exc:
+            raise self._named(start, stop, exc) from None
 
     def iter_records(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
         """Records ``start:stop`` in file order (see the module docstring for values)."""
