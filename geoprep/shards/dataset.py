@@ -72,6 +72,15 @@ def _read_ahead(items: Iterator[T]) -> Iterator[T]:
             close()
 
 
+def _taking(items: Iterator[tuple[str, Row]], count: int, taken: list[tuple[str, Row]]
+            ) -> Iterator[Row]:
+    """The rows of the next ``count`` items, each appended to ``taken`` as it comes (so
+    that a batch is decoded as its rows are read, and an error can name the shard)."""
+    for _ in range(count):
+        taken.append(next(items))
+        yield taken[-1][1]
+
+
 class ShardDataset(IterableDataset):
     """Decoded batches of the shards of ``source`` (a shards root, a shard file, or a
     list; local paths or ``pyarrow.fs`` URIs), as dicts (see
@@ -232,13 +241,16 @@ class ShardDataset(IterableDataset):
         batches = batch_counts(len(order), self.batch_size, self.drop_last)
         positions = order[delivered[worker]:min(len(order), batches * self.batch_size)]
         rows = self._rows(runs, positions.tolist())
-        while batch := list(itertools.islice(rows, self.batch_size)):
+        for start in range(0, len(positions), self.batch_size):
+            taken: list[tuple[str, Row]] = []
+            count = min(self.batch_size, len(positions) - start)
             try:
-                yield decode_batch([row for _, row in batch], self.codec, self.views,
-                                   self.depth, self.resize_to)
-            except GeoprepError as error:  # name the shard, then the record in it
-                uri = next((u for u, row in batch if sample_name(row) == str(error.path)),
-                           batch[0][0])
+                yield decode_batch(_taking(rows, count, taken), self.codec, self.views,
+                                   self.depth, self.resize_to, count=count)
+            except GeoprepError as error:  # a record's: name the shard, then the record
+                uri = next((u for u, row in taken if sample_name(row) == str(error.path)), None)
+                if uri is None:
+                    raise  # a shard's (reading): it names the shard already
                 raise GeoprepError(f"{error.path}: {error.reason}", uri) from None
 
     # -- epochs and resume ------------------------------------------------------------

@@ -38,7 +38,7 @@ collate does, so the batch crosses to the main process without a copy.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from math import prod
 from typing import Any, Literal
 
@@ -153,12 +153,43 @@ def _present(row: Mapping[str, Any], name: str, mode: Mode) -> Any:
     return row[name]
 
 
-def decode_batch(rows: Sequence[Mapping[str, Any]], codec: Codec, mode: Mode,
-                 depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None
-                 ) -> dict[str, Any]:
+class _Slots:
+    """A (count, *lead, H, W) batch tensor written a sample at a time at the top left of
+    its slot, (H, W) the largest extent so far, so that samples are decoded as they
+    arrive. Pads are ``fill``: a buffer whose samples so far all had one extent is left
+    unfilled (each sample overwrites its slot) unless ``filled``; at the first sample of
+    another extent it is re-allocated filled, the samples before copied into it (as
+    when it grows)."""
+
+    def __init__(self, count: int, lead: tuple[int, ...], dtype: torch.dtype, fill: int,
+                 filled: bool):
+        self.count, self.lead, self.dtype, self.fill, self.filled = count, lead, dtype, fill, filled
+        self.tensor: torch.Tensor | None = None
+
+    def slot(self, i: int, height: int, width: int) -> np.ndarray:
+        """Sample ``i``'s (*lead, >= height, >= width) slot, the pads around
+        (height, width) filled if the batch is padded."""
+        if self.tensor is None:
+            self.tensor = _allocate((self.count, *self.lead, height, width), self.dtype,
+                                    self.fill if self.filled else None)
+        else:
+            tall, wide = self.tensor.shape[-2:]
+            if (height, width) != (tall, wide) and (not self.filled or height > tall
+                                                    or width > wide):
+                grown = _allocate((self.count, *self.lead, max(tall, height), max(wide, width)),
+                                  self.dtype, self.fill)
+                grown.numpy()[:i, ..., :tall, :wide] = self.tensor.numpy()[:i]
+                self.tensor, self.filled = grown, True
+        return self.tensor.numpy()[i]
+
+
+def decode_batch(rows: Iterable[Mapping[str, Any]], codec: Codec, mode: Mode,
+                 depth: DepthLayout = "dense", resize_to: tuple[int, int] | None = None,
+                 count: int | None = None) -> dict[str, Any]:
     """A batch of B samples (see the module docstring) from B records or block rows of a
     shard with ``codec`` and ``mode``; images, mask and K resized to ``resize_to`` (W',
-    H') where a row is stored at another size.
+    H') where a row is stored at another size. ``rows`` may be an iterator of ``count``
+    rows: each is decoded as it comes (while the next is still being read).
 
     Returns:
         ``date``, ``drive``, ``side``, ``split``: lists of B str; ``frame`` (B,) int64;
@@ -172,52 +203,54 @@ def decode_batch(rows: Sequence[Mapping[str, Any]], codec: Codec, mode: Mode,
         GeoprepError: undecodable image or mask, a size other than the row's, or a null
             field the mode needs (names the sample).
     """
-    count = len(rows)
-    stored = [tuple(r["image_size"]) for r in rows]
+    if count is None:
+        rows = list(rows)
+        count = len(rows)
     wanted = None if resize_to is None else (int(resize_to[0]), int(resize_to[1]))
-    targets = [None if wanted is None or wanted == size else wanted for size in stored]
-    sizes = [target or size for target, size in zip(targets, stored)]
-    width, height = max(w for w, _ in sizes), max(h for _, h in sizes)
-    ragged = len(set(sizes)) > 1
-    out: dict[str, Any] = {name: [r[name] for r in rows] for name in IDENTITY}
-    out["frame"] = torch.tensor(out["frame"], dtype=torch.int64)
-    for name in sorted(fields_required_by(mode)):
-        images = _allocate((count, 3, height, width), torch.uint8, 0 if ragged else None)
-        array = images.numpy()
-        for i, row in enumerate(rows):
-            data = _present(row, name, mode)["bytes"]
-            rgb = decode_image(data, codec, stored[i], sample_name(row), targets[i])
-            _planar(rgb, array[i])
-        out[name] = images
-    masks = _allocate((count, height, width), torch.uint8, MASK_PAD if ragged else None)
-    array = masks.numpy()
+    views = sorted(fields_required_by(mode))
+    images = {name: _Slots(count, (3,), torch.uint8, 0, False) for name in views}
+    masks = _Slots(count, (), torch.uint8, MASK_PAD, False)
+    maps = _Slots(count, (), torch.float32, 0, True)
+    seen: list[Mapping[str, Any]] = []
+    sizes, depth_sizes, small = [], [], {name: [] for name in ("K", "gravity_cam") + (
+        POSE_FIELDS if mode != "stereo" else ())}
     for i, row in enumerate(rows):
-        mask = decode_mask(row["mask"]["bytes"], stored[i], sample_name(row))
-        mask = mask if targets[i] is None else resize_mask(mask, targets[i])
-        array[i, :mask.shape[0], :mask.shape[1]] = mask
-    out["mask"] = masks
-    for name in ("K", "gravity_cam") + (POSE_FIELDS if mode != "stereo" else ()):
-        out[name] = torch.from_numpy(np.stack([np.asarray(_present(r, name, mode), np.float32)
-                                               for r in rows]))
-    for i, target in enumerate(targets):
+        seen.append(row)
+        stored = tuple(row["image_size"])
+        target = None if wanted is None or wanted == stored else wanted
+        width, height = size = target or stored
+        sizes.append(size)
+        where = sample_name(row)
+        for name in views:
+            rgb = decode_image(_present(row, name, mode)["bytes"], codec, stored, where, target)
+            _planar(rgb, images[name].slot(i, height, width))
+        mask = decode_mask(row["mask"]["bytes"], stored, where)
+        mask = mask if target is None else resize_mask(mask, target)
+        masks.slot(i, height, width)[:height, :width] = mask
+        for name in small:
+            small[name].append(np.asarray(_present(row, name, mode), np.float32))
         if target is not None:
-            K = resized_intrinsics(out["K"][i].numpy(), stored[i], target)
-            out["K"][i] = torch.from_numpy(K.astype(np.float32))
-    out["baseline_m"] = torch.tensor([r["baseline_m"] for r in rows], dtype=torch.float32)
+            small["K"][i] = resized_intrinsics(small["K"][i], stored, target).astype(np.float32)
+        depth_sizes.append(depth_size := tuple(row["depth_size"]))
+        if depth == "dense":
+            w, h = depth_size
+            _scatter_depth(maps.slot(i, h, w)[:h, :w], row["depth_index"], row["depth_value"])
+    if len(seen) != count:
+        raise GeoprepError(f"a batch of {count} got {len(seen)} rows")
+    out: dict[str, Any] = {name: [r[name] for r in seen] for name in IDENTITY}
+    out["frame"] = torch.tensor(out["frame"], dtype=torch.int64)
+    out.update({name: images[name].tensor for name in views})
+    out["mask"] = masks.tensor
+    out.update({name: torch.from_numpy(np.stack(values)) for name, values in small.items()})
+    out["baseline_m"] = torch.tensor([r["baseline_m"] for r in seen], dtype=torch.float32)
     out["image_size"] = torch.tensor(sizes, dtype=torch.int64)
-    depth_sizes = [tuple(r["depth_size"]) for r in rows]
     out["depth_size"] = torch.tensor(depth_sizes, dtype=torch.int64)
     if depth == "dense":
-        maps = _allocate((count, max(h for _, h in depth_sizes), max(w for w, _ in depth_sizes)),
-                         torch.float32, 0)
-        array = maps.numpy()
-        for i, (row, (w, h)) in enumerate(zip(rows, depth_sizes)):
-            _scatter_depth(array[i, :h, :w], row["depth_index"], row["depth_value"])
-        out["depth"] = maps
+        out["depth"] = maps.tensor
     else:
-        out["depth_index"] = [torch.from_numpy(r["depth_index"].astype(np.int64)) for r in rows]
+        out["depth_index"] = [torch.from_numpy(r["depth_index"].astype(np.int64)) for r in seen]
         out["depth_value"] = [torch.from_numpy(r["depth_value"].astype(np.float32)
-                                               / np.float32(DEPTH_SCALE)) for r in rows]
+                                               / np.float32(DEPTH_SCALE)) for r in seen]
     return out
 
 
