@@ -34,6 +34,7 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from geoprep.errors import GeoprepError
+from geoprep.shards.parquet_pages import value_ranges
 from geoprep.shards.schema import (
     ENCODED_FIELDS,
     NULL_FREE,
@@ -82,6 +83,22 @@ def _structs(members: dict[str, Sequence[Any]], valid: np.ndarray) -> list[Any]:
             for values, ok in zip(zip(*members.values()), valid)]
 
 
+def _numpy(array: pa.Array) -> np.ndarray:
+    """(n,) read-only view of a primitive array's values (no copy; values under nulls
+    are whatever the buffer holds). Read from the buffers: pyarrow's ``to_numpy`` imports
+    pandas, ~0.2 s in every new DataLoader worker."""
+    dtype = np.dtype(array.type.to_pandas_dtype())
+    return np.frombuffer(array.buffers()[1], dtype, len(array), array.offset * dtype.itemsize)
+
+
+def _valid(array: pa.Array) -> np.ndarray:
+    """(n,) bool: which rows of ``array`` are not null (from its validity bitmap)."""
+    if array.null_count == 0:
+        return np.ones(len(array), dtype=bool)
+    bits = np.unpackbits(np.frombuffer(array.buffers()[0], np.uint8), bitorder="little")
+    return bits[array.offset:array.offset + len(array)].astype(bool)
+
+
 def _binary_views(array: pa.Array) -> list[np.ndarray]:
     """Per-row read-only uint8 views of a binary array's value buffer (no copy)."""
     _, offsets, data = array.buffers()
@@ -104,7 +121,7 @@ def _arrow_columns(table: pa.Table) -> Columns:
     for field in table.schema:
         column = table.column(field.name)  # one chunk per row group: no copy
         array = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
-        valid = array.is_valid().to_numpy(zero_copy_only=False)
+        valid = _valid(array)
         kind = _kind(field.type)
         if kind == "struct":
             members = {m.name: (_binary_views(a) if pa.types.is_binary(m.type) else
@@ -113,11 +130,12 @@ def _arrow_columns(table: pa.Table) -> Columns:
         elif kind == "fixed":
             k = field.type.list_size
             flat = array.values.slice(array.offset * k, len(array) * k)
-            matrix = flat.to_numpy(zero_copy_only=False).reshape(len(array), k)
+            matrix = _numpy(flat).reshape(len(array), k)
             out[field.name] = _fixed(field.name, matrix, valid)
         elif kind == "list":
-            offsets = array.offsets.to_numpy()
-            values = array.values.to_numpy(zero_copy_only=False)
+            offsets = np.frombuffer(array.buffers()[1], np.int32, len(array) + 1,
+                                    array.offset * 4).tolist()
+            values = _numpy(array.values)
             out[field.name] = [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
         else:
             out[field.name] = array.to_pylist()
@@ -195,12 +213,16 @@ class ShardReader:
         self.shard = shard
         local = isinstance(shard.fs, pafs.LocalFileSystem)
         self._stream: pa.NativeFile | None = None
+        self._mapped: memoryview | None = None
         try:
             if shard.format == "parquet":
                 # local files memory-mapped: a quarter less time per row group than a
                 # buffered read (the column chunks are copied once, from the page cache)
                 self._stream = (pa.memory_map(shard.path) if local
                                 else shard.fs.open_input_file(shard.path))
+                # the whole mapped file, for the values read in place (parquet_pages)
+                self._mapped = (memoryview(np.frombuffer(self._stream.read_buffer(), np.uint8))
+                                if local else None)
                 self._parquet: pq.ParquetFile | None = pq.ParquetFile(self._stream)
                 self._hdf5: h5py.File | None = None
                 self.codec, self.mode = validate_table(self._parquet.schema_arrow, shard.uri)
@@ -231,22 +253,60 @@ class ShardReader:
         if self._stream is not None:
             self._stream.close()
 
-    def _chunks(self, start: int, stop: int, fields: Sequence[str] | None
-                ) -> Iterator[Columns]:
-        selected = _selected(record_schema(self.codec, self.mode), fields)
-        if self._parquet is not None:
-            columns = None if fields is None else _parquet_columns(selected)
-            first = 0
-            for group in range(self._parquet.metadata.num_row_groups):
-                count = self._parquet.metadata.row_group(group).num_rows
-                lo, hi = max(start, first), min(stop, first + count)
-                if lo < hi:
-                    table = self._parquet.read_row_group(group, columns=columns)
-                    yield _arrow_columns(table.slice(lo - first, hi - lo))
-                first += count
-        else:
+    def _in_place(self, group: int, fields: Sequence[pa.Field]) -> dict[str, list[np.ndarray]]:
+        """Per struct field of ``fields`` (bytes member only), the bytes of each row of
+        row group ``group`` as views of the mapped file, where the column chunk allows
+        (:mod:`geoprep.shards.parquet_pages`; others are left to pyarrow)."""
+        if self._mapped is None:
+            return {}
+        metadata, schema = self._parquet.metadata, self._parquet.schema
+        if not hasattr(self, "_column_index"):
+            self._column_index = {schema.column(j).path: j for j in range(len(schema))}
+        rows, out = metadata.row_group(group).num_rows, {}
+        array = np.frombuffer(self._mapped, np.uint8)
+        for field in fields:
+            if pa.types.is_struct(field.type) and field.type.num_fields == 1:
+                j = self._column_index.get(f"{field.name}.bytes")
+                ranges = None if j is None else value_ranges(
+                    self._mapped, metadata.row_group(group).column(j), schema.column(j), rows)
+                if ranges is not None:
+                    out[field.name] = [array[a:b] for a, b in ranges]
+        return out
+
+    def _spans(self, start: int, stop: int) -> Iterator[tuple[int, int, int]]:
+        """(read, lo, hi) of each read that rows ``start:stop`` take, in file order: a
+        Parquet row group, or an HDF5 slice of ``HDF5_READ_ROWS`` from ``start``, and the
+        rows ``lo:hi`` of it that are wanted."""
+        if self._parquet is None:
             for lo in range(start, stop, HDF5_READ_ROWS):
-                yield _hdf5_columns(self._hdf5, selected, lo, min(stop, lo + HDF5_READ_ROWS))
+                yield lo, lo, min(stop, lo + HDF5_READ_ROWS)
+            return
+        first = 0
+        for group in range(self._parquet.metadata.num_row_groups):
+            count = self._parquet.metadata.row_group(group).num_rows
+            lo, hi = max(start, first), min(stop, first + count)
+            if lo < hi:
+                yield group, lo, hi
+            first += count
+
+    def _read(self, read: int, lo: int, hi: int, fields: Sequence[str] | None) -> Columns:
+        """Rows ``lo:hi`` of one read of :meth:`_spans` (see :meth:`blocks`)."""
+        selected = _selected(record_schema(self.codec, self.mode), fields)
+        if self._parquet is None:
+            return _hdf5_columns(self._hdf5, selected, lo, hi)
+        first = lo - sum(self._parquet.metadata.row_group(g).num_rows for g in range(read))
+        # the decoder's fields: image and mask bytes in place where they can be
+        direct = {} if fields is None else self._in_place(read, selected)
+        rest = [f for f in selected if f.name not in direct]
+        columns = None if fields is None else _parquet_columns(rest)
+        table = self._parquet.read_row_group(read, columns=columns)
+        block = _arrow_columns(table.slice(first, hi - lo))
+        for name, views in direct.items():
+            block[name] = [{"bytes": v} for v in views[first:first + hi - lo]]
+        return block
+
+    def _named(self, start: int, stop: int, exc: Exception) -> GeoprepError:
+        return GeoprepError(f"cannot read records {start}:{stop}: {exc}", self.shard.uri)
 
     def blocks(self, start: int = 0, stop: int | None = None,
                fields: Sequence[str] | None = None) -> Iterator[Columns]:
@@ -260,10 +320,25 @@ class ShardReader:
         """
         stop = self.num_rows if stop is None else min(stop, self.num_rows)
         try:
-            yield from self._chunks(start, stop, fields)
+            for read, lo, hi in self._spans(start, stop):
+                yield self._read(read, lo, hi, fields)
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
-            raise GeoprepError(f"cannot read records {start}:{stop}: {exc}",
-                               self.shard.uri) from None
+            raise self._named(start, stop, exc) from None
+
+    def block_at(self, row: int, start: int, stop: int, fields: Sequence[str] | None = None
+                 ) -> tuple[int, int, Columns]:
+        """(lo, hi, block): the block of :meth:`blocks` ``(start, stop, fields)`` that
+        holds row ``row``, read alone (for reading records in an order other than the
+        file's, a read at a time).
+
+        Raises:
+            GeoprepError: as :meth:`blocks`.
+        """
+        try:
+            read, lo, hi = next(s for s in self._spans(start, stop) if s[1] <= row < s[2])
+            return lo, hi, self._read(read, lo, hi, fields)
+        except (OSError, pa.ArrowInvalid, KeyError) as exc:
+            raise self._named(start, stop, exc) from None
 
     def iter_records(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
         """Records ``start:stop`` in file order (see the module docstring for values)."""
