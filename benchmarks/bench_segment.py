@@ -2,18 +2,22 @@
 
 The bare loop runs the model file as it stands (its own onnxruntime session, same
 threads) on already-decoded, already-normalised, already-padded inputs and only calls
-``session.run`` batch after batch: the floor for this model on this machine. geoprep
-also decodes PNGs, preprocesses, maps categories and encodes/writes masks (in threads,
-overlapped with the model); the upsampling and argmax run inside the graph (appended at
-load), with I/O binding unless ``--no-io-binding``, and the frames go through the stage
-runner. The two arms alternate over ``--rounds`` rounds (bare first in even rounds,
-geoprep first in odd ones), so that a change in the machine's load hits both.
-``--graph-arm`` adds a third arm: the same bare loop on geoprep's own session (the model
-with the appended upsampling + argmax; onnxruntime runs the whole graph even when asked
-for the logits only), the baseline this benchmark used before 2026-12-17.
-Prints frames/s of each arm (best and median over the rounds), geoprep's overhead (goals:
-<= 25% for the demo segmenter on a 2-core machine, <= 5% for PSPNet-50), the median of
-the per-round overheads, CPU seconds a frame of each, and ms/frame per stage. Usage:
+``session.run`` batch after batch: the floor for this model on this machine. It runs
+twice, with geoprep's session options (intra-op threads that sleep between ops) and
+with onnxruntime's defaults (they spin); each round's overhead is over the faster of
+the two, so that geoprep's options never weaken the baseline. geoprep also decodes
+PNGs, preprocesses, maps categories and encodes/writes masks (in threads, overlapped
+with the model); the upsampling and argmax run inside the graph (appended at load),
+with I/O binding unless ``--no-io-binding``, and the frames go through the stage runner.
+The arms alternate over ``--rounds`` rounds (bare first in even rounds, geoprep first
+in odd ones), so that a change in the machine's load hits all of them.
+``--graph-arm`` adds an arm: the bare loop on geoprep's own session (the model with the
+appended upsampling + argmax; onnxruntime runs the whole graph even when asked for the
+logits only), the baseline this benchmark used before 2026-12-17.
+Prints frames/s of each arm (best and median over the rounds) and its CPU seconds a
+frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine,
+<= 5% for PSPNet-50), the median of the per-round overheads (the figure to quote), the
+CPU overhead, and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
@@ -50,15 +54,19 @@ def small_model(path: Path) -> Path:
     return export_onnx(net, torch.randn(1, 3, 64, 64), path, {"pad_multiple": 4})
 
 
-def bare_session(path: Path, threads: int):
-    """The model file in a session of its own, as geoprep opens it (no appended nodes)."""
+def bare_session(path: Path, threads: int, geoprep_options: bool = True):
+    """The model file in a session of its own (no appended nodes): with geoprep's session
+    options (:func:`geoprep.segment.model.session_options`), or onnxruntime's defaults
+    (its intra-op threads spin between ops) with the same thread count."""
     import onnxruntime as ort
 
-    from geoprep.segment.model import default_providers
+    from geoprep.segment.model import default_providers, session_options
 
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.intra_op_num_threads = threads
+    if geoprep_options:
+        options = session_options(threads)
+    else:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
     return ort.InferenceSession(str(path), options, providers=default_providers())
 
 
@@ -91,71 +99,78 @@ def main() -> None:
         options = SegmentOptions(model=args.model, batch=args.batch, threads=args.threads,
                                  io_binding=args.io_binding, force=True)
         model = cached_model(options.spec)  # the session run_segment uses
-        bare = bare_session(args.model, args.threads)
+        bare = {"geoprep's options": bare_session(args.model, args.threads),
+                "onnxruntime's defaults": bare_session(args.model, args.threads, False)}
         images = [cv2.imread(str(p))
                   for p in sorted((synth.drive_dir / "image_02/data").glob("*.png"))]
         inputs = pad_to_multiple(to_input(np.stack(images), model.preprocess),
                                  model.preprocess.pad_multiple)
         batches = [inputs[i:i + args.batch] for i in range(0, len(inputs), args.batch)]
-        output = bare.get_outputs()[0].name
+        output = model.output_name
 
-        cpu = {"bare": [], "geoprep": []}  # CPU seconds of this process, all threads
+        cpu: dict[str, list[float]] = {}  # CPU seconds of this process, all threads
+        wall: dict[str, list[float]] = {}
 
-        def bare_arm(session=bare) -> float:
+        def bare_arm(name: str, session) -> None:
             start, start_cpu = time.perf_counter(), time.process_time()
             for batch in batches:
                 session.run([output], {model.input_name: batch})
-            if session is bare:
-                cpu["bare"].append(time.process_time() - start_cpu)
-            return time.perf_counter() - start
+            cpu.setdefault(name, []).append(time.process_time() - start_cpu)
+            wall.setdefault(name, []).append(time.perf_counter() - start)
 
-        def geoprep_arm() -> tuple[float, dict[str, float]]:
+        stages = []
+
+        def geoprep_arm() -> None:
             shutil.rmtree(work / "work", ignore_errors=True)
             start_cpu = time.process_time()
             summary = run_segment(synth.root, work / "work", options, progress=False)
-            cpu["geoprep"].append(time.process_time() - start_cpu)
-            return summary.pipeline_seconds, summary.stage_seconds
+            cpu.setdefault("geoprep", []).append(time.process_time() - start_cpu)
+            wall.setdefault("geoprep", []).append(summary.pipeline_seconds)
+            stages.append(summary.stage_seconds)
 
-        bare.run([output], {model.input_name: batches[0]})  # warm-up
-        geoprep_arm()
-        cpu["geoprep"].clear()
+        arms = [lambda name=name, session=session: bare_arm(name, session)
+                for name, session in bare.items()] + [geoprep_arm]
+        if args.graph_arm:
+            arms.append(lambda: bare_arm("graph", model.session))
+        for arm in arms:  # warm-up
+            arm()
+        cpu.clear(), wall.clear(), stages.clear()
         n = len(images)
         print(f"model {args.model.name} ({model.providers[0]}, I/O binding "
               f"{'on: ' + model.binder.device if model.binder else 'off'}), {n} frames "
               f"{width}x{height}, batch {args.batch}, {args.rounds} rounds, load "
               f"{os.getloadavg()[0]:.2f}")
-        bare_s, ours_s, graph_s, stages = [], [], [], []
+        baseline = []  # per round: the faster bare loop
         for round_ in range(args.rounds):
-            if round_ % 2 == 0:
-                bare_s.append(bare_arm())
-                ours, seconds = geoprep_arm()
-            else:
-                ours, seconds = geoprep_arm()
-                bare_s.append(bare_arm())
-            if args.graph_arm:
-                graph_s.append(bare_arm(model.session))
-            ours_s.append(ours)
-            stages.append(seconds)
-            graph = f", bare on geoprep's session {n / graph_s[-1]:7.3f}" if graph_s else ""
-            print(f"  round {round_}: bare {n / bare_s[-1]:7.3f} frames/s, geoprep "
-                  f"{n / ours:7.3f} frames/s{graph}, overhead {100 * (ours / bare_s[-1] - 1):+.1f}%"
-                  f"  (load {os.getloadavg()[0]:.2f})")
-        arms = [("bare session.run loop", bare_s), ("geoprep segment", ours_s)]
-        for name, values in arms + ([("bare, geoprep's session", graph_s)] if graph_s else []):
-            print(f"  {name:24s} best {n / min(values):7.3f} frames/s, median "
-                  f"{n / statistics.median(values):7.3f} frames/s")
-        paired = statistics.median(o / b - 1 for o, b in zip(ours_s, bare_s))
-        print(f"  overhead: best vs best {100 * (min(ours_s) / min(bare_s) - 1):+.1f}%, median "
-              f"vs median {100 * (statistics.median(ours_s) / statistics.median(bare_s) - 1):+.1f}%"
-              f", median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
+            for arm in (arms if round_ % 2 == 0 else arms[::-1]):
+                arm()
+            baseline.append(min(wall[name][-1] for name in bare))
+            rates = ", ".join(f"{name} {n / wall[name][-1]:7.3f}" for name in wall)
+            print(f"  round {round_}: frames/s {rates}; overhead "
+                  f"{100 * (wall['geoprep'][-1] / baseline[-1] - 1):+.1f}%  "
+                  f"(load {os.getloadavg()[0]:.2f})")
+        titles = {**{name: f"bare, {name}" for name in bare}, "geoprep": "geoprep segment",
+                  "graph": "bare, geoprep's session"}
+        for name, values in wall.items():
+            print(f"  {titles[name]:32s} best {n / min(values):7.3f} frames/s, median "
+                  f"{n / statistics.median(values):7.3f} frames/s, CPU "
+                  f"{statistics.median(cpu[name]) / n:.3f} s a frame (median)")
+        ours = wall["geoprep"]
+        paired = statistics.median(o / b - 1 for o, b in zip(ours, baseline))
+        print(f"  overhead over the faster bare loop: best vs best "
+              f"{100 * (min(ours) / min(baseline) - 1):+.1f}%, median vs median "
+              f"{100 * (statistics.median(ours) / statistics.median(baseline) - 1):+.1f}%, "
+              f"median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
               "PSPNet-50 <= +5%)")
-        bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in ("bare", "geoprep"))
-        print(f"  CPU seconds a frame (this process, all threads; less sensitive to other "
-              f"jobs than wall time): bare {bare_cpu / n:.3f}, geoprep {ours_cpu / n:.3f} "
-              f"(median), overhead {100 * (ours_cpu / bare_cpu - 1):+.1f}%")
-        if graph_s:
+        bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in ("geoprep's options",
+                                                                      "geoprep"))
+        print(f"  CPU overhead over the bare loop with the same options (this process, all "
+              f"threads; less sensitive to other jobs than wall time): "
+              f"{100 * (ours_cpu / bare_cpu - 1):+.1f}%")
+        if "graph" in wall:
+            graph = statistics.median(o / g - 1 for o, g in zip(ours, wall["graph"]))
             print(f"  overhead over the bare loop on geoprep's session: median per round "
-                  f"{100 * statistics.median(o / g - 1 for o, g in zip(ours_s, graph_s)):+.1f}%")
+                  f"{100 * graph:+.1f}%")
         print("  geoprep ms/frame by stage, median over rounds (decode, preprocess, encode run "
               "in threads beside run):")
         for stage in stages[0]:

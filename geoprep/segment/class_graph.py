@@ -15,11 +15,44 @@ from pathlib import Path
 
 CLASS_OUTPUT = "geoprep_class_ids"
 NONFINITE_OUTPUT = "geoprep_nonfinite"
-"""Scalar float32: 1 if the sum of the model's outputs is NaN or infinite, else 0: where
-an output is NaN or inf (a broken model), or where finite outputs overflow the sum (the
+"""Scalar float32: 1 if the sum of the model's outputs (or of the tensor its trailing
+upsampling interpolates, :func:`finite_source`) is NaN or infinite, else 0: where an
+output is NaN or inf (a broken model), or where finite values overflow the sum (the
 caller tells the two apart on the plain model)."""
 MIN_OPSET = 13
 """Resize with ``sizes``, ArgMax with ``select_last_index`` and Slice with tensor inputs."""
+
+
+FINITE_RESIZE_MODES = (b"nearest", b"linear")
+"""Resize modes whose every output is a convex combination of inputs (non-negative
+weights summing to 1): finite inputs give finite outputs (cubic overshoots)."""
+MOVING_OPS = frozenset({"Identity", "Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze",
+                        "Flatten"})
+"""Ops whose output values are some of their first input's values (PSPNet crops its
+upsampled logits with Slice)."""
+
+
+def finite_source(graph, output_name: str) -> str:
+    """The tensor whose NaN/inf check covers ``output_name``: walking back from it through
+    the trailing ``Resize`` nodes (nearest or linear, no crop-and-resize extrapolation)
+    that only interpolate their input and :data:`MOVING_OPS` that only move values, so
+    that the output is finite wherever that tensor is. The demo segmenter's logits are
+    a x4 upsampling: its check reads 1/16 of them.
+
+    Shape: ``graph`` an ONNX GraphProto; returns a tensor name of it.
+    """
+    from onnx import helper
+
+    producers = {out: node for node in graph.node for out in node.output}
+    name = output_name
+    while (node := producers.get(name)) is not None and node.op_type in MOVING_OPS | {"Resize"}:
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        if node.op_type == "Resize" and (
+                attrs.get("mode", b"nearest") not in FINITE_RESIZE_MODES
+                or attrs.get("coordinate_transformation_mode") == b"tf_crop_and_resize"):
+            break
+        name = node.input[0]
+    return name
 
 
 def with_class_ids(path: Path, input_name: str, output_name: str, probabilities: bool,
@@ -56,7 +89,8 @@ def with_class_ids(path: Path, input_name: str, output_name: str, probabilities:
         numpy_helper.from_array(np.array([4], np.int64), name("four"))])
     logits = output_name
     # one pass: a sum is NaN or inf if a term is (or, for absurd logits, if it overflows)
-    nodes = [helper.make_node("ReduceSum", [output_name], [name("sum")], keepdims=0),
+    nodes = [helper.make_node("ReduceSum", [finite_source(graph, output_name)], [name("sum")],
+                              keepdims=0),
              helper.make_node("IsNaN", [name("sum")], [name("nan")]),
              helper.make_node("IsInf", [name("sum")], [name("inf")]),
              helper.make_node("Or", [name("nan"), name("inf")], [name("bad")]),

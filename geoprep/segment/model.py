@@ -63,6 +63,20 @@ def default_providers() -> list[str]:
     return [p for p in PREFERRED_PROVIDERS if p in available]
 
 
+def session_options(threads: int = 0) -> Any:
+    """onnxruntime options of geoprep's sessions: every graph optimisation, ``threads``
+    intra-op threads (0 = onnxruntime's default, all cores), and intra-op threads that
+    sleep between parallel sections instead of spinning, so that the threads decoding
+    and writing beside ``session.run`` (and other jobs) get the cores they leave idle."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.intra_op_num_threads = threads
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
+
+
 def file_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -93,9 +107,7 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
     path = Path(path)
     if not path.is_file():
         raise GeoprepError("model file not found", path)
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.intra_op_num_threads = threads
+    options = session_options(threads)
     try:
         session = ort.InferenceSession(str(path), options,
                                        providers=providers or default_providers())

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, replace
+from functools import cache
 from typing import Any
 
+import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
@@ -70,24 +72,61 @@ class Preprocess:
 
 
 def to_input(images_bgr: np.ndarray, prep: Preprocess) -> np.ndarray:
-    """(N, H, W, 3) uint8 BGR images (OpenCV order) -> (N, 3, H, W) float32 model input.
-
-    ``(pixel * scale - mean) / std`` per channel in the model's order, computed as one
-    256-entry lookup table per channel (exactly that float32 arithmetic, and no
-    (N, H, W, 3) broadcasting, which numpy runs slowly).
-    """
+    """(N, H, W, 3) uint8 BGR images (OpenCV order) -> (N, 3, H, W) float32 model input
+    (:func:`frame_to_input` of each)."""
     images_bgr = np.asarray(images_bgr)
     if images_bgr.ndim != 4 or images_bgr.shape[3] != 3 or images_bgr.dtype != np.uint8:
         raise ValueError(f"images must be (N, H, W, 3) uint8, got {images_bgr.shape} "
                          f"{images_bgr.dtype}")
-    source = (2, 1, 0) if prep.color_order == "RGB" else (0, 1, 2)
-    levels = np.arange(256, dtype=np.float32) * np.float32(prep.scale)
     n, h, w, _ = images_bgr.shape
     out = np.empty((n, 3, h, w), dtype=np.float32)
-    for channel, (src, mean, std) in enumerate(zip(source, prep.mean, prep.std)):
-        lut = (levels - np.float32(mean)) / np.float32(std)
-        out[:, channel] = lut[images_bgr[..., src]]
+    for image, frame in zip(images_bgr, out):
+        frame_to_input(image, prep, out=frame)
     return out
+
+
+def padded_size(size: tuple[int, int], multiple: int) -> tuple[int, int]:
+    """(H, W) rounded up to multiples of ``multiple``: what :func:`pad_to_multiple` gives."""
+    return size[0] + -size[0] % multiple, size[1] + -size[1] % multiple
+
+
+def frame_to_input(image_bgr: np.ndarray, prep: Preprocess, multiple: int = 1,
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 BGR image -> (3, H', W') float32 model input, padded bottom/right
+    by edge replication to multiples of ``multiple`` (as :func:`pad_to_multiple`, which
+    commutes with the per-pixel mapping, so the uint8 image is padded), written into
+    ``out`` where given (C-contiguous, e.g. one frame of a batch).
+
+    ``(pixel * scale - mean) / std`` per channel in the model's order, computed as one
+    256-entry float32 lookup table per channel (exactly that float32 arithmetic) applied
+    by ``cv2.LUT`` to each colour plane.
+    """
+    height, width = padded_size(image_bgr.shape[:2], multiple)
+    if (height, width) != image_bgr.shape[:2]:
+        image_bgr = cv2.copyMakeBorder(image_bgr, 0, height - image_bgr.shape[0], 0,
+                                       width - image_bgr.shape[1], cv2.BORDER_REPLICATE)
+    if out is None:
+        out = np.empty((3, height, width), dtype=np.float32)
+    elif out.shape != (3, height, width) or out.dtype != np.float32 \
+            or not out.flags.c_contiguous:  # cv2 would write elsewhere
+        raise ValueError(f"out must be C-contiguous (3, {height}, {width}) float32, got "
+                         f"{out.shape} {out.dtype}")
+    planes = cv2.split(image_bgr)
+    for channel, table in enumerate(_tables(prep)):
+        source = 2 - channel if prep.color_order == "RGB" else channel
+        cv2.LUT(planes[source], table, dst=out[channel])
+    return out
+
+
+@cache
+def _tables(prep: Preprocess) -> tuple[np.ndarray, ...]:
+    """(256,) float32 lookup tables of :func:`frame_to_input`, one per model channel."""
+    levels = np.arange(256, dtype=np.float32) * np.float32(prep.scale)
+    tables = tuple((levels - np.float32(mean)) / np.float32(std)
+                   for mean, std in zip(prep.mean, prep.std))
+    for table in tables:
+        table.setflags(write=False)
+    return tables
 
 
 def pad_to_multiple(batch: np.ndarray, multiple: int) -> np.ndarray:

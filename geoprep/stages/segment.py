@@ -36,7 +36,7 @@ from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_c
                                        predict_coarse)
 from geoprep.segment.model import SegModel
 from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
-from geoprep.segment.preprocess import to_input
+from geoprep.segment.preprocess import frame_to_input, padded_size
 from geoprep.segment.sessions import ModelSpec, cached_model
 from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_options_path,
                              preview_dir, report_path)
@@ -99,8 +99,17 @@ class Tally:
         self.seconds[stage] += time.perf_counter() - start
 
 
-def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] | GeoprepError:
-    """Decode and preprocess one image (worker thread): (3, H, W) float32 model input,
+def input_multiple(model: SegModel) -> int:
+    """What frames are padded to before the model: a dynamic model's ``pad_multiple``
+    (:func:`~geoprep.segment.preprocess.pad_to_multiple`); 1 for fixed-size models,
+    whose crops are made by :mod:`geoprep.segment.inference`."""
+    return model.preprocess.pad_multiple if model.fixed_size is None else 1
+
+
+def load_input(item: Item, model: SegModel, out: np.ndarray | None
+               ) -> tuple[np.ndarray, float, float] | GeoprepError:
+    """Decode and preprocess one image (worker thread): its (3, H', W') float32 model
+    input, padded as :func:`input_multiple` says (written into ``out`` where given),
     decode and preprocess seconds; or the error naming the file."""
     start = time.perf_counter()
     try:
@@ -108,19 +117,20 @@ def load_input(item: Item, model: SegModel) -> tuple[np.ndarray, float, float] |
     except GeoprepError as error:
         return error
     decoded = time.perf_counter()
-    tensor = to_input(image[None], model.preprocess)[0]
+    tensor = frame_to_input(image, model.preprocess, input_multiple(model), out)
     return tensor, decoded - start, time.perf_counter() - decoded
 
 
-def finish(item: Item, output: np.ndarray, padded: tuple[int, int], size: tuple[int, int],
+def finish(item: Item, output: np.ndarray, padded: tuple[int, int],
            categories: CategoryMap) -> tuple[np.ndarray, float, float]:
     """Upsampling and argmax (unless the graph did them), category lookup and atomic PNG
     writes of one frame (worker thread). ``output``: (C, h, w) logits, or (H', W') uint8
-    class ids, over the ``padded`` input of a (H, W) ``size`` frame.
+    class ids, over the ``padded`` input of the frame (cropped to its size).
 
     Returns the (256,) category pixel counts, postprocess and encode seconds.
     """
     start = time.perf_counter()
+    size = (item.size[1], item.size[0])
     classes = (np.ascontiguousarray(output[:size[0], :size[1]]) if output.ndim == 2
                else classes_from_logits(output, padded, size))
     mask = categories.to_categories(classes)
@@ -153,15 +163,15 @@ def plan_items(dataset: Dataset, workdir: Path, options: SegmentOptions) -> list
 
 
 def _same_size_runs(loaded: list[tuple[Item, np.ndarray]]):
-    """Split a chunk into runs of equal input size (frames of one camera of a drive match)."""
+    """Split a batch into runs of equal input size (frames of one camera of a drive
+    match), each with its (n, 3, H', W') input stacked."""
     run: list[tuple[Item, np.ndarray]] = []
-    for entry in loaded:
-        if run and entry[1].shape != run[0][1].shape:
-            yield run
+    for entry in loaded + [None]:
+        if run and (entry is None or entry[1].shape != run[0][1].shape):
+            yield run, np.stack([t for _, t in run])
             run = []
-        run.append(entry)
-    if run:
-        yield run
+        if entry is not None:
+            run.append(entry)
 
 
 @dataclass(frozen=True)
@@ -212,20 +222,48 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
             "pixels": {d: c.tolist() for d, c in pixels.items()}}
 
 
+PREFETCH = 2
+"""Batches decoded ahead of the one ``session.run`` works on."""
+
+
+class _Inputs:
+    """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
+    place, one per batch in flight (the :data:`PREFETCH` ahead and the running one)."""
+
+    def __init__(self, items: list[Item], batch: int, multiple: int):
+        sizes = {padded_size((i.size[1], i.size[0]), multiple) for i in items}
+        shape = (min(batch, len(items)), 3, *next(iter(sizes))) if len(sizes) == 1 else None
+        self.buffers = None if shape is None else [np.empty(shape, np.float32)
+                                                   for _ in range(PREFETCH + 1)]
+
+    def batch(self, index: int, count: int) -> np.ndarray | None:
+        """Batch ``index``'s buffer for its ``count`` frames (None: frames of several sizes)."""
+        return None if self.buffers is None else self.buffers[index % len(self.buffers)][:count]
+
+
 def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy) -> Tally:
-    """Decode + preprocess (threads, two batches ahead) -> run (this thread) ->
-    argmax + encode (threads), so that ``session.run`` is never kept waiting."""
+    """Decode + preprocess into the next batches' buffers (threads, :data:`PREFETCH`
+    batches ahead) -> run (this thread) -> argmax + encode + write (threads of their
+    own, so that a slow write never holds up decoding), so that ``session.run`` is
+    never kept waiting. Masks, their order and the errors are those of a serial loop."""
     tally = Tally()
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
-    with ThreadPoolExecutor(max(1, chunk.io_workers)) as pool:
-        pending: deque[list[Future]] = deque(
-            [pool.submit(load_input, item, model) for item in chunk] for chunk in chunks[:2])
+    inputs = _Inputs(items, chunk.batch, input_multiple(model))
+    workers = max(1, chunk.io_workers)
+    with ThreadPoolExecutor(workers) as loader, ThreadPoolExecutor(workers) as writer:
+        def submit(index: int) -> list[Future]:
+            buffer = inputs.batch(index, len(chunks[index]))
+            outs = [None] * len(chunks[index]) if buffer is None else list(buffer)
+            return [loader.submit(load_input, item, model, out)
+                    for item, out in zip(chunks[index], outs)]
+
+        pending: deque[list[Future]] = deque(submit(i) for i in range(min(PREFETCH,
+                                                                           len(chunks))))
         finishing: list[tuple[str, Future]] = []
         for index, batch_items in enumerate(chunks):
             results = [f.result() for f in pending.popleft()]
-            if index + 2 < len(chunks):
-                pending.append([pool.submit(load_input, item, model)
-                                for item in chunks[index + 2]])
+            if index + PREFETCH < len(chunks):
+                pending.append(submit(index + PREFETCH))
             loaded = []
             for item, result in zip(batch_items, results):
                 if isinstance(result, GeoprepError):
@@ -234,17 +272,19 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
                 loaded.append((item, result[0]))
                 tally.seconds["decode"] += result[1]
                 tally.seconds["preprocess"] += result[2]
-            for run in _same_size_runs(loaded):
+            buffer = inputs.batch(index, len(batch_items))
+            runs = ([(loaded, buffer)] if buffer is not None and len(loaded) == len(buffer)
+                    else _same_size_runs(loaded))
+            for run, batch in runs:
                 start = time.perf_counter()
-                batch = np.stack([t for _, t in run])
                 if model.class_ids:
                     logits = predict_classes(model, batch)
                     padded = logits.shape[1:]
                 else:
                     logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
                 tally.add("run", start)
-                finishing += [(item.drive, pool.submit(finish, item, logit, padded,
-                                                       batch.shape[2:], model.categories))
+                finishing += [(item.drive, writer.submit(finish, item, logit, padded,
+                                                         model.categories))
                               for (item, _), logit in zip(run, logits)]
                 tally.frames += len(run)
         for drive, future in finishing:

@@ -1,0 +1,109 @@
+"""The segment stage's pipeline around ``session.run``: frames decoded and preprocessed
+into reused batch buffers, masks written by threads of their own, the non-finite check
+on the tensor the model's own upsampling interpolates. Same bytes as a frame-by-frame
+reference, same errors."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from onnx import helper
+
+from geoprep.errors import GeoprepError
+from geoprep.models import model_path
+from geoprep.segment.categories import category_map
+from geoprep.segment.class_graph import finite_source
+from geoprep.segment.inference import predict_classes
+from geoprep.segment.model import load_model
+from geoprep.segment.preprocess import Preprocess, frame_to_input, pad_to_multiple
+from geoprep.stages.oracle import synth_workdir
+from geoprep.stages.segment import SegmentOptions, run_segment
+from geoprep.workdir import mask_path
+from tests.onnx_models import DYNAMIC, colour_classes, save, tensor
+
+
+@pytest.mark.parametrize("order,multiple", [("RGB", 1), ("RGB", 16), ("BGR", 8)])
+def test_frame_to_input_is_the_formula_then_edge_padding(order, multiple):
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    prep = Preprocess(color_order=order, mean=(0.3, 0.5, 0.1), std=(0.2, 0.25, 0.3))
+    source = [2, 1, 0] if order == "RGB" else [0, 1, 2]
+    formula = ((image[..., source].astype(np.float32) * np.float32(prep.scale)
+                - np.array(prep.mean, np.float32)) / np.array(prep.std, np.float32))
+    expected = pad_to_multiple(formula.transpose(2, 0, 1)[None], multiple)[0]
+    out = np.full((2, *expected.shape), np.nan, np.float32)
+    got = frame_to_input(image, prep, multiple, out=out[1])
+    assert got.shape == expected.shape and np.array_equal(got, expected)
+    assert np.array_equal(out[1], expected) and np.isnan(out[0]).all()  # written in place
+    with pytest.raises(ValueError, match="C-contiguous"):
+        frame_to_input(image, prep, multiple, out=np.empty_like(out[1]).transpose(0, 2, 1))
+
+
+def test_category_lookup_equals_indexing_the_table():
+    categories = category_map("cityscapes19")
+    classes = np.random.default_rng(0).integers(0, 256, (41, 67), dtype=np.uint8)
+    assert np.array_equal(categories.to_categories(classes), categories.lut[classes])
+    stacked = np.stack([classes, classes[::-1]]).astype(np.int64)
+    assert np.array_equal(categories.to_categories(stacked), categories.lut[stacked])
+
+
+def _upsampling_model(path, mode: str = "linear"):
+    """Average-pools the input by 2, upsamples x2 (``mode``) and crops one row: logits =
+    the normalised channels, so that an inf in the input reaches the pooled tensor."""
+    scales = helper.make_tensor("scales", onnx.TensorProto.FLOAT, [4], [1, 1, 2, 2])
+    starts = helper.make_tensor("starts", onnx.TensorProto.INT64, [1], [1])
+    ends = helper.make_tensor("ends", onnx.TensorProto.INT64, [1], [1 << 30])
+    axes = helper.make_tensor("axes", onnx.TensorProto.INT64, [1], [2])
+    nodes = [helper.make_node("AveragePool", ["image"], ["pooled"], kernel_shape=[2, 2],
+                              strides=[2, 2]),
+             helper.make_node("Resize", ["pooled", "", "scales"], ["up"], mode=mode),
+             helper.make_node("Slice", ["up", "starts", "ends", "axes"], ["logits"])]
+    return save(nodes, [tensor("image", DYNAMIC)], [tensor("logits", DYNAMIC)], path,
+                [scales, starts, ends, axes], {"geoprep.pad_multiple": "2"})
+
+
+def test_the_nonfinite_check_reads_what_the_trailing_upsampling_interpolates(tmp_path):
+    linear = onnx.load(_upsampling_model(tmp_path / "linear.onnx"))
+    assert finite_source(linear.graph, "logits") == "pooled"  # through Slice and Resize
+    cubic = onnx.load(_upsampling_model(tmp_path / "cubic.onnx", "cubic"))
+    assert finite_source(cubic.graph, "logits") == "up"  # cubic weights overshoot
+    demo = onnx.load(str(model_path("demo")))
+    assert finite_source(demo.graph, "logits") == demo.graph.node[-1].input[0]
+
+    model = load_model(tmp_path / "linear.onnx", threads=1)
+    assert model.class_ids
+    batch = np.zeros((2, 3, 8, 8), np.float32)
+    batch[1, 0, 0, 0] = np.inf  # checked before the upsampling that spreads it
+    with pytest.raises(GeoprepError, match="NaN or inf"):
+        predict_classes(model, batch)
+    batch[1, 0, 0, 0] = 0.0
+    assert predict_classes(model, batch).shape == (2, 8, 8)
+
+
+def test_a_bad_frame_inside_a_batch_leaves_every_other_mask_byte_identical(tmp_path):
+    raw, _ = synth_workdir(tmp_path, frames=7, size=(96, 40))
+    model = colour_classes(tmp_path / "c.onnx", pool=4)
+    clean = SegmentOptions(model=model, cameras=(2, 3), batch=3, threads=1, force=True)
+    run_segment(raw, tmp_path / "clean", clean, progress=False)
+    drive = next(raw.glob("*/*_sync"))
+    broken = tmp_path / "broken"
+    shutil.copytree(raw, broken / "raw", symlinks=True)
+    bad = broken / "raw" / drive.relative_to(raw) / "image_02" / "data" / "0000000004.png"
+    bad.write_bytes(bad.read_bytes()[:-40])  # truncated: the middle frame of batch 2
+    skip = SegmentOptions(model=model, cameras=(2, 3), batch=3, threads=1, force=True,
+                          on_error="skip", io_workers=3)
+    summary = run_segment(broken / "raw", broken / "work", skip, progress=False)
+    assert [s["path"] for s in summary.skipped] == [str(bad)]
+    for camera in (2, 3):
+        for frame in range(7):
+            ours = mask_path(broken / "work", drive.name, camera, frame)
+            if (camera, frame) == (2, 4):
+                assert not ours.exists()
+                continue
+            reference = mask_path(tmp_path / "clean", drive.name, camera, frame)
+            assert ours.read_bytes() == reference.read_bytes()
+            assert cv2.imread(str(ours), cv2.IMREAD_UNCHANGED).shape == (40, 96)
