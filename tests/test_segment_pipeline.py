@@ -5,7 +5,10 @@ reference, same errors."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import sys
+import threading
 
 import cv2
 import numpy as np
@@ -107,3 +110,26 @@ def test_a_bad_frame_inside_a_batch_leaves_every_other_mask_byte_identical(tmp_p
             reference = mask_path(tmp_path / "clean", drive.name, camera, frame)
             assert ours.read_bytes() == reference.read_bytes()
             assert cv2.imread(str(ours), cv2.IMREAD_UNCHANGED).shape == (40, 96)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="per-thread niceness is Linux's")
+def test_decode_and_write_threads_run_below_the_model(tmp_path, monkeypatch):
+    import geoprep.stages.segment as stage
+
+    seen: dict[str, set[int]] = {"decode": set(), "write": set()}
+
+    def spy(kind, function):
+        def wrapped(*args):
+            seen[kind].add(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+            return function(*args)
+        return wrapped
+
+    monkeypatch.setattr(stage, "read_camera_image", spy("decode", stage.read_camera_image))
+    monkeypatch.setattr(stage, "atomic_write_bytes", spy("write", stage.atomic_write_bytes))
+    raw, _ = synth_workdir(tmp_path, frames=3, size=(64, 32))
+    main = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    run_segment(raw, tmp_path / "w", SegmentOptions(model=colour_classes(tmp_path / "c.onnx"),
+                                                    threads=1, force=True), progress=False)
+    expected = {min(19, main + stage.IO_NICENESS)}
+    assert seen == {"decode": expected, "write": expected}
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main

@@ -12,8 +12,12 @@ frame of the plan, those of earlier, interrupted runs included.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
+import sys
+import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -224,6 +228,19 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
 
 PREFETCH = 2
 """Batches decoded ahead of the one ``session.run`` works on."""
+IO_NICENESS = 10
+"""How much lower (Linux ``nice``) the decode and write threads run than the model's:
+on a busy machine the scheduler gives the cores to ``session.run`` first, and the I/O
+threads the time its threads leave idle (they sleep between ops)."""
+
+
+def _lower_priority() -> None:
+    """Thread initializer: this thread's niceness up by :data:`IO_NICENESS` (Linux
+    only: elsewhere ``setpriority`` would renice the whole process)."""
+    if sys.platform == "linux" and IO_NICENESS:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           os.getpriority(os.PRIO_PROCESS, 0) + IO_NICENESS)
 
 
 class _Inputs:
@@ -250,7 +267,8 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
     inputs = _Inputs(items, chunk.batch, input_multiple(model))
     workers = max(1, chunk.io_workers)
-    with ThreadPoolExecutor(workers) as loader, ThreadPoolExecutor(workers) as writer:
+    with ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
+            ThreadPoolExecutor(workers, initializer=_lower_priority) as writer:
         def submit(index: int) -> list[Future]:
             buffer = inputs.batch(index, len(chunks[index]))
             outs = [None] * len(chunks[index]) if buffer is None else list(buffer)
