@@ -97,7 +97,9 @@ def segment(
              "out and record it in `masks/report.json` and the summary.")
     ] = OnErrorChoice.fail,
     io_workers: Annotated[int, typer.Option(
-        min=1, help="Threads decoding images and encoding masks beside the model.")] = 2,
+        min=1, help="Threads decoding images beside the model (two batches ahead), and as "
+                    "many encoding and writing masks; they run at a lower priority than it.")
+    ] = 2,
     workers: Annotated[int, typer.Option(
         min=0, help="Processes segmenting in parallel (tasks of up to 32 frames of one drive "
                     "and camera), each opening the model once; 1 = in this process; 0 = "

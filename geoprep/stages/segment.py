@@ -5,9 +5,10 @@ order, 255 = void), with ``--save-classes`` also ``image_0X_classes/`` (raw clas
 ``<workdir>/masks/report.json`` and optional colour previews. The stage runner's tasks
 are chunks of frames of one drive and camera (inline, process pool or Dask); each
 process opens the model once (:mod:`geoprep.segment.sessions`). Within a task, images
-are decoded and masks encoded in threads while ``session.run`` works on the current
-batch. Finished masks are kept on re-run unless ``--force``; the report covers every
-frame of the plan, those of earlier, interrupted runs included.
+are decoded into the next batches' input buffers and masks encoded and written, in
+lower-priority threads, while ``session.run`` works on the current batch
+(:func:`process`). Finished masks are kept on re-run unless ``--force``; the report
+covers every frame of the plan, those of earlier, interrupted runs included.
 """
 
 from __future__ import annotations
