@@ -246,7 +246,9 @@ def _lower_priority() -> None:
 
 class _Inputs:
     """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
-    place, one per batch in flight (the :data:`PREFETCH` ahead and the running one)."""
+    place, one per batch in flight (the :data:`PREFETCH` ahead and the running one).
+    A buffer is refilled once its batch's run has returned: what the run returns never
+    aliases its input (class ids are copied out of the binding, logits concatenated)."""
 
     def __init__(self, items: list[Item], batch: int, multiple: int):
         sizes = {padded_size((i.size[1], i.size[0]), multiple) for i in items}
