@@ -324,3 +324,34 @@ def test_a_group_of_shards_reads_each_scan_once_with_the_same_depths(built, tmp_
         assert np.array_equal(ia, ib) and np.array_equal(va, vb)
     groups = group_shards(plan.shards, processes=1)
     assert [j for g in groups for j in g.jobs] == plan.shards and len(groups) >= 2
+
+
+@pytest.mark.parametrize("budget", [0, 1 << 30])
+def test_a_group_reads_each_image_once_while_it_holds_it_with_the_same_records(
+        built, tmp_path, monkeypatch, budget):
+    """A frame is the target, stereo, previous or next image of up to four samples in
+    different shards; within the store's budget it is read once, with none held at the
+    end; with no budget, at every use; the records are the same."""
+    from geoprep.shards import records
+    from geoprep.stages.shards import plan_build
+    raw, work, _ = built
+    plan = plan_build(raw, work, OPTIONS, folder=tmp_path / "shards")
+    jobs = [s for job in plan.shards for s in job.samples]
+    encoding = plan.shards[0].encoding
+    depths = records.window_depths(jobs)
+    alone = [records.build_record(j, encoding, d) for j, d in zip(jobs, depths)]
+    reads = []
+    stored = records.stored_image
+    monkeypatch.setattr(records, "stored_image",
+                        lambda path, *args: reads.append(path) or stored(path, *args))
+    images = records.StoredImages(jobs, encoding, budget=budget)
+    together = [records.build_record(j, encoding, d, images) for j, d in zip(jobs, depths)]
+    uses = [s.path for j in jobs for s in j.images if s is not None]
+    assert len(set(uses)) < len(uses)
+    assert sorted(reads) == (sorted(set(uses)) if budget else sorted(uses))
+    assert not images._held and images._bytes == 0
+    for a, b in zip(alone, together):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert np.array_equal(a[key], b[key]) if isinstance(a[key], np.ndarray) \
+                else a[key] == b[key], key

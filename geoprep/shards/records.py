@@ -4,7 +4,8 @@ A :class:`SampleJob` carries everything a worker needs, computed by the planner 
 main process (intrinsics, gravity, poses, scan motion) plus the paths of the files to
 read (images, mask, scan or an existing depth PNG). :func:`window_depths` projects the
 ground truth of a window of samples, :func:`build_record` reads and encodes the rest into
-a dict of the record schema's fields.
+a dict of the record schema's fields, its images through a :class:`StoredImages` of
+the shards being written.
 """
 
 from __future__ import annotations
@@ -170,31 +171,68 @@ def window_depths(jobs: Sequence[SampleJob]) -> list[Depth | GeoprepError]:
     return ScanDepths(jobs).window(0, len(jobs))
 
 
-def _image(source: Source | None, job: SampleJob, encoding: Encoding,
-           stored: dict[str, bytes]) -> dict | None:
-    if source is None:
-        return None
-    if source.path not in stored:
-        stored[source.path] = stored_image(source.path, job.depth_size, encoding.resize,
-                                           encoding.codec)
-    return {"bytes": stored[source.path], "path": source.rel}
+IMAGE_STORE_BYTES = 64 << 20
+"""Image bytes a :class:`StoredImages` holds at most: the live images of a default-size
+build of ~40 synthetic drives (an image is held ~4x the build's drives samples)."""
+
+
+class StoredImages:
+    """The stored bytes of the images of ``jobs`` (one or more shards' samples, in build
+    order), each read and checked once while held: a frame is the target, stereo,
+    previous or next image of up to four samples, which the drive interleaving puts
+    ~4x the build's drives samples apart, mostly in other shards. An image is held from
+    its first use to its last among ``jobs``, while the held bytes stay within
+    ``budget``; beyond it, an image is read again at its next use. Records share the
+    one bytes object.
+    """
+
+    def __init__(self, jobs: Sequence[SampleJob], encoding: Encoding,
+                 budget: int = IMAGE_STORE_BYTES):
+        self.encoding, self.budget = encoding, budget
+        self._uses: dict[str, int] = {}  # path -> its uses not yet asked for
+        for job in jobs:
+            for source in job.images:
+                if source is not None:
+                    self._uses[source.path] = self._uses.get(source.path, 0) + 1
+        self._held: dict[str, bytes] = {}
+        self._bytes = 0
+
+    def get(self, source: Source, job: SampleJob) -> bytes:
+        """The bytes to store for ``source``, an image of ``job``
+        (:func:`~geoprep.shards.codec.stored_image`).
+
+        Raises:
+            GeoprepError: missing, corrupt or wrongly sized image (names the file).
+        """
+        path = source.path
+        left = self._uses.get(path, 1) - 1
+        self._uses[path] = left
+        data = self._held.pop(path, None) if left <= 0 else self._held.get(path)
+        if data is None:
+            data = stored_image(path, job.depth_size, self.encoding.resize,
+                                self.encoding.codec)
+            if left > 0 and self._bytes + len(data) <= self.budget:
+                self._held[path] = data
+                self._bytes += len(data)
+        elif left <= 0:
+            self._bytes -= len(data)
+        return data
 
 
 def build_record(job: SampleJob, encoding: Encoding, depth: Depth,
-                 stored: dict[str, bytes] | None = None) -> dict[str, Any]:
+                 images: StoredImages | None = None) -> dict[str, Any]:
     """The record of ``job`` as a dict keyed by schema field.
 
-    ``depth``: its ground truth from :func:`window_depths`. ``stored``: image bytes
-    already stored by source path, shared by the records of one window and filled here
-    (in mode ``both`` a frame is the target, stereo, previous or next image of up to
-    four samples; read and checked once, the records share the bytes object).
+    ``depth``: its ground truth from :func:`window_depths`. ``images``: the image bytes
+    of the shards being written (default: of this record alone).
 
     Raises:
         GeoprepError: any source missing or corrupt (names the file).
     """
-    stored = {} if stored is None else stored
+    images = StoredImages([job], encoding) if images is None else images
     index, value = depth
-    image, stereo, prev, next_ = (_image(s, job, encoding, stored) for s in job.images)
+    image, stereo, prev, next_ = (None if s is None else {"bytes": images.get(s, job),
+                                                          "path": s.rel} for s in job.images)
     return {
         "date": job.date, "drive": job.drive, "frame": job.frame, "side": job.side,
         "split": job.split, "image": image, "image_stereo": stereo, "image_prev": prev,

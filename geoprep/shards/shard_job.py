@@ -1,5 +1,6 @@
 """Shards as runner tasks: a group of consecutive shards is one task (:func:`group_task`),
-which reads each scan once for all its samples in the group; each shard's records are
+which reads each scan once for all its samples in the group, and each image once while
+it is held (:class:`~geoprep.shards.records.StoredImages`); each shard's records are
 built in batches and streamed into the Parquet and/or HDF5 file under a temporary name,
 renamed when complete, and then its ``.done`` completion record (checksums, skipped
 samples) is written, which lets a re-run skip the shard.
@@ -16,7 +17,13 @@ from geoprep.io.atomic import atomic_path
 from geoprep.io.digest import DEFAULT_HASH, Hash
 from geoprep.runner import Task, TaskRecords, TaskResult
 from geoprep.shards.formats import SUFFIX, Format, Hdf5Shard, ParquetShard
-from geoprep.shards.records import Encoding, SampleJob, ScanDepths, build_record
+from geoprep.shards.records import (
+    Encoding,
+    SampleJob,
+    ScanDepths,
+    StoredImages,
+    build_record,
+)
 from geoprep.shards.schema import Mode, record_schema
 from geoprep.shards.table import records_table
 
@@ -25,7 +32,8 @@ DONE_DIR = ".done"
 GROUP_SAMPLES = 256
 """Samples a group of shards (one task) aims at: the two sides of a frame lie about as
 many samples apart as the build has drives (the interleaving), so a group this long
-reads and compensates most scans once for both sides."""
+reads and compensates most scans once for both sides (and reads an image once for its
+up to four samples, ~4x the drives apart, within the images' budget)."""
 
 
 @dataclass(frozen=True)
@@ -65,17 +73,20 @@ class ShardJob:
 
 
 def shard_task(job: ShardJob, policy: Policy, depths: ScanDepths | None = None,
-               offset: int = 0) -> dict:
+               offset: int = 0, images: StoredImages | None = None) -> dict:
     """Write one shard atomically; bad samples go to ``policy``.
 
     ``depths``: the ground truth of a group of shards whose samples from ``offset`` on
-    are this shard's (default: of this shard alone).
+    are this shard's (default: of this shard alone); ``images``: their image bytes
+    (default: this shard's).
 
     Returns:
         ``{"split", "name", "files": [manifest entries], "samples": n}``.
     """
     if depths is None:
         depths, offset = ScanDepths(job.samples), 0
+    if images is None:
+        images = StoredImages(job.samples, job.encoding)
     schema = record_schema(job.encoding.codec, job.mode)
     count = 0
     with contextlib.ExitStack() as stack:
@@ -85,13 +96,12 @@ def shard_task(job: ShardJob, policy: Policy, depths: ScanDepths | None = None,
         for start in range(0, len(job.samples), job.batch_rows):
             window = job.samples[start:start + job.batch_rows]
             batch: list[dict] = []
-            stored: dict[str, bytes] = {}  # image bytes of the window, by source path
             first = offset + start
             for sample, depth in zip(window, depths.window(first, first + len(window))):
                 try:
                     if isinstance(depth, GeoprepError):
                         raise depth
-                    batch.append(build_record(sample, job.encoding, depth, stored))
+                    batch.append(build_record(sample, job.encoding, depth, images))
                 except GeoprepError as error:  # under fail: the temp files are removed
                     policy.reject(error, job.split, f"{sample.date}/{sample.drive} "
                                   f"{sample.frame:010d} {sample.side}")
@@ -147,11 +157,12 @@ def group_task(group: ShardGroup, policy: Policy) -> dict:
     Returns:
         ``{"shards": [{"value": shard_task's value, "skipped": [skip JSON]}]}``.
     """
-    depths = ScanDepths([s for job in group.jobs for s in job.samples])
+    samples = [s for job in group.jobs for s in job.samples]
+    depths, images = ScanDepths(samples), StoredImages(samples, group.jobs[0].encoding)
     out, offset = [], 0
     for job in group.jobs:
         own = Policy(policy.on_error)
-        value = shard_task(job, own, depths, offset)
+        value = shard_task(job, own, depths, offset, images)
         offset += len(job.samples)
         task = shard_as_task(job)
         shard_records(Path(job.folder)).save(
