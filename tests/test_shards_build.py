@@ -355,3 +355,38 @@ def test_a_group_reads_each_image_once_while_it_holds_it_with_the_same_records(
         for key in a:
             assert np.array_equal(a[key], b[key]) if isinstance(a[key], np.ndarray) \
                 else a[key] == b[key], key
+
+
+def test_groups_of_shards_end_where_the_fewest_scans_straddle():
+    """Drive-interleaved order: frame-major, then side, then drive, as the plan's; a group
+    ends at a frame boundary when there is one within its window, else where fewest
+    scans are shared; every shard in order, at most the group size, >= 2 per process."""
+    from types import SimpleNamespace as NS
+    from geoprep.shards import shard_job
+    drives, frames, per_shard = 5, 30, 3
+    samples = [NS(scan=NS(path=f"d{d}/{f}.bin"))
+               for f in range(frames) for _ in "lr" for d in range(drives)]
+    jobs = [NS(samples=samples[i:i + per_shard], name=f"s{i}")
+            for i in range(0, len(samples), per_shard)]
+
+    def straddling(cut: int) -> int:
+        before = {s.scan.path for j in jobs[:cut] for s in j.samples}
+        return len(before & {s.scan.path for j in jobs[cut:] for s in j.samples})
+
+    for processes in (1, 2, 4):
+        groups = shard_job.group_shards(jobs, processes)
+        assert [j for g in groups for j in g.jobs] == jobs
+        size = min(-(-shard_job.GROUP_SAMPLES // per_shard), len(jobs) // (2 * processes))
+        assert max(len(g.jobs) for g in groups) <= size
+        assert len(groups) >= 2 * processes
+        cuts = np.cumsum([len(g.jobs) for g in groups])[:-1]
+        start = 0
+        for cut in cuts:
+            window = range(start + max(1, size // 2), start + size + 1)
+            assert cut in window and straddling(cut) == min(straddling(c) for c in window)
+            start = cut
+        # a frame is 2 * drives = 10 samples, 10 / 3 shards: every third frame boundary
+        # is a shard boundary, where no scan straddles
+        assert sum(straddling(c) for c in cuts) == 0
+        if size % 10:  # groups of a fixed size cut frames
+            assert sum(straddling(c) for c in range(size, len(jobs), size)) > 0

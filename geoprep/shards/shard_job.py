@@ -12,6 +12,8 @@ import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from geoprep.errors import GeoprepError, Policy, Skipped
 from geoprep.io.atomic import atomic_path
 from geoprep.io.digest import DEFAULT_HASH, Hash
@@ -137,15 +139,41 @@ class ShardGroup:
 
 
 def group_shards(jobs: list[ShardJob], processes: int) -> list[ShardGroup]:
-    """``jobs`` in plan order as groups of consecutive shards of about
+    """``jobs`` in plan order as groups of consecutive shards of at most about
     :data:`GROUP_SAMPLES` samples, but at least two groups per process while there are
-    enough shards (so the pool stays busy)."""
+    enough shards (so the pool stays busy). Each group ends, among the shard boundaries
+    from half its size to its size, at one that the fewest scans straddle (a frame's two
+    sides lie about as many samples apart as the build has drives; a scan straddling two
+    groups is read and compensated in each)."""
     if not jobs:
         return []
     samples = sum(len(j.samples) for j in jobs)
     per_shard = max(1, samples // len(jobs))
     size = max(1, min(-(-GROUP_SAMPLES // per_shard), len(jobs) // (2 * max(1, processes))))
-    return [ShardGroup(tuple(jobs[i:i + size])) for i in range(0, len(jobs), size)]
+    shared = _straddling_scans(jobs)
+    cuts, start = [0], 0
+    while len(jobs) - start > size:
+        window = range(start + max(1, size // 2), start + size + 1)
+        start = min(window, key=lambda cut: (shared[cut], -cut))
+        cuts.append(start)
+    cuts.append(len(jobs))
+    return [ShardGroup(tuple(jobs[a:b])) for a, b in zip(cuts, cuts[1:])]
+
+
+def _straddling_scans(jobs: list[ShardJob]) -> np.ndarray:
+    """(len(jobs) + 1,) int: at each shard boundary (before ``jobs[i]``), how many scans
+    are used by samples on both sides."""
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    for i, job in enumerate(jobs):
+        for sample in job.samples:
+            first.setdefault(sample.scan.path, i)
+            last[sample.scan.path] = i
+    change = np.zeros(len(jobs) + 2, dtype=np.int64)
+    for path, i in first.items():  # straddles the boundaries first + 1 .. last
+        change[i + 1] += 1
+        change[last[path] + 1] -= 1
+    return np.cumsum(change)[:len(jobs) + 1]
 
 
 def group_task(group: ShardGroup, policy: Policy) -> dict:
