@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import gc
 import hashlib
 import os
 
@@ -168,3 +169,29 @@ def test_a_failing_background_sync_loses_no_bytes_and_is_left_to_the_final_fsync
         sink.write(data[start:start + 1000])
     sink.close()
     assert (tmp_path / "x").read_bytes() == data and not errors
+
+
+def test_a_file_abandoned_after_a_failed_write_is_closed_without_a_second_report(
+        tmp_path, monkeypatch, small_buffers):
+    """A shard that failed leaves its file to the garbage collector: closing it (its
+    tail's write fails again) prints nothing (io.IOBase's finalizer)."""
+    real_pwrite = os.pwrite
+
+    def full(fd, data, offset):
+        if offset >= 16 * BLOCK:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_pwrite(fd, data, offset)
+
+    monkeypatch.setattr(os, "pwrite", full)
+    reports: list = []
+    monkeypatch.setattr("sys.unraisablehook", reports.append)
+    sink = WritebackFile(tmp_path / "out.bin", "blake3")
+    with pytest.raises(OSError):
+        for _ in range(10):
+            sink.write(bytes(8 * BLOCK))
+    fd = sink.fileno()
+    del sink
+    gc.collect()
+    assert not reports
+    with pytest.raises(OSError):  # its descriptor was closed
+        os.fstat(fd)
