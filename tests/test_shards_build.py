@@ -324,3 +324,69 @@ def test_a_group_of_shards_reads_each_scan_once_with_the_same_depths(built, tmp_
         assert np.array_equal(ia, ib) and np.array_equal(va, vb)
     groups = group_shards(plan.shards, processes=1)
     assert [j for g in groups for j in g.jobs] == plan.shards and len(groups) >= 2
+
+
+@pytest.mark.parametrize("budget", [0, 1 << 30])
+def test_a_group_reads_each_image_once_while_it_holds_it_with_the_same_records(
+        built, tmp_path, monkeypatch, budget):
+    """A frame is the target, stereo, previous or next image of up to four samples in
+    different shards; within the store's budget it is read once, with none held at the
+    end; with no budget, at every use; the records are the same."""
+    from geoprep.shards import records
+    from geoprep.stages.shards import plan_build
+    raw, work, _ = built
+    plan = plan_build(raw, work, OPTIONS, folder=tmp_path / "shards")
+    jobs = [s for job in plan.shards for s in job.samples]
+    encoding = plan.shards[0].encoding
+    depths = records.window_depths(jobs)
+    alone = [records.build_record(j, encoding, d) for j, d in zip(jobs, depths)]
+    reads = []
+    stored = records.stored_image
+    monkeypatch.setattr(records, "stored_image",
+                        lambda path, *args: reads.append(path) or stored(path, *args))
+    images = records.StoredImages(jobs, encoding, budget=budget)
+    together = [records.build_record(j, encoding, d, images) for j, d in zip(jobs, depths)]
+    uses = [s.path for j in jobs for s in j.images if s is not None]
+    assert len(set(uses)) < len(uses)
+    assert sorted(reads) == (sorted(set(uses)) if budget else sorted(uses))
+    assert not images._held and images._bytes == 0
+    for a, b in zip(alone, together):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert np.array_equal(a[key], b[key]) if isinstance(a[key], np.ndarray) \
+                else a[key] == b[key], key
+
+
+def test_groups_of_shards_end_where_the_fewest_scans_straddle():
+    """Drive-interleaved order: frame-major, then side, then drive, as the plan's; a group
+    ends at a frame boundary when there is one within its window, else where fewest
+    scans are shared; every shard in order, at most the group size, >= 2 per process."""
+    from types import SimpleNamespace as NS
+    from geoprep.shards import shard_job
+    drives, frames, per_shard = 5, 30, 3
+    samples = [NS(scan=NS(path=f"d{d}/{f}.bin"))
+               for f in range(frames) for _ in "lr" for d in range(drives)]
+    jobs = [NS(samples=samples[i:i + per_shard], name=f"s{i}")
+            for i in range(0, len(samples), per_shard)]
+
+    def straddling(cut: int) -> int:
+        before = {s.scan.path for j in jobs[:cut] for s in j.samples}
+        return len(before & {s.scan.path for j in jobs[cut:] for s in j.samples})
+
+    for processes in (1, 2, 4):
+        groups = shard_job.group_shards(jobs, processes)
+        assert [j for g in groups for j in g.jobs] == jobs
+        size = min(-(-shard_job.GROUP_SAMPLES // per_shard), len(jobs) // (2 * processes))
+        assert max(len(g.jobs) for g in groups) <= size
+        assert len(groups) >= 2 * processes
+        cuts = np.cumsum([len(g.jobs) for g in groups])[:-1]
+        start = 0
+        for cut in cuts:
+            window = range(start + max(1, size // 2), start + size + 1)
+            assert cut in window and straddling(cut) == min(straddling(c) for c in window)
+            start = cut
+        # a frame is 2 * drives = 10 samples, 10 / 3 shards: every third frame boundary
+        # is a shard boundary, where no scan straddles
+        assert sum(straddling(c) for c in cuts) == 0
+        if size % 10:  # groups of a fixed size cut frames
+            assert sum(straddling(c) for c in range(size, len(jobs), size)) > 0
