@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.dataset import ShardDataset
+from geoprep.shards.dataset import READ_AHEAD, ShardDataset
 from geoprep.shards.reader import ShardReader
 from geoprep.shards.order import (
     buffer_order,
@@ -249,16 +249,16 @@ def test_records_read_by_position_are_the_streaming_shuffle(shards, seed, epoch,
 
 def test_the_first_batch_reads_only_the_blocks_of_its_records(shards, monkeypatch):
     """With the order computed on positions, the first batch waits only for the blocks
-    (here one per shard) its own records are in, plus the one read ahead - not for every
+    (here one per shard) its own records are in, plus those read ahead - not for every
     block up to its furthest record, as a stream through the shuffle buffer would."""
     reads = []
-    block_at = ShardReader.block_at
+    read_span = ShardReader.read_span
 
     def counted(self, *args, **kwargs):
         reads.append(self.shard.uri)
-        return block_at(self, *args, **kwargs)
+        return read_span(self, *args, **kwargs)
 
-    monkeypatch.setattr(ShardReader, "block_at", counted)
+    monkeypatch.setattr(ShardReader, "read_span", counted)
     ds = ShardDataset(shards, batch_size=2, seed=1, shuffle_buffer=16)
     runs, order = ds._plan(0)
     batches = iter(ds.loader())
@@ -266,4 +266,4 @@ def test_the_first_batch_reads_only_the_blocks_of_its_records(shards, monkeypatc
     starts = np.cumsum([0] + [r.stop - r.start for r in runs])
     own = {int(np.searchsorted(starts, p, "right")) - 1 for p in order[:2]}
     streamed = int(np.searchsorted(starts, max(order[:2]), "right"))  # runs up to the furthest
-    assert len(set(reads)) <= len(own) + 1 < streamed
+    assert len(set(reads)) <= len(own) + READ_AHEAD < streamed

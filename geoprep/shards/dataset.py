@@ -12,10 +12,12 @@ call :meth:`ShardDataset.advance` after each batch.
 from __future__ import annotations
 
 import bisect
+import functools
 import itertools
-from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any, TypeVar
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -51,25 +53,45 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     return (rank if rank is not None else (dist.get_rank() if active else 0)), world
 
 
-T = TypeVar("T")
-_END = object()
+READ_AHEAD = 2
+"""Block reads in flight ahead of the decoding, without DataLoader workers (in threads:
+pyarrow and HDF5 release the GIL; the first batch's blocks are read side by side)."""
 
 
-def _read_ahead(items: Iterator[T]) -> Iterator[T]:
-    """``items``, the next one produced in a thread while the caller works on the current
-    one: a block's file read (pyarrow releases the GIL) overlaps the previous block's
-    decoding. Same items, same order."""
-    pool = ThreadPoolExecutor(1, thread_name_prefix="geoprep-read")
+def _read_ahead(reads: Iterator[tuple[Any, ...]], ahead: int = READ_AHEAD
+                ) -> Iterator[tuple[Any, ...]]:
+    """The items of ``reads``, each ``(*fields, read, closing)``, as ``(*fields, read(),
+    closing)``, in order, with up to ``ahead`` further reads running in a thread pool
+    while the caller works on the current item. Same items, same order."""
+    pool = ThreadPoolExecutor(ahead, thread_name_prefix="geoprep-read")
+    queue: deque[tuple[tuple[Any, ...], Future, Any]] = deque()
     try:
-        pending = pool.submit(next, items, _END)
-        while (item := pending.result()) is not _END:
-            pending = pool.submit(next, items, _END)
-            yield item  # type: ignore[misc]
+        for *fields, read, closing in reads:
+            queue.append((tuple(fields), pool.submit(read), closing))
+            if len(queue) > ahead:
+                fields_, future, closing_ = queue.popleft()
+                yield (*fields_, future.result(), closing_)
+        while queue:
+            fields_, future, closing_ = queue.popleft()
+            yield (*fields_, future.result(), closing_)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        close = getattr(items, "close", None)
+        for _, _, closing_ in queue:
+            if closing_ is not None:
+                closing_.close()
+        close = getattr(reads, "close", None)
         if close is not None:
             close()
+
+
+def _read_block(reader: ShardReader, read: int, lo: int, hi: int, fields: Sequence[str]
+                ) -> Columns:
+    """Rows ``lo:hi`` of a read of ``reader`` (see :meth:`ShardReader.read_span`)."""
+    try:
+        return reader.read_span(read, lo, hi, fields)
+    except (UnicodeDecodeError, pa.ArrowException) as exc:  # a damaged shard
+        raise GeoprepError(f"cannot read records {lo}:{hi}: {' '.join(str(exc).split())[:200]}",
+                           reader.shard.uri) from None
 
 
 def _taking(items: Iterator[tuple[str, Row]], count: int, taken: list[tuple[str, Row]]
@@ -174,17 +196,20 @@ class ShardDataset(IterableDataset):
         size = self.shuffle_buffer if self.shuffle else 0
         return segments(order, self.counts, lo, hi), buffer_order(hi - lo, size, rng)
 
-    def _needed_blocks(self, runs: list[Segment], positions: list[int]
-                       ) -> Iterator[tuple[str, int, int, Columns]]:
-        """(shard URI, lo, hi, block) of the blocks that ``positions`` (positions in the
-        stream of ``runs``, in the order they are emitted) need, in the order they first
-        need them: a block (a row group, an HDF5 slice) is read when the first position
-        in it comes, and only if one does; ``lo:hi`` are its stream positions. A shard is
-        open from its first block read to its last."""
+    def _needed_reads(self, runs: list[Segment], positions: list[int]
+                      ) -> Iterator[tuple[str, int, int, Callable[[], Columns],
+                                          ShardReader | None]]:
+        """(shard URI, lo, hi, read, closing) of the blocks that ``positions``
+        (positions in the stream of ``runs``, in the order they are emitted) need, in
+        the order they first need them: a block (a row group, an HDF5 slice) is read
+        when the first position in it comes, and only if one does; ``lo:hi`` are its
+        stream positions, ``read()`` reads it. A shard is open from its first block to
+        its last, whose item carries it as ``closing``: close it once that read is done
+        (the reads before it are then done too)."""
         fields = batch_fields(self.views)
         starts = np.cumsum([0] + [run.stop - run.start for run in runs]).tolist()
         readers: dict[int, ShardReader] = {}
-        spans: dict[int, list[tuple[int, int]]] = {}  # per run, the stream spans read
+        spans: dict[int, list[tuple[int, int]]] = {}  # per run, the stream spans planned
         try:
             for position in positions:
                 r = bisect.bisect_right(starts, position) - 1
@@ -194,17 +219,12 @@ class ShardDataset(IterableDataset):
                 if r not in readers:
                     readers[r] = ShardReader(self.shards[run.shard])
                 reader = readers[r]
-                try:
-                    lo, hi, block = reader.block_at(position - offset, run.start, run.stop,
-                                                    fields)
-                except (UnicodeDecodeError, pa.ArrowException) as exc:  # a damaged shard
-                    raise GeoprepError(f"cannot read records {run.start}:{run.stop}: "
-                                       f"{' '.join(str(exc).split())[:200]}",
-                                       reader.shard.uri) from None
+                read, lo, hi = reader.span_at(position - offset, run.start, run.stop)
                 spans.setdefault(r, []).append((lo + offset, hi + offset))
-                if sum(b - a for a, b in spans[r]) == run.stop - run.start:
-                    readers.pop(r).close()
-                yield reader.shard.uri, lo + offset, hi + offset, block
+                closing = (readers.pop(r) if sum(b - a for a, b in spans[r])
+                           == run.stop - run.start else None)
+                yield (reader.shard.uri, lo + offset, hi + offset,
+                       functools.partial(_read_block, reader, read, lo, hi, fields), closing)
         finally:
             for reader in readers.values():
                 reader.close()
@@ -214,15 +234,18 @@ class ShardDataset(IterableDataset):
         order, holding only the rows of blocks read and not yet emitted. The order is
         computed on positions, so the records themselves are read only as they are
         needed (the first batch reads only its own blocks). Without DataLoader workers
-        the next block is read ahead in a thread (with them, the workers overlap
+        the next blocks are read ahead in threads (with them, the workers overlap
         reading and decoding, and a thread more each only contends for the cores)."""
-        blocks = self._needed_blocks(runs, positions)
-        source = _read_ahead(blocks) if get_worker_info() is None else blocks
+        reads = self._needed_reads(runs, positions)
+        blocks = (_read_ahead(reads) if get_worker_info() is None else
+                  ((*fields, read(), closing) for *fields, read, closing in reads))
         wanted = set(positions)
         pending: dict[int, tuple[str, Row]] = {}
         for position in positions:
             if position not in pending:
-                uri, lo, hi, block = next(source)  # the block that holds ``position``
+                uri, lo, hi, block, closing = next(blocks)  # the block that holds ``position``
+                if closing is not None:
+                    closing.close()
                 pending.update((q, (uri, Row(block, q - lo))) for q in range(lo, hi)
                                if q in wanted)
             yield pending.pop(position)

@@ -325,20 +325,24 @@ class ShardReader:
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
             raise self._named(start, stop, exc) from None
 
-    def block_at(self, row: int, start: int, stop: int, fields: Sequence[str] | None = None
-                 ) -> tuple[int, int, Columns]:
-        """(lo, hi, block): the block of :meth:`blocks` ``(start, stop, fields)`` that
-        holds row ``row``, read alone (for reading records in an order other than the
-        file's, a read at a time).
+    def span_at(self, row: int, start: int, stop: int) -> tuple[int, int, int]:
+        """(read, lo, hi): the read of :meth:`blocks` ``(start, stop)`` that holds row
+        ``row``, and its rows ``lo:hi`` (nothing is read; see :meth:`read_span`)."""
+        return next(s for s in self._spans(start, stop) if s[1] <= row < s[2])
+
+    def read_span(self, read: int, lo: int, hi: int, fields: Sequence[str] | None = None
+                  ) -> Columns:
+        """The block of rows ``lo:hi`` of a read of :meth:`span_at`, as :meth:`blocks`
+        gives it (for reading records in an order other than the file's). Reads of
+        different spans may run in several threads at once.
 
         Raises:
             GeoprepError: as :meth:`blocks`.
         """
         try:
-            read, lo, hi = next(s for s in self._spans(start, stop) if s[1] <= row < s[2])
-            return lo, hi, self._read(read, lo, hi, fields)
+            return self._read(read, lo, hi, fields)
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
-            raise self._named(start, stop, exc) from None
+            raise self._named(lo, hi, exc) from None
 
     def iter_records(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
         """Records ``start:stop`` in file order (see the module docstring for values)."""
