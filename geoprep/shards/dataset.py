@@ -62,23 +62,27 @@ def _read_ahead(reads: Iterator[tuple[Any, ...]], ahead: int = READ_AHEAD
                 ) -> Iterator[tuple[Any, ...]]:
     """The items of ``reads``, each ``(*fields, read, closing)``, as ``(*fields, read(),
     closing)``, in order, with up to ``ahead`` further reads running in a thread pool
-    while the caller works on the current item. Same items, same order."""
+    while the caller works on the current item; a read that no thread has started by
+    the time the caller needs it runs in the caller (no wait for a thread to be
+    scheduled, on a busy machine). Same items, same order."""
     pool = ThreadPoolExecutor(ahead, thread_name_prefix="geoprep-read")
-    queue: deque[tuple[tuple[Any, ...], Future, Any]] = deque()
+    queue: deque[tuple[tuple[Any, ...], Callable[[], Any], Future, Any]] = deque()
+
+    def done() -> tuple[Any, ...]:
+        fields, read, future, closing = queue.popleft()
+        return (*fields, read() if future.cancel() else future.result(), closing)
     try:
         for *fields, read, closing in reads:
-            queue.append((tuple(fields), pool.submit(read), closing))
+            queue.append((tuple(fields), read, pool.submit(read), closing))
             if len(queue) > ahead:
-                fields_, future, closing_ = queue.popleft()
-                yield (*fields_, future.result(), closing_)
+                yield done()
         while queue:
-            fields_, future, closing_ = queue.popleft()
-            yield (*fields_, future.result(), closing_)
+            yield done()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        for _, _, closing_ in queue:
-            if closing_ is not None:
-                closing_.close()
+        for *_, closing in queue:
+            if closing is not None:
+                closing.close()
         close = getattr(reads, "close", None)
         if close is not None:
             close()
