@@ -131,12 +131,20 @@ def test_raw_and_resized_on_the_fly_batches_equal_the_plain_decode(shards, raw_s
         _assert_reference(batch, _records_of(batch, native), "png", "both", (96, 40))
 
 
-def test_a_batch_of_mixed_sizes_is_padded_like_the_plain_decode(tmp_path_factory, shards):
+@pytest.mark.parametrize("sizes", ["LSLL", "SLSL", "SSLS"])
+def test_a_batch_of_mixed_sizes_is_padded_like_the_plain_decode(tmp_path_factory, shards, sizes):
+    """Larger rows after smaller ones (the batch grows) and smaller after larger (it is
+    padded), given as a list or, as ``ShardDataset`` does, as rows still being read."""
     small = built_shards(tmp_path_factory, resize=(80, 32), codec="png", formats=("parquet",))
-    records = [next(iter_records(shards)), next(iter_records(small)), *iter_records(shards)][:4]
+    records = {"L": iter_records(shards), "S": iter_records(small)}
+    records = [next(records[size]) for size in sizes]
     batch = decode_batch(records, "png", "both")
-    assert batch["image"].shape == (4, 3, 64, 160) and batch["image_size"][1].tolist() == [80, 32]
+    assert batch["image"].shape == (4, 3, 64, 160)
+    assert batch["image_size"][sizes.index("S")].tolist() == [80, 32]
     _assert_reference(batch, records, "png", "both")
+    fed = decode_batch(iter(records), "png", "both", count=4)
+    assert all(torch.equal(fed[k], batch[k]) if isinstance(batch[k], torch.Tensor)
+               else fed[k] == batch[k] for k in batch)
 
 
 def test_block_rows_decode_like_records_and_sparse_depth(shards):
