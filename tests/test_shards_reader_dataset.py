@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -267,3 +269,18 @@ def test_the_first_batch_reads_only_the_blocks_of_its_records(shards, monkeypatc
     own = {int(np.searchsorted(starts, p, "right")) - 1 for p in order[:2]}
     streamed = int(np.searchsorted(starts, max(order[:2]), "right"))  # runs up to the furthest
     assert len(set(reads)) <= len(own) + READ_AHEAD < streamed
+
+
+def test_reading_batches_imports_neither_pandas_nor_pyarrow_compute(shards):
+    """Each DataLoader worker of each epoch is a fresh fork: a module the reader imports
+    on first use costs every worker that import (pandas with pyarrow.compute: ~0.26 s of
+    CPU each, on this machine)."""
+    code = ("import sys\nfrom geoprep.shards.dataset import ShardDataset\n"
+            f"for depth in ('dense', 'sparse'):\n"
+            f"    for fmt in ('parquet', 'hdf5'):\n"
+            f"        ds = ShardDataset({str(shards)!r}, batch_size=4, fmt=fmt, depth=depth)\n"
+            "        assert sum(len(b['frame']) for b in ds.batches(0)) > 0\n"
+            "print(sorted(m for m in ('pandas', 'pyarrow.compute') if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert run.stdout.strip() == "[]"

@@ -83,11 +83,18 @@ def _structs(members: dict[str, Sequence[Any]], valid: np.ndarray) -> list[Any]:
             for values, ok in zip(zip(*members.values()), valid)]
 
 
+NUMPY_TYPES = {pa.int8(): np.int8, pa.int16(): np.int16, pa.int32(): np.int32,
+               pa.int64(): np.int64, pa.uint8(): np.uint8, pa.uint16(): np.uint16,
+               pa.uint32(): np.uint32, pa.uint64(): np.uint64, pa.float32(): np.float32,
+               pa.float64(): np.float64}
+
+
 def _numpy(array: pa.Array) -> np.ndarray:
     """(n,) read-only view of a primitive array's values (no copy; values under nulls
-    are whatever the buffer holds). Read from the buffers: pyarrow's ``to_numpy`` imports
-    pandas, ~0.2 s in every new DataLoader worker."""
-    dtype = np.dtype(array.type.to_pandas_dtype())
+    are whatever the buffer holds). Read from the buffers: pyarrow's ``to_numpy`` (and,
+    before pyarrow 17, ``to_pandas_dtype``) imports pandas, ~0.2 s in every new
+    DataLoader worker."""
+    dtype = np.dtype(NUMPY_TYPES[array.type])
     return np.frombuffer(array.buffers()[1], dtype, len(array), array.offset * dtype.itemsize)
 
 
