@@ -83,11 +83,18 @@ def _structs(members: dict[str, Sequence[Any]], valid: np.ndarray) -> list[Any]:
             for values, ok in zip(zip(*members.values()), valid)]
 
 
+NUMPY_TYPES = {pa.int8(): np.int8, pa.int16(): np.int16, pa.int32(): np.int32,
+               pa.int64(): np.int64, pa.uint8(): np.uint8, pa.uint16(): np.uint16,
+               pa.uint32(): np.uint32, pa.uint64(): np.uint64, pa.float32(): np.float32,
+               pa.float64(): np.float64}
+
+
 def _numpy(array: pa.Array) -> np.ndarray:
     """(n,) read-only view of a primitive array's values (no copy; values under nulls
-    are whatever the buffer holds). Read from the buffers: pyarrow's ``to_numpy`` imports
-    pandas, ~0.2 s in every new DataLoader worker."""
-    dtype = np.dtype(array.type.to_pandas_dtype())
+    are whatever the buffer holds). Read from the buffers: pyarrow's ``to_numpy`` (and,
+    before pyarrow 17, ``to_pandas_dtype``) imports pandas, ~0.2 s in every new
+    DataLoader worker."""
+    dtype = np.dtype(NUMPY_TYPES[array.type])
     return np.frombuffer(array.buffers()[1], dtype, len(array), array.offset * dtype.itemsize)
 
 
@@ -325,20 +332,24 @@ class ShardReader:
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
             raise self._named(start, stop, exc) from None
 
-    def block_at(self, row: int, start: int, stop: int, fields: Sequence[str] | None = None
-                 ) -> tuple[int, int, Columns]:
-        """(lo, hi, block): the block of :meth:`blocks` ``(start, stop, fields)`` that
-        holds row ``row``, read alone (for reading records in an order other than the
-        file's, a read at a time).
+    def span_at(self, row: int, start: int, stop: int) -> tuple[int, int, int]:
+        """(read, lo, hi): the read of :meth:`blocks` ``(start, stop)`` that holds row
+        ``row``, and its rows ``lo:hi`` (nothing is read; see :meth:`read_span`)."""
+        return next(s for s in self._spans(start, stop) if s[1] <= row < s[2])
+
+    def read_span(self, read: int, lo: int, hi: int, fields: Sequence[str] | None = None
+                  ) -> Columns:
+        """The block of rows ``lo:hi`` of a read of :meth:`span_at`, as :meth:`blocks`
+        gives it (for reading records in an order other than the file's). Reads of
+        different spans may run in several threads at once.
 
         Raises:
             GeoprepError: as :meth:`blocks`.
         """
         try:
-            read, lo, hi = next(s for s in self._spans(start, stop) if s[1] <= row < s[2])
-            return lo, hi, self._read(read, lo, hi, fields)
+            return self._read(read, lo, hi, fields)
         except (OSError, pa.ArrowInvalid, KeyError) as exc:
-            raise self._named(start, stop, exc) from None
+            raise self._named(lo, hi, exc) from None
 
     def iter_records(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
         """Records ``start:stop`` in file order (see the module docstring for values)."""
