@@ -46,9 +46,16 @@ def _buffer(size: int) -> mmap.mmap:
         for i, buffer in enumerate(_free):
             if len(buffer) == size:
                 return _free.pop(i)
-    # private: a shared anonymous mapping (mmap's default) would be shared with forked
-    # pool workers, which inherit this list
-    return mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    return _anonymous(size)
+
+
+def _anonymous(size: int) -> mmap.mmap:
+    """Fresh page-aligned memory: private on POSIX (a shared anonymous mapping, mmap's
+    default there, would be shared with forked pool workers, which inherit
+    ``_free``)."""
+    if hasattr(mmap, "MAP_PRIVATE"):
+        return mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    return mmap.mmap(-1, size)  # Windows: no fork
 
 
 def _release(buffers: list[mmap.mmap]) -> None:
@@ -68,7 +75,7 @@ def _open_direct(path: str | Path) -> int | None:
         if exc.errno != errno.EINVAL:
             raise
         return None
-    probe = mmap.mmap(-1, BLOCK, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    probe = _anonymous(BLOCK)
     try:
         os.pwrite(fd, probe, 0)  # some file systems take the flag but refuse the write
     except OSError as exc:
@@ -84,7 +91,13 @@ def _open_direct(path: str | Path) -> int | None:
 
 def _write_all(fd: int, data: memoryview, offset: int) -> None:
     while data:
-        written = os.pwrite(fd, data, offset)
+        if hasattr(os, "pwrite"):
+            written = os.pwrite(fd, data, offset)
+        else:  # Windows; one thread writes a file at a time
+            os.lseek(fd, offset, os.SEEK_SET)
+            written = os.write(fd, data)
+        if not written:
+            raise OSError(errno.EIO, "write made no progress")
         data, offset = data[written:], offset + written
 
 
@@ -108,7 +121,7 @@ class WritebackFile(io.RawIOBase):
         fd = _open_direct(path) if direct else None
         self.direct = fd is not None
         self._fd = fd if fd is not None else os.open(
-            path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_BINARY", 0), 0o644)
         self._hash = hasher(algorithm) if algorithm else None
         self._size = WRITE_BYTES
         self._buffers = [_buffer(self._size), _buffer(self._size)]
