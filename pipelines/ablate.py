@@ -6,7 +6,8 @@ Variants, each trained with several seeds at one budget:
   (the paper's Eqs. 3-4; ``--sigl-region category``);
 - ``window``: the same categories in the authors' published window form
   (``--sigl-region window``);
-- then, for the form with the lower mean AbsRel, each single category (Table 4's rows).
+- then, for the form with the lower mean AbsRel, each single category of ``--singles``
+  (Table 4's rows), one category's seeds after the other.
 
 Data: ``--drives`` synthetic KITTI drives, each its own street (synth seed 100 + n); the
 last ``--test-drives`` are held out. Masks come from the truth labels (no segmentation
@@ -25,7 +26,8 @@ runs stopped part-way resume (runs are independent jobs; ``--jobs`` runs them in
 Usage:
   python pipelines/ablate.py OUT [--drives 8] [--test-drives 2] [--frames 12]
       [--size 416x128] [--resize 256x64] [--steps 300] [--lr 1e-3] [--lr-schedule step]
-      [--seeds 0,1,2] [--jobs 2] [--no-train]
+      [--flip/--no-flip] [--seeds 0,1,2] [--singles flat,construction,vehicle] [--jobs 2]
+      [--no-train]
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ def variant_config(name: str, args: argparse.Namespace, seed: int) -> TrainConfi
                        vertical=tuple(c for c in cats if c != "flat"), sigl_weight=args.sigl_weight,
                        min_region_pixels=64, epochs=10**6, max_steps=args.steps, batch_size=args.batch_size,
                        height=height, width=width, lr=args.lr, lr_schedule=args.lr_schedule, seed=seed,
-                       photometric_at_scale=args.photometric_at_scale)
+                       photometric_at_scale=args.photometric_at_scale, flip=args.flip)
 
 
 def build(out: Path, drives: int, test_drives: int, frames: int, size: tuple[int, int],
@@ -218,9 +220,12 @@ def main() -> None:
     parser.add_argument("--lr-schedule", default="step", choices=LR_SCHEDULES)
     parser.add_argument("--sigl-weight", type=float, default=0.01)
     parser.add_argument("--photometric-at-scale", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
+                        help="mirror half the training samples (geoprep train --flip)")
     parser.add_argument("--seeds", default="0,1,2")
-    parser.add_argument("--singles", action=argparse.BooleanOptionalAction, default=True,
-                        help="also the single-category variants of the better form")
+    parser.add_argument("--singles", default="flat,construction,vehicle",
+                        help="single-category variants of the better form, in this order "
+                             "('': none); the paper's Table 4 rows of V+C+F, largest gain first")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=True,
                         help="--no-train: summarise the runs already trained to --steps only")
@@ -240,9 +245,9 @@ def main() -> None:
     run_jobs([(v, s, args) for s in seeds for v in variants], args.jobs, records)
     first = summarise(records, variants)
     better = min((v for v in ("category", "window") if v in first), key=lambda v: first[v]["abs_rel"]["mean"])
-    if args.singles:
-        singles = [f"{better}:{c}" for c in VFC]
-        run_jobs([(v, s, args) for s in seeds for v in singles], args.jobs, records)
+    if args.singles:  # one category at a time, all its seeds: a stopped call leaves whole variants
+        singles = [f"{better}:{c}" for c in args.singles.split(",")]
+        run_jobs([(v, s, args) for v in singles for s in seeds], args.jobs, records)
         variants += singles
     summary = summarise(records, variants)
     constant = dense_truth_result(None, shards, args.out / "raw" / "truth")
@@ -252,7 +257,7 @@ def main() -> None:
     note = (f"{train_drives} training drives x {args.frames} frames x 2 sides, {args.test_drives} held-out "
             f"test drives (left frames: {constant.images} images); {args.steps} steps of batch "
             f"{args.batch_size} at {args.resize}, lr {args.lr} ({args.lr_schedule}), SIGL weight {args.sigl_weight}, "
-            f"photometric at each scale: {args.photometric_at_scale}; seeds {args.seeds}; better form: {better}; "
+            f"photometric at each scale: {args.photometric_at_scale}, flips: {args.flip}; seeds {args.seeds}; better form: {better}; "
             f"dense synthetic depth truth, Garg crop, cap 80 m; {cpu:.1f} CPU minutes in the runs (training + "
             f"scoring), {wall:.1f} wall minutes this call ({args.jobs} job(s) x {args.threads} thread(s), "
             f"load {os.getloadavg()[0]:.1f} at the end)")

@@ -103,3 +103,24 @@ def test_bad_inputs_exit_1_with_a_clear_message(tmp_path, shards):
     result = invoke("train", other, "--height", 64, "--width", 128, "--batch-size", 2, "--out",
                     tmp_path / "t", "--quiet")
     assert result.exit_code == 1 and "version" in result.output, result.output
+
+
+def test_a_run_made_before_flip_resumes_unflipped_and_refuses_a_flip_in_one_line(tmp_path, shards):
+    from geoprep.train.checkpoint import load_checkpoint, save_checkpoint
+
+    run = tmp_path / "run"
+    base = ("train", shards, "--height", 64, "--width", 128, "--batch-size", 2, "--out", run, "--quiet")
+    assert invoke(*base, "--max-steps", 1, "--no-flip").exit_code == 0
+    assert json.loads((run / "config.json").read_text())["flip"] is False
+    last = run / "checkpoints" / "last.pt"
+    state = load_checkpoint(last)
+    old = json.loads(state["config"])
+    del old["flip"]  # as written before the flag existed
+    save_checkpoint(last, {**state, "config": json.dumps(old)})
+    refused = invoke(*base, "--max-steps", 2, "--resume")
+    assert refused.exit_code == 1
+    assert "cannot resume with a different flip (saved: flip=False)" in refused.output
+    assert len(refused.output.strip().splitlines()) == 1
+    resumed = invoke(*base, "--max-steps", 2, "--resume", "--no-flip")
+    assert resumed.exit_code == 0, resumed.output
+    assert load_checkpoint(last)["step"] == 2

@@ -139,6 +139,12 @@ def train(
              "leaves the held-out error swinging from step to step, see "
              "pipelines/ablation_results.md). constant: --lr throughout. cosine: from --lr "
              "to 0. A run resumed with another --max-steps re-plans step and cosine.")] = ScheduleChoice.step,
+    flip: Annotated[bool, typer.Option(
+        "--flip/--no-flip",
+        help="Mirror half the training samples left-right, each drawn from --seed and the "
+             "step (monodepth2's augmentation; the stereo pair swaps sides, K's c_x and "
+             "gravity's x follow the mirror). Runs made before this flag resume unflipped "
+             "with --no-flip.")] = True,
     device: Annotated[DeviceChoice, typer.Option(
         help="cpu, or cuda (cuda:LOCAL_RANK under torchrun: `torchrun --no-python "
              "--nproc_per_node N geoprep train ...` trains with DistributedDataParallel, --batch-size per GPU).")
@@ -205,7 +211,7 @@ def train(
         sigl_region=sigl_region.value, sigl_window=sigl_window, sigl_stride=sigl_stride,
         sigl_weight=sigl_weight, sigl_scale_invariant=scale_invariant,
         min_region_pixels=min_region_pixels, photometric_at_scale=photometric_at_scale, epochs=epochs, max_steps=max_steps,
-        batch_size=batch_size, height=height, width=width, lr=lr, lr_schedule=lr_schedule.value, seed=seed,
+        batch_size=batch_size, height=height, width=width, lr=lr, lr_schedule=lr_schedule.value, flip=flip, seed=seed,
         device=device.value,
         precision=precision.value, keep_checkpoints=keep_checkpoints)
     run = out or workdir_path(workdir) / RUNS_DIR / run_name(mode.value, sigl, seed)

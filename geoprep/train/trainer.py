@@ -28,6 +28,7 @@ from geoprep.evaluate.protocol import EvalOptions, aggregate
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
 from geoprep.segment.categories import category_map
+from geoprep.train.augment import flip_batch, flip_draw
 from geoprep.train.batch import check_batch, to_device
 from geoprep.train.checkpoint import (last_checkpoint, load_checkpoint, load_weights,
                                       prune_epoch_checkpoints, save_checkpoint)
@@ -52,6 +53,9 @@ DEFAULT_REGION = "window"
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every",
                                "keep_checkpoints"})
 """Config fields a resumed run may change; any other difference is refused."""
+LEGACY_DEFAULTS = {"flip": False}
+"""What a config written before a field existed meant by it, where that differs from the
+field's default today: such a run keeps training as it did (and resumes)."""
 
 
 @dataclass(frozen=True)
@@ -81,7 +85,8 @@ class TrainConfig:
     lr_schedule: ``constant``, ``step`` (x0.1 for the last quarter of the run's steps) or
     ``cosine`` (to 0 over the run's steps), see :data:`LR_SCHEDULES`; both are planned over the
     call's total steps (``max_steps``, else all epochs), so a run resumed with another
-    ``max_steps`` re-plans them. checkpoint_every: steps.
+    ``max_steps`` re-plans them. flip: mirror half the training samples left-right
+    (:mod:`geoprep.train.augment`; monodepth2's augmentation). checkpoint_every: steps.
     keep_checkpoints: how many ``epoch_NNN.pt`` to keep (the newest; ``last.pt`` always).
     """
 
@@ -110,6 +115,7 @@ class TrainConfig:
     width: int = 640
     lr: float = 1e-4
     lr_schedule: str = "step"
+    flip: bool = True
     seed: int = 0
     device: str = "cpu"
     precision: str = "fp32"
@@ -139,7 +145,7 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
         """The config of ``text`` (a checkpoint's or config.json's); a field it lacks takes
-        its default (runs of earlier versions).
+        its default, or its :data:`LEGACY_DEFAULTS` value (runs of earlier versions).
 
         Raises:
             GeoprepError: not a JSON object, an unknown field, or a value of the wrong
@@ -159,7 +165,7 @@ class TrainConfig:
         for key in ("horizontal", "vertical"):
             if key in data:
                 data[key] = tuple(data[key])
-        return cls(**data)
+        return cls(**{**LEGACY_DEFAULTS, **data})
 
     @classmethod
     def of_checkpoint(cls, state: dict[str, Any], path: Path) -> TrainConfig:
@@ -372,6 +378,10 @@ def train(config: TrainConfig, source: BatchSource, out: Path, resume: bool = Fa
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(config, step, total_steps)
             batch = to_device(batch, device)
+            if config.flip:  # drawn for the global batch: each rank takes its rows
+                b = batch["image"].shape[0]
+                draw = flip_draw(config.seed, step, b * where.world)
+                batch = flip_batch(batch, draw[where.rank * b:(where.rank + 1) * b])
             with forward_context:
                 disparities = net(batch["image"])
             terms = objective([d.float() for d in disparities], batch, weights, spec)
