@@ -9,6 +9,7 @@ import os
 import shutil
 import sys
 import threading
+import time
 
 import cv2
 import numpy as np
@@ -133,3 +134,28 @@ def test_decode_and_write_threads_run_below_the_model(tmp_path, monkeypatch):
     expected = {min(19, main + stage.IO_NICENESS)}
     assert seen == {"decode": expected, "write": expected}
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main
+
+
+def test_decodes_the_threads_have_not_started_run_on_the_models_thread(tmp_path,
+                                                                        monkeypatch):
+    import geoprep.stages.segment as stage
+
+    raw, _ = synth_workdir(tmp_path, frames=6, size=(64, 32))
+    options = SegmentOptions(model=colour_classes(tmp_path / "c.onnx", pool=2), batch=2,
+                             threads=1, force=True)
+    run_segment(raw, tmp_path / "normal", options, progress=False)
+    decoders: set[int] = set()
+    read = stage.read_camera_image
+
+    def spy(*args):
+        decoders.add(threading.get_ident())
+        return read(*args)
+
+    monkeypatch.setattr(stage, "read_camera_image", spy)
+    monkeypatch.setattr(stage, "_lower_priority", lambda: time.sleep(0.5))  # starved threads
+    run_segment(raw, tmp_path / "starved", options, progress=False)
+    assert threading.get_ident() in decoders
+    drive = next(raw.glob("*/*_sync")).name
+    for frame in range(6):
+        assert (mask_path(tmp_path / "starved", drive, 2, frame).read_bytes()
+                == mask_path(tmp_path / "normal", drive, 2, frame).read_bytes())

@@ -263,26 +263,32 @@ class _Inputs:
 
 def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy) -> Tally:
     """Decode + preprocess into the next batches' buffers (threads, :data:`PREFETCH`
-    batches ahead) -> run (this thread) -> argmax + encode + write (threads of their
-    own, so that a slow write never holds up decoding), so that ``session.run`` is
-    never kept waiting. Masks, their order and the errors are those of a serial loop."""
+    batches ahead; one not started when its batch is due runs on this thread) -> run
+    (this thread) -> argmax + encode + write (threads of their own, so that a slow write
+    never holds up decoding), so that ``session.run`` is never kept waiting. Masks,
+    their order and the errors are those of a serial loop."""
     tally = Tally()
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
     inputs = _Inputs(items, chunk.batch, input_multiple(model))
     workers = max(1, chunk.io_workers)
     with ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
             ThreadPoolExecutor(workers, initializer=_lower_priority) as writer:
-        def submit(index: int) -> list[Future]:
+        def submit(index: int) -> list[tuple[Future, tuple]]:
             buffer = inputs.batch(index, len(chunks[index]))
             outs = [None] * len(chunks[index]) if buffer is None else list(buffer)
-            return [loader.submit(load_input, item, model, out)
-                    for item, out in zip(chunks[index], outs)]
+            return [(loader.submit(load_input, *args), args)
+                    for args in ((item, model, out) for item, out in zip(chunks[index], outs))]
 
-        pending: deque[list[Future]] = deque(submit(i) for i in range(min(PREFETCH,
-                                                                           len(chunks))))
+        def collect(future: Future, args: tuple):
+            # a decode not yet started (its threads starved by other jobs) runs here, at
+            # the model's priority, rather than keep session.run waiting for it
+            return load_input(*args) if future.cancel() else future.result()
+
+        pending: deque[list[tuple[Future, tuple]]] = deque(
+            submit(i) for i in range(min(PREFETCH, len(chunks))))
         finishing: list[tuple[str, Future]] = []
         for index, batch_items in enumerate(chunks):
-            results = [f.result() for f in pending.popleft()]
+            results = [collect(*entry) for entry in pending.popleft()]
             if index + PREFETCH < len(chunks):
                 pending.append(submit(index + PREFETCH))
             loaded = []
