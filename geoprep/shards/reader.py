@@ -267,13 +267,12 @@ class ShardReader:
         if self._mapped is None:
             return {}
         metadata, schema = self._parquet.metadata, self._parquet.schema
-        if not hasattr(self, "_column_index"):
-            self._column_index = {schema.column(j).path: j for j in range(len(schema))}
+        columns = {schema.column(j).path: j for j in range(len(schema))}
         rows, out = metadata.row_group(group).num_rows, {}
         array = np.frombuffer(self._mapped, np.uint8)
         for field in fields:
             if pa.types.is_struct(field.type) and field.type.num_fields == 1:
-                j = self._column_index.get(f"{field.name}.bytes")
+                j = columns.get(f"{field.name}.bytes")
                 ranges = None if j is None else value_ranges(
                     self._mapped, metadata.row_group(group).column(j), schema.column(j), rows)
                 if ranges is not None:
