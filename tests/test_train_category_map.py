@@ -46,10 +46,10 @@ def test_oracle_masks_record_their_map_in_the_manifest(tmp_path):
 
 def test_ade20k_masks_train_and_evaluate_under_ade20k_names(tmp_path, ade_shards):
     run = tmp_path / "run"
-    result = runner.invoke(app, ["train", str(ade_shards), *SIZE, "--out", str(run)])
+    result = runner.invoke(app, ["train", str(ade_shards), *SIZE, "--out", str(run), "--sigl-region", "window"])
     assert result.exit_code == 0, result.output
     config = json.loads((run / "config.json").read_text())
-    assert config["category_map"] == "ade20k"
+    assert config["category_map"] == "ade20k"  # and the window form's published VISMA weights:
     assert config["horizontal"] == ["floor", "ceiling", "table", "desk"]
     assert config["vertical"] == ["wall", "window", "door", "building", "cabinet", "chair"]
     assert config["category_weights"] == {"cabinet": 0.5, "chair": 0.5, "table": 0.1, "desk": 0.1}

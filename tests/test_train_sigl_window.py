@@ -5,6 +5,7 @@ empty categories, finite gradients, and the unfold layout against a direct evalu
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -201,11 +202,16 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_config_resolves_the_published_weights_and_the_objective_weighs_scale_s_by_half_to_the_s():
-    config = TrainConfig(height=64, width=128, batch_size=2)
+    assert TrainConfig().sigl_region == "category"  # the default (pipelines/ablation_results.md)
+    assert TrainConfig().category_weights == {}
+    config = TrainConfig(height=64, width=128, batch_size=2, sigl_region="window")
     assert (config.sigl_region, config.sigl_window, config.sigl_stride) == ("window", 8, 4)
     assert config.category_weights == {"flat": 1.0, "vehicle": 0.5, "construction": 0.5}
-    assert TrainConfig(sigl_region="category").category_weights == {}
     assert TrainConfig(category_weights={"flat": 2.0}).category_weights == {"flat": 2.0}
+    before = json.loads(TrainConfig().to_json())
+    for key in ("sigl_region", "sigl_window", "sigl_stride"):
+        del before[key]  # a config written before the window form: the category form it ran
+    assert TrainConfig.from_json(json.dumps({**before, "category_weights": {}})).sigl_region == "category"
     assert TrainConfig.from_json(config.to_json()) == config
     with pytest.raises(GeoprepError, match="sigl_region"):
         TrainConfig(sigl_region="pixels")

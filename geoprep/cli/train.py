@@ -90,11 +90,14 @@ def train(
              "minimum reprojection and auto-masking.")] = TrainMode.stereo,
     sigl: Annotated[bool, typer.Option("--sigl/--no-sigl", help="Add the paper's SIGL losses.")] = True,
     sigl_region: Annotated[SiglRegion, typer.Option(
-        help="window: the authors' published form, std ratios of the points in --sigl-window "
-             "windows (stride --sigl-stride) along gravity and 4 horizontal directions, "
-             "averaged over each category's windows (scale-free; 0.5^s per scale). category: "
-             "the paper's Eqs. 3-4 literally, one variance per whole category region of an "
-             "image. See docs/sigl.md.")] = SiglRegion.window,
+        help="category: the paper's Eqs. 3-4 literally, one variance per whole category "
+             "region of an image. window: the authors' published code, std ratios of the "
+             "points in --sigl-window windows (stride --sigl-stride) along gravity and 4 "
+             "horizontal directions, averaged over each category's windows (scale-free; "
+             "0.5^s per scale). Default category: the two tie in the ablation (3 seeds, "
+             "held-out streets; neither beats --no-sigl) and category is the paper's text, "
+             "lower on 4 of the 6 paired seeds of both ablations. See docs/sigl.md and "
+             "pipelines/ablation_results.md.")] = SiglRegion.category,
     sigl_window: Annotated[int, typer.Option(min=2, help="Window size (pixels) of --sigl-region window.")] = 8,
     sigl_stride: Annotated[int, typer.Option(min=1, help="Window stride (pixels) of --sigl-region window.")] = 4,
     categories: Annotated[str | None, typer.Option(
@@ -110,8 +113,8 @@ def train(
              "ade20k: floor, ceiling, table, desk).", show_default=False)] = None,
     category_weight: Annotated[list[str] | None, typer.Option(
         "--category-weight", metavar="NAME=W", help="Per-category SIGL weight, repeatable. "
-        "Default: window form the published flat=1, construction=0.5, vehicle=0.5 (others 1); "
-        "category form 1.", show_default=False)] = None,
+        "Default: category form 1; window form the published flat=1, construction=0.5, "
+        "vehicle=0.5 (others 1).", show_default=False)] = None,
     sigl_weight: Annotated[float, typer.Option(min=0.0, help="SIGL's overall weight.")] = 0.01,
     scale_invariant: Annotated[bool, typer.Option(
         "--sigl-scale-invariant/--sigl-metres",

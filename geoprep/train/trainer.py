@@ -48,14 +48,17 @@ LR_SCHEDULES = ("constant", "step", "cosine")
 """``step``: lr for the first 3/4 of the run's total steps, lr * 0.1 after (monodepth2's
 decay at epoch 15 of 20); ``cosine``: lr * (1 + cos(pi * step / total)) / 2."""
 STEP_DECAY_AT, STEP_DECAY = 0.75, 0.1
-DEFAULT_REGION = "window"
-"""``--sigl-region``'s default (see docs/sigl.md and pipelines/ablation_results.md)."""
+DEFAULT_REGION = "category"
+"""``--sigl-region``'s default: the paper's Eqs. 3-4. The two forms tie in the ablation
+(pipelines/ablation_results.md; neither beats no SIGL); category is the paper's text and
+leans lower over both ablations' 6 paired seeds (see docs/sigl.md)."""
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every",
                                "keep_checkpoints"})
 """Config fields a resumed run may change; any other difference is refused."""
-LEGACY_DEFAULTS = {"flip": False}
-"""What a config written before a field existed meant by it, where that differs from the
-field's default today: such a run keeps training as it did (and resumes)."""
+LEGACY_DEFAULTS = {"flip": False, "sigl_region": "category"}
+"""What a config written before a field existed meant by it (no flips; the category form,
+the only one before ``sigl_region``), whatever the field's default is today: such a run
+keeps training as it did (and resumes)."""
 
 
 @dataclass(frozen=True)
