@@ -118,21 +118,27 @@ def test_decode_and_write_threads_run_below_the_model(tmp_path, monkeypatch):
     import geoprep.stages.segment as stage
 
     seen: dict[str, set[int]] = {"decode": set(), "write": set()}
+    model_thread = threading.get_native_id()
 
     def spy(kind, function):
         def wrapped(*args):
-            seen[kind].add(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+            thread = threading.get_native_id()
+            # a decode the threads have not started when its batch is due runs on the
+            # model's thread, at the model's priority (the next test): not counted here
+            if thread != model_thread:
+                seen[kind].add(os.getpriority(os.PRIO_PROCESS, thread))
             return function(*args)
         return wrapped
 
     monkeypatch.setattr(stage, "read_camera_image", spy("decode", stage.read_camera_image))
     monkeypatch.setattr(stage, "atomic_write_bytes", spy("write", stage.atomic_write_bytes))
     raw, _ = synth_workdir(tmp_path, frames=3, size=(64, 32))
-    main = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    main = os.getpriority(os.PRIO_PROCESS, model_thread)
     run_segment(raw, tmp_path / "w", SegmentOptions(model=colour_classes(tmp_path / "c.onnx"),
                                                     threads=1, force=True), progress=False)
     expected = {min(19, main + stage.IO_NICENESS)}
-    assert seen == {"decode": expected, "write": expected}
+    assert seen["write"] == expected  # masks are always written by the write threads
+    assert seen["decode"] <= expected
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main
 
 
