@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.decode import decode_batch, decode_sample, dense_depth
+from geoprep.shards.decode import decode_batch, decode_sample
 from geoprep.shards.manifest import MANIFEST, parse_manifest, read_manifest
 from geoprep.shards.reader import ShardReader, iter_records, shard_layout
 from geoprep.shards.source import resolve_shards
@@ -164,9 +164,10 @@ def test_decode_native_sample(shards):
     np.testing.assert_allclose(flat[record["depth_index"]], record["depth_value"] / 256.0)
     assert sample["K"].dtype == torch.float32 and sample["T_next_cur"].shape == (4, 4)
     sparse = decode_sample(record, "png", "both", depth="sparse")
-    assert "depth" not in sparse and torch.equal(
-        torch.from_numpy(dense_depth(sparse["depth_index"].numpy(), record["depth_value"],
-                                     (160, 64))), sample["depth"])
+    dense = np.zeros(64 * 160, np.float32)  # the sparse layout, densified by hand
+    dense[sparse["depth_index"].numpy()] = np.asarray(record["depth_value"], np.float32) / 256
+    assert "depth" not in sparse and torch.equal(torch.from_numpy(dense.reshape(64, 160)),
+                                                 sample["depth"])
     batch = decode_batch([record, record], "png", "both", depth="sparse")
     assert batch["image"].shape == (2, 3, 64, 160) and batch["frame"].dtype == torch.int64
     assert isinstance(batch["depth_index"], list) and batch["drive"] == [record["drive"]] * 2

@@ -119,15 +119,6 @@ def _scatter_depth(out: np.ndarray, index: np.ndarray, value: np.ndarray) -> Non
         out[np.divmod(index, out.shape[1])] = metres
 
 
-def dense_depth(index: np.ndarray, value: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(Hd, Wd) float32 metres from row-major ``index`` (M,) and depth * 256 ``value``
-    (M,) at ``size`` (Wd, Hd); 0 where there is no measurement."""
-    width, height = size
-    depth = np.zeros((height, width), np.float32)
-    _scatter_depth(depth, index, value)
-    return depth
-
-
 def pad_stack(arrays: Sequence[np.ndarray], fill: int | float = 0) -> np.ndarray:
     """(B, ...) stack of arrays of one rank and dtype: ``np.stack`` when their shapes
     agree, else each at the top left of the largest extent on every axis, ``fill``
