@@ -106,12 +106,11 @@ def main() -> None:
         inputs = pad_to_multiple(to_input(np.stack(images), model.preprocess),
                                  model.preprocess.pad_multiple)
         batches = [inputs[i:i + args.batch] for i in range(0, len(inputs), args.batch)]
-        output = model.output_name
 
         cpu: dict[str, list[float]] = {}  # CPU seconds of this process, all threads
         wall: dict[str, list[float]] = {}
 
-        def bare_arm(name: str, session) -> None:
+        def bare_arm(name: str, session, output: str = model.output_name) -> None:
             start, start_cpu = time.perf_counter(), time.process_time()
             for batch in batches:
                 session.run([output], {model.input_name: batch})
@@ -131,7 +130,7 @@ def main() -> None:
         arms = [lambda name=name, session=session: bare_arm(name, session)
                 for name, session in bare.items()] + [geoprep_arm]
         if args.graph_arm:
-            arms.append(lambda: bare_arm("graph", model.session))
+            arms.append(lambda: bare_arm("graph", model.session, model.run_output))
         for arm in arms:  # warm-up
             arm()
         cpu.clear(), wall.clear(), stages.clear()

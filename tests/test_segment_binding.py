@@ -41,9 +41,10 @@ def segment_variants(model: Path, raw: Path, tmp_path: Path, cameras=(2, 3)
                                      save_classes=True, cameras=cameras)
             work = tmp_path / f"work-{io_binding}-{batch}"
             run_segment(raw, work, options, progress=False)
-            binder = cached_model(options.spec).binder
+            loaded = cached_model(options.spec)
+            binder = loaded.binder  # none for a model cut before its upsampling (CPU)
             assert (binder is not None and binder.device == "cpu" and not binder.disabled) \
-                == io_binding
+                == (io_binding and loaded.coarse_output is None)
             masks[io_binding, batch] = mask_bytes(work)
     return masks
 
@@ -205,7 +206,9 @@ def test_cli_no_io_binding_reaches_the_session_and_changes_no_byte(tmp_path, mon
     def recording(raw_root, workdir, options, **kwargs):
         seen.append(options.io_binding)
         summary = real(raw_root, workdir, options, **kwargs)
-        assert (cached_model(options.spec).binder is not None) == options.io_binding
+        loaded = cached_model(options.spec)
+        assert options.spec.io_binding == options.io_binding
+        assert (loaded.binder is not None) == (options.io_binding and not loaded.coarse_output)
         return summary
 
     monkeypatch.setattr(stage, "run_segment", recording)

@@ -1,6 +1,10 @@
-"""Class ids from the model's graph: bilinear upsampling to the input size and the argmax
-over channels appended at load, so that onnxruntime returns (N, H, W) uint8 class ids
-instead of (N, C, h, w) float logits (on a GPU the logits never leave the device).
+"""Edits of the model's graph at load. On a GPU (and for CPU models that do not upsample
+themselves): bilinear upsampling to the input size and the argmax over channels
+appended, so that onnxruntime returns (N, H, W) uint8 class ids instead of (N, C, h, w)
+float logits (the logits never leave the device). On CPU, a model that ends in its own
+bilinear upsampling is cut before it (:func:`trailing_resize`, :func:`cut_before`): the
+ids are decided at the coarse resolution (:mod:`geoprep.segment.upsample`), which costs
+a fraction of upsampling 19 channels at full size.
 
 The appended nodes reproduce the CPU path of :mod:`geoprep.segment.inference`: for a
 probability output ``log(max(p, 1e-12))`` first, then ``Resize`` (linear, half-pixel
@@ -53,6 +57,42 @@ def finite_source(graph, output_name: str) -> str:
             break
         name = node.input[0]
     return name
+
+
+CUT_RESIZE_MODES = (b"half_pixel", b"pytorch_half_pixel")
+"""Coordinate modes of a trailing linear ``Resize`` that
+:func:`~geoprep.segment.upsample.upsampled_argmax` reproduces (``pytorch_half_pixel``
+differs only for an output of size 1)."""
+
+
+def trailing_resize(graph, output_name: str) -> str | None:
+    """The tensor that a trailing ``Resize`` (linear, half-pixel centres, no antialias)
+    upsamples into ``output_name``, or None where another node makes the output. The
+    demo segmenter ends in one (its logits are a x4 upsampling).
+
+    Shape: ``graph`` an ONNX GraphProto; returns a tensor name of it.
+    """
+    from onnx import helper
+
+    node = next((n for n in graph.node if output_name in n.output), None)
+    if node is None or node.op_type != "Resize" or len(node.input) < 3:  # opset >= 11
+        return None
+    attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+    if (attrs.get("mode") != b"linear" or attrs.get("antialias", 0)
+            or attrs.get("coordinate_transformation_mode", b"half_pixel") not in CUT_RESIZE_MODES
+            or attrs.get("keep_aspect_ratio_policy", b"stretch") != b"stretch"):
+        return None
+    return node.input[0]
+
+
+def cut_before(model, tensor: str) -> bytes:
+    """The ONNX ``model`` (a ModelProto, edited in place) with ``tensor`` as its one
+    output (what only fed the old output is dropped by onnxruntime), serialized."""
+    from onnx import TensorProto, helper
+
+    del model.graph.output[:]
+    model.graph.output.append(helper.make_tensor_value_info(tensor, TensorProto.FLOAT, None))
+    return model.SerializeToString()
 
 
 def with_class_ids(path: Path, input_name: str, output_name: str, probabilities: bool,

@@ -19,6 +19,7 @@ from geoprep.errors import GeoprepError
 from geoprep.segment.class_graph import CLASS_OUTPUT, NONFINITE_OUTPUT
 from geoprep.segment.model import SegModel, check_class_count
 from geoprep.segment.preprocess import pad_to_multiple
+from geoprep.segment.upsample import upsampled_argmax
 
 FixedMode = Literal["slide", "resize"]
 SLIDE_OVERLAP = 1 / 3
@@ -73,7 +74,7 @@ def run_model(model: SegModel, batch: np.ndarray) -> np.ndarray:
     """``session.run``: (N, 3, H, W) input -> (N, C, h, w) logits, h <= H and w <= W
     (in chunks of the model's fixed batch size, if it has one)."""
     output = np.concatenate([
-        model.session.run([model.output_name], {model.input_name: chunk})[0][:real]
+        model.session.run([model.run_output], {model.input_name: chunk})[0][:real]
         for chunk, real in model_batches(model, batch)])
     logits = _as_logits(output, model)
     height, width = batch.shape[2:]
@@ -112,7 +113,13 @@ def upsample_logits(logits: np.ndarray, padded: tuple[int, int], size: tuple[int
 
 def classes_from_logits(logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int]
                         ) -> np.ndarray:
-    """(C, h, w) model logits -> (H, W) uint8 class ids (see :func:`upsample_logits`)."""
+    """(C, h, w) model logits -> (H, W) uint8 class ids of the logits upsampled as
+    :func:`upsample_logits` does: decided at the coarse resolution where a pixel's taps
+    agree (:func:`~geoprep.segment.upsample.upsampled_argmax`), else upsampled whole."""
+    if logits.shape[1:] != tuple(padded):
+        ids = upsampled_argmax(logits, padded, size)
+        if ids is not None:
+            return ids
     return argmax_channels(upsample_logits(logits, padded, size))
 
 

@@ -15,7 +15,7 @@ from typing import Any
 from geoprep.errors import GeoprepError
 from geoprep.segment.binding import Binder, make_binder
 from geoprep.segment.categories import CategoryMap, category_map
-from geoprep.segment.class_graph import with_class_ids
+from geoprep.segment.class_graph import cut_before, trailing_resize, with_class_ids
 from geoprep.segment.preprocess import Preprocess
 
 PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider",
@@ -34,7 +34,9 @@ class SegModel:
         the input needs and how classes group. class_ids: whether the session also
         returns class ids at input size (:mod:`geoprep.segment.class_graph`; dynamic-size
         models). binder: runs that graph with I/O binding (:mod:`geoprep.segment.binding`;
-        None: ``session.run``).
+        None: ``session.run``). coarse_output: on CPU, the tensor the model's trailing
+        bilinear upsampling reads, which the session returns instead of ``output_name``
+        (:func:`~geoprep.segment.class_graph.cut_before`; None: not cut).
     """
 
     path: Path
@@ -49,6 +51,12 @@ class SegModel:
     categories: CategoryMap
     class_ids: bool = False
     binder: Binder | None = None
+    coarse_output: str | None = None
+
+    @property
+    def run_output(self) -> str:
+        """The output ``session.run`` is asked for (before any class ids)."""
+        return self.coarse_output or self.output_name
 
     @property
     def providers(self) -> list[str]:
@@ -138,10 +146,17 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
     num_classes = out_shape[1] if isinstance(out_shape[1], int) else None
     check_class_count(num_classes, categories, path)
     fixed = (shape[2], shape[3]) if all(isinstance(d, int) for d in shape[2:]) else None
-    edited = None if fixed is not None else with_class_ids(
+    cut = None
+    if fixed is None and session.get_providers()[0] == "CPUExecutionProvider" \
+            and preprocess.output == "logits":
+        cut = _cut_upsampling(path, session, inputs[0].name, outputs[0].name, options,
+                              preprocess.pad_multiple)
+    edited = None if fixed is not None or cut is not None else with_class_ids(
         path, inputs[0].name, outputs[0].name, preprocess.output == "probabilities",
         num_classes or categories.num_classes)
     binder = None
+    if cut is not None:
+        session = cut[0]
     if edited is not None:
         session = ort.InferenceSession(edited, options, providers=session.get_providers())
         if io_binding:
@@ -150,7 +165,34 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
                     input_name=inputs[0].name, output_name=outputs[0].name, fixed_size=fixed,
                     fixed_batch=shape[0] if isinstance(shape[0], int) else None,
                     num_classes=num_classes, preprocess=preprocess, categories=categories,
-                    class_ids=edited is not None, binder=binder)
+                    class_ids=edited is not None, binder=binder,
+                    coarse_output=None if cut is None else cut[1])
+
+
+def _cut_upsampling(path: Path, session: Any, input_name: str, output_name: str,
+                    options: Any, multiple: int) -> tuple[Any, str] | None:
+    """A session of the model cut before its trailing bilinear upsampling and the tensor
+    it returns (:func:`~geoprep.segment.class_graph.trailing_resize`), where a probe
+    frame shows that the upsampling goes to the input's size; else None."""
+    import numpy as np
+    import onnx
+    import onnxruntime as ort
+
+    model = onnx.load(str(path))
+    tensor = trailing_resize(model.graph, output_name)
+    if tensor is None:
+        return None
+    probe = np.zeros((1, 3, 2 * multiple, 3 * multiple), np.float32)
+    try:
+        cut = ort.InferenceSession(cut_before(model, tensor), options,
+                                   providers=session.get_providers())
+        full = session.run([output_name], {input_name: probe})[0]
+        coarse = cut.run([tensor], {input_name: probe})[0]
+    except Exception:  # onnxruntime's own types: keep the whole graph
+        return None
+    if full.shape[2:] != probe.shape[2:] or coarse.ndim != 4 or coarse.shape[:2] != full.shape[:2]:
+        return None
+    return cut, tensor
 
 
 def check_class_count(num_classes: int | None, categories: CategoryMap, path: Path) -> None:
