@@ -63,24 +63,31 @@ def top_two(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return index, second
 
 
-def _undecided(index: np.ndarray, rows: np.ndarray, cols: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Output pixels whose four taps disagree on their class: (n,) row and column indices.
+def _border_pixels(disagree: np.ndarray, rows: np.ndarray, cols: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The output pixels whose top-left tap is a coarse pixel in ``disagree``.
 
-    Shape: ``index`` (h, w) coarse classes; ``rows`` / ``cols`` (H,) / (W,) ``i0`` taps.
+    Shape: ``disagree`` (h, w) bool; ``rows`` / ``cols`` (H,) / (W,) sorted ``i0`` taps;
+    returns ``ci, cj`` (m,) the disagreeing coarse pixels and, for the n output pixels,
+    ``cell`` (n,) their index into ``ci`` and ``ys, xs`` (n,) their rows and columns.
     """
-    edge = np.pad(index, ((0, 1), (0, 1)), mode="edge")  # i1 = i0 + 1, clamped
-    corner = edge[:-1, :-1]
-    agree = (corner == edge[1:, :-1]) & (corner == edge[:-1, 1:]) & (corner == edge[1:, 1:])
-    return np.nonzero(~agree.take(rows, 0).take(cols, 1))
+    ci, cj = np.nonzero(disagree)
+    row_start = np.searchsorted(rows, ci, "left")
+    row_count = np.searchsorted(rows, ci, "right") - row_start
+    col_start = np.searchsorted(cols, cj, "left")
+    col_count = np.searchsorted(cols, cj, "right") - col_start
+    counts = row_count * col_count
+    cell = np.repeat(np.arange(len(ci)), counts)
+    local = np.arange(len(cell)) - np.repeat(np.cumsum(counts) - counts, counts)
+    width = col_count[cell]
+    return ci, cj, cell, row_start[cell] + local // width, col_start[cell] + local % width
 
 
-def _blend(flat: np.ndarray, offsets: tuple, weights: tuple) -> np.ndarray:
+def _blend(values: tuple, weights: tuple) -> np.ndarray:
     """onnxruntime's bilinear sum: ``w11 * X11 + w21 * X21 + w12 * X12 + w22 * X22``."""
-    total = None
-    for offset, weight in zip(offsets, weights):
-        term = weight * flat[offset]
-        total = term if total is None else total + term
+    total = weights[0] * values[0]
+    for value, weight in zip(values[1:], weights[1:]):
+        total = total + weight * value
     return total
 
 
@@ -97,33 +104,39 @@ def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[in
     x0, x1, wx0, wx1 = linear_taps(padded[1], width, size[1])
     index, second = top_two(logits)
     ids = index.take(y0, 0).take(x0, 1)
-    ys, xs = _undecided(index, y0, x0)
+    edge = np.pad(index, ((0, 1), (0, 1)), mode="edge")  # i1 = i0 + 1, clamped
+    corner = edge[:-1, :-1]
+    disagree = (corner != edge[1:, :-1]) | (corner != edge[:-1, 1:]) | (corner != edge[1:, 1:])
+    ci, cj, cell, ys, xs = _border_pixels(disagree, y0, x0)
     if len(ys) > BORDER_LIMIT * ids.size:
         return None
     if not len(ys):
         return ids
-    rows = (y0[ys] * width, y1[ys] * width)
-    cols = (x0[xs], x1[xs])
-    taps = tuple(rows[r] + cols[c] for r in (0, 1) for c in (0, 1))
+    ci1, cj1 = np.minimum(ci + 1, height - 1), np.minimum(cj + 1, width - 1)
+    taps = np.stack([ci * width + cj, ci * width + cj1, ci1 * width + cj, ci1 * width + cj1],
+                    axis=1)  # (m, 4): X11, X21, X12, X22
+    classes = index.reshape(-1)[taps]  # (m, 4)
+    # per coarse pixel, each tap's class valued at every tap: (4 candidates, 4 taps, m)
+    values = logits.reshape(-1)[classes.T[:, None, :].astype(np.int64) * (height * width)
+                                + taps.T[None, :, :]]
     weights = tuple(wx[xs] * wy[ys] for wy in (wy0, wy1) for wx in (wx0, wx1))
-    flat, area = logits.reshape(-1), height * width
-    bound = _blend(second.reshape(-1), taps, weights)
-    best, winner = None, None
-    for tap in taps:  # each tap's class: its blended value
-        candidate = index.reshape(-1)[tap]
-        value = _blend(flat, tuple(candidate.astype(np.int64) * area + t for t in taps),
-                       weights)
+    bound = _blend(tuple(s[cell] for s in second.reshape(-1)[taps].T), weights)
+    best = winner = None
+    for candidate, at_taps in zip(classes.T, values):
+        value = _blend(tuple(v[cell] for v in at_taps), weights)
+        label = candidate[cell]
         if best is None:
-            best, winner = value, candidate
+            best, winner = value, label
             continue
-        take = (value > best) | ((value == best) & (candidate < winner))
-        best, winner = np.where(take, value, best), np.where(take, candidate, winner)
+        take = (value > best) | ((value == best) & (label < winner))
+        best, winner = np.where(take, value, best), np.where(take, label, winner)
     sure = best - bound > BOUND_MARGIN * (np.abs(bound) + 1)
     ids[ys[sure], xs[sure]] = winner[sure]
     rest = ~sure
     if rest.any():  # near the bound: every channel
-        planes = logits.reshape(channels, -1)
-        values = _blend(planes.T, tuple(t[rest] for t in taps),
+        planes = logits.reshape(channels, -1).T
+        near = taps[cell[rest]]
+        values = _blend(tuple(planes[near[:, t]] for t in range(4)),
                         tuple(w[rest, None] for w in weights))
         ids[ys[rest], xs[rest]] = values.argmax(axis=1)
     return ids

@@ -126,6 +126,14 @@ def load_input(item: Item, model: SegModel, out: np.ndarray | None
     return tensor, decoded - start, time.perf_counter() - decoded
 
 
+def pixel_counts(mask: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 -> (256,) int64 pixel count of each value (``cv2.calcHist``: a
+    third of ``np.bincount``'s time, exact to 2**24 pixels a frame)."""
+    if mask.size >= 1 << 24:
+        return np.bincount(mask.ravel(), minlength=256)
+    return cv2.calcHist([mask], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+
+
 def finish(item: Item, output: np.ndarray, padded: tuple[int, int],
            categories: CategoryMap) -> tuple[np.ndarray, float, float]:
     """Upsampling and argmax (unless the graph did them), category lookup and atomic PNG
@@ -139,7 +147,7 @@ def finish(item: Item, output: np.ndarray, padded: tuple[int, int],
     classes = (np.ascontiguousarray(output[:size[0], :size[1]]) if output.ndim == 2
                else classes_from_logits(output, padded, size))
     mask = categories.to_categories(classes)
-    counts = np.bincount(mask.ravel(), minlength=256)
+    counts = pixel_counts(mask)
     encoded = time.perf_counter()
     for path, image in ((item.mask, mask), (item.classes, classes)):
         if path is not None:
@@ -196,7 +204,8 @@ class SegmentChunk:
 def _mask_counts(item: Item) -> np.ndarray | None:
     """(256,) category pixel counts of a finished mask (None: unreadable, redo it)."""
     mask = cv2.imread(str(item.mask), cv2.IMREAD_UNCHANGED)
-    return None if mask is None or mask.ndim != 2 else np.bincount(mask.ravel(), minlength=256)
+    return None if mask is None or mask.ndim != 2 or mask.dtype != np.uint8 \
+        else pixel_counts(mask)
 
 
 def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
