@@ -34,10 +34,24 @@ records = list(iter_records("geoprep-work/shards", split="train"))
 assert records and records[0]["depth_value"].size > 0, "no records or no depth"
 print(f"plain reader: {len(records)} train records")
 PY
+# stereo shards hold a null T_prev_cur / T_next_cur in every record: pyarrow's own
+# Parquet reader must open them (shard schema v2: a null fixed-size list was unreadable
+# before pyarrow 26, apache/arrow GH-35692)
+cp -r geoprep-work stereo-work && rm -r stereo-work/shards
+geoprep build-shards -w stereo-work --mode stereo -q
+geoprep verify stereo-work/shards
+python - <<'PY'
+import glob
+import pyarrow.parquet as pq
+files = sorted(glob.glob("geoprep-work/shards/*/*.parquet") + glob.glob("stereo-work/shards/*/*.parquet"))
+nulls = sum(pq.read_table(f).column("T_prev_cur").null_count for f in files)
+assert files and nulls, f"{len(files)} shards, {nulls} null poses"
+print(f"pq.read_table: {len(files)} shards, {nulls} null poses")
+PY
 # training needs the train extra: the error says so in one line, exit 1
 if geoprep train > train.out 2>&1; then
     echo "data_stages: geoprep train ran without torch" >&2; exit 1
 fi
 grep -q "pip install 'geoprep\[train\]'" train.out && [ "$(wc -l < train.out)" -eq 1 ] || {
     echo "data_stages: geoprep train without torch said:" >&2; cat train.out >&2; exit 1; }
-echo "data_stages: OK (synth, gravity, depth, segment, build-shards, verify, reader; no torch)"
+echo "data_stages: OK (synth, gravity, depth, segment, build-shards, verify, reader, pq.read_table; no torch)"

@@ -19,7 +19,7 @@ from geoprep.io.depth_png import read_depth_units
 from geoprep.kitti.calib import load_calibration
 from geoprep.kitti.splits import Sample
 from geoprep.shards.codec import decode_image, decode_mask
-from geoprep.shards.formats import read_hdf5_table
+from geoprep.shards.formats import DEPTH_COLUMNS, read_hdf5_table
 from geoprep.shards.manifest import read_manifest
 from geoprep.shards.plan import interleave, pack_shards
 from geoprep.shards.schema import ENCODED_FIELDS
@@ -62,18 +62,20 @@ def _column_chunks(path: Path) -> dict[str, tuple[str, tuple[str, ...]]]:
             for i in range(group.num_columns)}
 
 
-def test_parquet_compresses_every_column_but_the_encoded_bytes(built):
+def test_parquet_compresses_every_column_but_the_encoded_bytes_and_the_depth(built):
+    """Encoded bytes and sparse depth PLAIN and uncompressed (read in place by the
+    reader), every other column zstd."""
     _, work, _ = built
     files = sorted((work / "shards").glob("*/*.parquet"))
     assert files
     for path in files:
         chunks = _column_chunks(path)
         stored = {p for p, (codec, _) in chunks.items() if codec == "UNCOMPRESSED"}
-        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS}, path
+        assert stored == {f"{name}.bytes" for name in ENCODED_FIELDS} | set(DEPTH_COLUMNS), path
         assert {codec for p, (codec, _) in chunks.items() if p not in stored} == {"ZSTD"}
-        assert "depth_value.list.element" in chunks and "K.list.element" in chunks
-        assert "DELTA_BINARY_PACKED" in chunks["depth_index.list.element"][1]
-        assert "BYTE_STREAM_SPLIT" in chunks["depth_value.list.element"][1]
+        assert "K.list.element" in chunks
+        for column in DEPTH_COLUMNS:
+            assert set(chunks[column][1]) <= {"PLAIN", "RLE"}, chunks[column]
 
 
 def test_every_field_equals_its_source(built):

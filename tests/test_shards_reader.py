@@ -17,9 +17,12 @@ import torch
 
 from geoprep.errors import GeoprepError
 from geoprep.shards.decode import decode_batch, decode_sample
+from geoprep.shards.formats import Hdf5Shard, ParquetShard, read_hdf5_table
 from geoprep.shards.manifest import MANIFEST, parse_manifest, read_manifest
 from geoprep.shards.reader import ShardReader, iter_records, shard_layout
+from geoprep.shards.schema import record_schema
 from geoprep.shards.source import resolve_shards
+from geoprep.shards.table import records_table
 from tests.reader_fixtures import SAMPLES, built_shards
 
 
@@ -133,8 +136,8 @@ def _rewrite_version(src: Path, dst: Path, version: str) -> None:
 def test_another_schema_version_is_refused_naming_file_and_versions(shards, tmp_path, fmt):
     shard = resolve_shards(shards, fmt=fmt)[0]
     bad = tmp_path / f"old{Path(shard.path).suffix}"
-    _rewrite_version(Path(shard.path), bad, "2")
-    with pytest.raises(GeoprepError, match="version '2', but this geoprep reads version 1") as info:
+    _rewrite_version(Path(shard.path), bad, "1")  # the schema before v2
+    with pytest.raises(GeoprepError, match="version '1', but this geoprep reads version 2") as info:
         list(iter_records(bad))
     assert str(bad) in str(info.value)
 
@@ -203,7 +206,7 @@ def test_a_shard_opens_with_plain_pyarrow_and_pandas(shards):
     path = sorted((shards / "train").glob("*.parquet"))[0]
     frame = pq.read_table(path).to_pandas()
     row = frame.iloc[0]
-    assert pq.read_schema(path).metadata[b"geoprep.schema_version"] == b"1"
+    assert pq.read_schema(path).metadata[b"geoprep.schema_version"] == b"2"
     image = cv2.imdecode(np.frombuffer(row["image"]["bytes"], np.uint8), cv2.IMREAD_COLOR)
     assert image.shape == (64, 160, 3)
     K = np.asarray(row["K"]).reshape(3, 3)
@@ -220,7 +223,7 @@ def test_a_shard_opens_with_plain_h5py(shards):
     path = sorted((shards / "train").glob("*.h5"))[0]
     record = next(iter_records(path))
     with h5py.File(path, "r") as f:
-        assert f.attrs["geoprep.schema_version"] == "1"
+        assert f.attrs["geoprep.schema_version"] == "2"
         assert f.attrs["geoprep.image_codec"] == "png"
         assert f["image/bytes"][0].tobytes() == record["image"]["bytes"]
         assert f["drive"].asstr()[0] == record["drive"]
@@ -264,3 +267,60 @@ def test_reader_closes_and_reports_its_layout(shards):
         assert (reader.codec, reader.mode, reader.num_rows) == ("png", "both", 3)
         tail = list(reader.iter_records(1))
         assert [r["frame"] for r in tail] == [r["frame"] for r in list(reader.iter_records())[1:]]
+
+
+def _writer_row(record: dict) -> dict:
+    """A record of the reader back in the writer's form (matrices as row-major lists)."""
+    return {k: v.ravel().tolist() if k in ("K", "gravity_cam", "T_prev_cur", "T_next_cur")
+            and v is not None else v for k, v in record.items()}
+
+
+@pytest.fixture(scope="module")
+def missing_neighbour(shards, tmp_path_factory) -> Path:
+    """Parquet and HDF5 shards of the fixture's records, where the first lacks its
+    previous frame's pose and the second its next (as a frame whose neighbour's OXTS
+    packet is missing): poses null among poses that are not."""
+    records = [_writer_row(r) for r in iter_records(shards, fmt="parquet")][:4]
+    records[0]["T_prev_cur"] = None
+    records[1]["T_next_cur"] = None
+    out = tmp_path_factory.mktemp("missing-neighbour")
+    schema = record_schema("png", "both")
+    table = records_table(records, schema, out)
+    for shard in (ParquetShard(out / "s.parquet", schema, "blake3"),
+                  Hdf5Shard(out / "s.h5", schema, "blake3")):
+        shard.write(table)
+        shard.close()
+    return out
+
+
+def test_a_shard_with_a_missing_neighbour_opens_with_plain_pyarrow_and_pandas(
+        shards, missing_neighbour):
+    """Null poses read back with pyarrow's own Parquet reader (at pyarrow < 26 a null
+    fixed-size list did not: apache/arrow GH-35692; the poses are variable-size lists
+    since schema v2), as None in pandas, and alike through geoprep's readers."""
+    path = missing_neighbour / "s.parquet"
+    frame = pq.read_table(path).to_pandas()
+    assert frame["T_prev_cur"][0] is None and frame["T_next_cur"][1] is None
+    kept = list(iter_records(path))
+    assert kept[0]["T_prev_cur"] is None and kept[1]["T_next_cur"] is None
+    np.testing.assert_array_equal(np.asarray(frame["T_next_cur"][0]).reshape(4, 4),
+                                  kept[0]["T_next_cur"])
+    originals = list(iter_records(shards, fmt="parquet"))[:4]
+    np.testing.assert_array_equal(kept[2]["T_prev_cur"], originals[2]["T_prev_cur"])
+    assert all(_equal(a, b) for a, b in zip(kept, iter_records(missing_neighbour / "s.h5")))
+    assert read_hdf5_table(missing_neighbour / "s.h5").equals(pq.read_table(path))
+    with h5py.File(missing_neighbour / "s.h5", "r") as f:  # the HDF5 layout is unchanged
+        assert f["T_prev_cur"].shape == (4, 16) and np.isnan(f["T_prev_cur"][0]).all()
+        assert f["valid/T_prev_cur"][:].tolist() == [False, True, True, True]
+
+
+def test_a_shard_with_a_missing_neighbour_loads_with_hugging_face_datasets(
+        missing_neighbour, tmp_path, monkeypatch):
+    datasets = pytest.importorskip("datasets", reason="Hugging Face datasets not installed "
+                                   "(optional test dependency)")
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    ds = datasets.load_dataset("parquet", data_files=[str(missing_neighbour / "s.parquet")],
+                               split="train", cache_dir=str(tmp_path / "hf"))
+    assert ds[0]["T_prev_cur"] is None and ds[1]["T_next_cur"] is None
+    assert len(ds[0]["T_next_cur"]) == 16
+    assert ds.features["T_prev_cur"] == datasets.List(datasets.Value("float64"))

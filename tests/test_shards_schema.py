@@ -26,7 +26,7 @@ from geoprep.shards.table import records_table
 
 def test_schema_json_is_versioned_and_documents_every_field():
     doc = record_document()
-    assert doc["version"] == SCHEMA_VERSION == 1
+    assert doc["version"] == SCHEMA_VERSION == 2
     for column in doc["columns"]:
         assert column["description"] and column["hdf5"], column["name"]
     schema = record_schema("png", "both")
@@ -56,7 +56,7 @@ def test_wrong_version_or_foreign_file_is_rejected_with_the_path(tmp_path):
     meta = dict(record_schema("png", "stereo").metadata)
     assert check_metadata(meta, "x") == ("png", "stereo")
     meta[b"geoprep.schema_version"] = b"99"
-    with pytest.raises(GeoprepError, match="version '99'.*reads version 1") as info:
+    with pytest.raises(GeoprepError, match="version '99'.*reads version 2") as info:
         check_metadata(meta, tmp_path / "a.parquet")
     assert "a.parquet" in str(info.value)
     with pytest.raises(GeoprepError, match="not a geoprep shard"):
@@ -103,3 +103,24 @@ def test_hdf5_layout_check(tmp_path):
         del f["mask/bytes"]
     with h5py.File(path, "r") as f, pytest.raises(GeoprepError, match="/mask/bytes of field"):
         validate_hdf5(f, path)
+
+
+def test_poses_are_lists_of_16_that_may_be_null():
+    """Variable-size lists (a null fixed-size list is unreadable from Parquet at pyarrow
+    < 26, apache/arrow GH-35692) whose values writers hold to 16 items."""
+    schema = record_schema("png", "stereo")
+    assert schema.field("T_prev_cur").type == pa.list_(pa.float64())
+    features = json.loads(schema.metadata[b"huggingface"])["info"]["features"]
+    assert features["T_next_cur"] == {"_type": "Sequence",
+                                      "feature": {"_type": "Value", "dtype": "float64"}}
+    image = {"bytes": b"png", "path": "x.png"}
+    row = dict(date="d", drive="v", frame=1, side="l", split="train", image=image,
+               image_stereo=image, image_prev=None, image_next=None, image_size=[2, 1],
+               depth_size=[2, 1], K=[0.0] * 9, baseline_m=0.5, gravity_cam=[0.0, 1.0, 0.0],
+               T_prev_cur=[0.0] * 16, T_next_cur=None, mask=image,
+               depth_index=np.zeros(0, np.uint32), depth_value=np.zeros(0, np.uint16),
+               scan_path="s.bin")
+    assert records_table([row, row], schema, "s.parquet").column("T_next_cur").null_count == 2
+    with pytest.raises(GeoprepError, match="s.parquet: field 'T_prev_cur' has a value of "
+                       "other than 16 items"):
+        records_table([row, {**row, "T_prev_cur": [0.0] * 15}], schema, "s.parquet")

@@ -21,6 +21,7 @@ from geoprep.io.writeback import WritebackFile
 from geoprep.shards.schema import (
     KEY_RECORD_SCHEMA,
     NULL_FREE,
+    hdf5_type,
     record_document,
     record_schema,
     validate_hdf5,
@@ -31,6 +32,8 @@ Format = Literal["parquet", "hdf5"]
 FORMATS: tuple[str, ...] = ("parquet", "hdf5")
 IDENTITY = ("date", "drive", "frame", "side", "split")
 HDF5_CHUNK_ROWS = 16
+DEPTH_COLUMNS = ("depth_index.list.element", "depth_value.list.element")
+"""Parquet leaf columns of the sparse depth (stored PLAIN and uncompressed)."""
 
 
 def _parquet_paths(name: str, kind: pa.DataType) -> list[str]:
@@ -51,20 +54,19 @@ def _parquet_options(schema: pa.Schema) -> dict:
     Compression, per leaf column: none for image and mask bytes (PNG and JPEG are
     compressed already; raw uint8 RGB would be ~10% smaller with zstd but read ~5x
     slower: 1.7 against 0.35 ms for a record's four 640x192 images, from page cache),
-    zstd at Arrow's default level 1 elsewhere. ``depth_index`` (ascending) is also
-    delta-encoded: 11.6 kB a KITTI sample, against 58 kB with zstd alone and 82 kB
-    plain. ``depth_value`` (uint16, stored as INT32) is byte-stream-split: 23 kB a KITTI
-    sample, against 30 kB with zstd alone, and a third less time (0.21 against 0.32 ms
-    a synthetic sample). Statistics and dictionaries only on identity columns."""
-    compression = {path: "none" if path.endswith(".bytes") else "zstd"
+    and none for the sparse depth (``depth_index``, ``depth_value``: PLAIN, 4 bytes a
+    value), so that the reader takes a batch's rows of a block in place
+    (:func:`~geoprep.shards.parquet_pages.list_values`) instead of decoding all of them,
+    and the writer spends half the CPU on them (0.21 against 0.45 ms a KITTI-size sample
+    with delta / byte-stream-split and zstd, which made them 28 kB a sample against 145
+    kB now: 4% of a sample's native images); zstd at Arrow's default level 1 elsewhere.
+    Statistics and dictionaries only on identity columns."""
+    compression = {path: "none" if path.endswith(".bytes") or path in DEPTH_COLUMNS else "zstd"
                    for field in schema for path in _parquet_paths(field.name, field.type)}
     return {"compression": compression,
-            "column_encoding": {"depth_index.list.element": "DELTA_BINARY_PACKED",
-                                "depth_value.list.element": "BYTE_STREAM_SPLIT"},
             "use_dictionary": ["date", "drive", "side", "split"],
             "write_statistics": list(IDENTITY), "version": "2.6",
             "data_page_size": 1 << 20, "store_schema": True}
-
 
 class ParquetShard:
     """Append record batches to one Parquet file (one row group per batch); checksummed
@@ -113,7 +115,7 @@ def _leaf_types(schema: pa.Schema) -> dict[str, pa.DataType]:
         if pa.types.is_struct(field.type):
             out.update({f"{field.name}/{m.name}": m.type for m in field.type})
         else:
-            out[field.name] = field.type
+            out[field.name] = hdf5_type(field)
         if field.name not in NULL_FREE:
             out[f"valid/{field.name}"] = pa.bool_()
     return out
@@ -128,7 +130,9 @@ def _group(file: h5py.File, name: str) -> None:
 
 
 def _hdf5_values(column: pa.ChunkedArray | pa.Array, kind: pa.DataType) -> np.ndarray:
-    """Numpy values of one leaf column for h5py (nulls as empty / NaN / zero)."""
+    """Numpy values of one leaf column for h5py (nulls as empty / NaN / zero); ``kind``
+    the dataset's type (:func:`~geoprep.shards.schema.hdf5_type`: a fixed-size list also
+    for a list column of fixed length)."""
     array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     if pa.types.is_string(kind):
         return np.array([v or "" for v in array.to_pylist()], dtype=object)
@@ -216,19 +220,25 @@ def read_hdf5_table(path: str | Path) -> pa.Table:
         columns = []
         for field in schema:
             valid = None if field.name in NULL_FREE else f[f"valid/{field.name}"][:]
-            mask = None if valid is None else pa.array(~valid)
             if pa.types.is_struct(field.type):
                 members = [_arrow_leaf(f[f"{field.name}/{m.name}"], m.type) for m in field.type]
                 columns.append(pa.StructArray.from_arrays(
-                    members, fields=list(field.type), mask=mask))
+                    members, fields=list(field.type),
+                    mask=None if valid is None else pa.array(~valid)))
             else:
-                columns.append(_arrow_leaf(f[field.name], field.type, mask))
+                columns.append(_arrow_leaf(f[field.name], field.type, valid))
         return pa.Table.from_arrays(columns, schema=schema)
 
 
-def _arrow_leaf(dataset: h5py.Dataset, kind: pa.DataType, mask: pa.Array | None = None
+def _arrow_leaf(dataset: h5py.Dataset, kind: pa.DataType, valid: np.ndarray | None = None
                 ) -> pa.Array:
+    """The Arrow array of ``kind`` of one HDF5 dataset; ``valid`` (N,) bool: which rows
+    are not null (None: all)."""
     values = dataset[:]
+    mask = None if valid is None else pa.array(~valid)
+    if pa.types.is_list(kind) and values.ndim == 2:  # a list of fixed length: (N, k)
+        values = [row if ok else row[:0] for row, ok in
+                  zip(values, np.ones(len(values), bool) if valid is None else valid)]
     if pa.types.is_string(kind):
         return pa.array([v.decode("utf-8") for v in values], kind, mask=mask)
     if pa.types.is_binary(kind):

@@ -8,10 +8,13 @@ page cache and the batch that the reader does not need. The image and mask bytes
 columns of geoprep's shards are written uncompressed and PLAIN (``formats.py``), so each
 value lies in the file as a 4-byte length and its bytes; this module walks the pages of
 one column chunk (Thrift compact protocol page headers, RLE definition levels) and
-returns those byte ranges. Anything else - compression, another encoding, a dictionary,
-a null value, repetition, a page it does not know - gives None, and the caller reads the
-column through pyarrow as before. The files stay plain Parquet; only how geoprep reads
-them changes.
+returns those byte ranges. :func:`list_values` does the same for an uncompressed, PLAIN
+list of fixed-width numbers (the sparse depth columns): the values as one view, and each
+row's bounds from the repetition levels, so that a batch needs only its rows of a block
+and not a decode of all of them. Anything else - compression, another encoding, a
+dictionary, a null value or empty list, a page it does not know - gives None, and the
+caller reads the column through pyarrow as before. The files stay plain Parquet; only
+how geoprep reads them changes.
 
 Spec: https://github.com/apache/parquet-format (``parquet.thrift``, ``Encodings.md``).
 """
@@ -98,27 +101,35 @@ def _read(data: memoryview, pos: int, kind: int) -> tuple[Any, int]:
     raise ValueError(f"Thrift compact type {kind}")
 
 
-def _all_levels(data: memoryview, pos: int, end: int, count: int, width: int, level: int
-                ) -> bool:
-    """Whether the RLE / bit-packed hybrid run in ``data[pos:end]`` holds ``count``
-    levels of ``width`` bits, each equal to ``level``."""
+def _levels(data: memoryview, pos: int, end: int, count: int, width: int
+            ) -> np.ndarray | None:
+    """(count,) uint8: the ``count`` levels of ``width`` bits of the RLE / bit-packed
+    hybrid run in ``data[pos:end]``, or None if it holds fewer. One step per run: a
+    list column's repetition levels are a few runs a row."""
+    out = np.empty(count, np.uint8)
     seen = 0
     while seen < count and pos < end:
         header, pos = _varint(data, pos)
         if header & 1 == 0:  # a run of one value
             size = (width + 7) // 8
-            if int.from_bytes(data[pos:pos + size], "little") != level:
-                return False
+            out[seen:seen + (header >> 1)] = int.from_bytes(data[pos:pos + size], "little")
             seen, pos = seen + (header >> 1), pos + size
         else:  # groups of 8 bit-packed values
             nbytes = (header >> 1) * width
             bits = np.unpackbits(np.frombuffer(data[pos:pos + nbytes], np.uint8),
                                  bitorder="little").reshape(-1, width)
             values = bits @ (1 << np.arange(width))
-            if np.any(values[:count - seen] != level):
-                return False
+            out[seen:seen + len(values)] = values[:count - seen]
             seen, pos = seen + len(values), pos + nbytes
-    return seen >= count
+    return out if seen >= count else None
+
+
+def _all_levels(data: memoryview, pos: int, end: int, count: int, width: int, level: int
+                ) -> bool:
+    """Whether the RLE / bit-packed hybrid run in ``data[pos:end]`` holds ``count``
+    levels of ``width`` bits, each equal to ``level``."""
+    levels = _levels(data, pos, end, count, width)
+    return levels is not None and bool(np.all(levels == level))
 
 
 def _page_values(data: memoryview, body: int, end: int, count: int, max_level: int,
@@ -140,6 +151,27 @@ def _page_values(data: memoryview, body: int, end: int, count: int, max_level: i
     return out if body == end else None
 
 
+PLAIN_WIDTHS = {"INT32": 4, "INT64": 8, "FLOAT": 4, "DOUBLE": 8}
+"""Bytes a value of each fixed-width physical type takes in a PLAIN page."""
+
+
+def _chunk_pages(data: memoryview, chunk: pq.ColumnChunkMetaData
+                 ) -> list[tuple[dict, int, int]] | None:
+    """(header, body start, body end) of each data page of an uncompressed column chunk
+    without dictionary, or None if another kind of page comes."""
+    pos, end = chunk.data_page_offset, chunk.data_page_offset + chunk.total_compressed_size
+    pages = []
+    while pos < end:
+        header, pos = _read(data, pos, 12)
+        kind, size = header.get(1), header.get(3, 0)
+        if kind not in (DATA_PAGE, DATA_PAGE_V2, INDEX_PAGE):
+            return None
+        if kind != INDEX_PAGE:
+            pages.append((header, pos, pos + size))
+        pos += size
+    return pages if pos == end else None
+
+
 def value_ranges(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.ColumnSchema,
                  rows: int) -> list[tuple[int, int]] | None:
     """(start, stop) byte offsets in the file ``data`` of each of the ``rows`` values of
@@ -149,32 +181,86 @@ def value_ranges(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Col
             or column.max_repetition_level or chunk.dictionary_page_offset is not None
             or not set(chunk.encodings) <= {"PLAIN", "RLE"}):
         return None
-    pos, end = chunk.data_page_offset, chunk.data_page_offset + chunk.total_compressed_size
     out: list[tuple[int, int]] = []
     try:
-        while pos < end:
-            header, pos = _read(data, pos, 12)
-            kind, size = header.get(1), header.get(3, 0)
-            if kind == DATA_PAGE and 5 in header:
+        pages = _chunk_pages(data, chunk)
+        for header, body, end in pages or ():
+            if header[1] == DATA_PAGE and 5 in header:
                 page = header[5]
                 if page.get(2) != PLAIN or (column.max_definition_level and page.get(3) != RLE):
                     return None
-                values = _page_values(data, pos, pos + size, page[1],
-                                      column.max_definition_level, None)
-            elif kind == DATA_PAGE_V2 and 8 in header:
+                values = _page_values(data, body, end, page[1], column.max_definition_level,
+                                      None)
+            elif header[1] == DATA_PAGE_V2 and 8 in header:
                 page = header[8]
                 if page.get(4) != PLAIN or page.get(2, 0) or page.get(6, 0):
                     return None
-                values = _page_values(data, pos, pos + size, page[1],
-                                      column.max_definition_level, page.get(5, 0))
-            elif kind == INDEX_PAGE:
-                values = []
+                values = _page_values(data, body, end, page[1], column.max_definition_level,
+                                      page.get(5, 0))
             else:
                 return None
             if values is None:
                 return None
             out.extend(values)
-            pos += size
     except (IndexError, ValueError, KeyError, AttributeError):
         return None
-    return out if pos == end and len(out) == rows else None
+    return out if pages is not None and len(out) == rows else None
+
+
+def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.ColumnSchema,
+                rows: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(values, offsets) of the column chunk ``chunk`` of a list of fixed-width numbers
+    (schema column ``column``, ``rows`` rows) in the file ``data``: ``values`` (V,) a
+    read-only view of the file (a copy where the chunk has several pages) in the PLAIN
+    physical type (int32 for Parquet INT32, also for Arrow's uint16 / uint32), ``offsets``
+    (rows + 1,) int64: row i is ``values[offsets[i]:offsets[i + 1]]``. None unless the
+    chunk is uncompressed PLAIN, one level of repetition, and no row is null or empty
+    and no value null (every definition level the maximum)."""
+    width = PLAIN_WIDTHS.get(chunk.physical_type)
+    if (width is None or chunk.compression != "UNCOMPRESSED" or column.max_repetition_level != 1
+            or chunk.dictionary_page_offset is not None
+            or not set(chunk.encodings) <= {"PLAIN", "RLE"}):
+        return None
+    dtype = np.dtype(f"<{'i' if chunk.physical_type.startswith('INT') else 'f'}{width}")
+    reps, values = [], []
+    try:
+        pages = _chunk_pages(data, chunk)
+        for header, body, end in pages or ():
+            if header[1] == DATA_PAGE and 5 in header:
+                page = header[5]
+                if page.get(2) != PLAIN or page.get(3) != RLE or page.get(4) != RLE:
+                    return None
+                count = page[1]
+                rep_size = int.from_bytes(data[body:body + 4], "little")
+                rep = _levels(data, body + 4, body + 4 + rep_size, count, 1)
+                body += 4 + rep_size
+                def_size = int.from_bytes(data[body:body + 4], "little")
+                defined = _all_levels(data, body + 4, body + 4 + def_size, count,
+                                      column.max_definition_level.bit_length(),
+                                      column.max_definition_level)
+                body += 4 + def_size
+            elif header[1] == DATA_PAGE_V2 and 8 in header:
+                page = header[8]
+                count, def_size, rep_size = page[1], page.get(5, 0), page.get(6, 0)
+                if page.get(4) != PLAIN or page.get(2, 0):
+                    return None
+                rep = _levels(data, body, body + rep_size, count, 1)
+                defined = _all_levels(data, body + rep_size, body + rep_size + def_size,
+                                      count, column.max_definition_level.bit_length(),
+                                      column.max_definition_level)
+                body += rep_size + def_size
+            else:
+                return None
+            if rep is None or not defined or end - body != count * width:
+                return None
+            reps.append(rep)
+            values.append(np.frombuffer(data, dtype, count, body))
+    except (IndexError, ValueError, KeyError, AttributeError, TypeError):
+        return None
+    if pages is None or not values:
+        return None
+    starts = np.flatnonzero(np.concatenate(reps) == 0)
+    if len(starts) != rows or starts[0] != 0:
+        return None
+    flat = values[0] if len(values) == 1 else np.concatenate(values)
+    return flat, np.append(starts, len(flat))

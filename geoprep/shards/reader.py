@@ -34,12 +34,13 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from geoprep.errors import GeoprepError
-from geoprep.shards.parquet_pages import value_ranges
+from geoprep.shards.parquet_pages import list_values, value_ranges
 from geoprep.shards.schema import (
     ENCODED_FIELDS,
     NULL_FREE,
     Codec,
     Mode,
+    hdf5_type,
     record_schema,
     validate_hdf5,
     validate_table,
@@ -49,6 +50,8 @@ from geoprep.shards.source import Location, ShardFile, resolve_shards
 FIXED_SHAPES: dict[str, tuple[int, ...]] = {"K": (3, 3), "T_prev_cur": (4, 4),
                                             "T_next_cur": (4, 4), "gravity_cam": (3,)}
 SIZE_FIELDS = ("image_size", "depth_size")
+IN_PLACE_LISTS = ("depth_index", "depth_value")
+"""List fields read in place where their pages allow (the only large ones)."""
 HDF5_READ_ROWS = 32
 """Rows read per HDF5 slice (twice the writer's chunk rows)."""
 
@@ -143,7 +146,10 @@ def _arrow_columns(table: pa.Table) -> Columns:
             offsets = np.frombuffer(array.buffers()[1], np.int32, len(array) + 1,
                                     array.offset * 4).tolist()
             values = _numpy(array.values)
-            out[field.name] = [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
+            rows = [values[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
+            shape = FIXED_SHAPES.get(field.name)
+            out[field.name] = rows if shape is None else [
+                row.reshape(shape) if ok else None for row, ok in zip(rows, valid)]
         else:
             out[field.name] = array.to_pylist()
     return out
@@ -158,7 +164,7 @@ def _hdf5_columns(file: h5py.File, fields: Sequence[pa.Field], start: int, stop:
         name = field.name
         valid = (np.ones(stop - start, dtype=bool) if name in NULL_FREE
                  else file[f"valid/{name}"][rows])
-        kind = _kind(field.type)
+        kind = _kind(hdf5_type(field))
         if kind == "struct":
             members = {m.name: (list(file[f"{name}/{m.name}"][rows])
                                 if pa.types.is_binary(m.type) else
@@ -260,23 +266,37 @@ class ShardReader:
         if self._stream is not None:
             self._stream.close()
 
-    def _in_place(self, group: int, fields: Sequence[pa.Field]) -> dict[str, list[np.ndarray]]:
-        """Per struct field of ``fields`` (bytes member only), the bytes of each row of
-        row group ``group`` as views of the mapped file, where the column chunk allows
-        (:mod:`geoprep.shards.parquet_pages`; others are left to pyarrow)."""
+    def _in_place(self, group: int, fields: Sequence[pa.Field]) -> Columns:
+        """Per field of ``fields`` that the column chunks allow, its values in row group
+        ``group`` read in place from the mapped file (:mod:`geoprep.shards.parquet_pages`;
+        the others are left to pyarrow): a struct's (bytes member only) as ``{"bytes":
+        view}`` per row, a list's (the sparse depth) as a view per row."""
         if self._mapped is None:
             return {}
         metadata, schema = self._parquet.metadata, self._parquet.schema
         columns = {schema.column(j).path: j for j in range(len(schema))}
-        rows, out = metadata.row_group(group).num_rows, {}
+        chunks, rows = metadata.row_group(group), metadata.row_group(group).num_rows
+        out: Columns = {}
         array = np.frombuffer(self._mapped, np.uint8)
         for field in fields:
             if pa.types.is_struct(field.type) and field.type.num_fields == 1:
                 j = columns.get(f"{field.name}.bytes")
                 ranges = None if j is None else value_ranges(
-                    self._mapped, metadata.row_group(group).column(j), schema.column(j), rows)
+                    self._mapped, chunks.column(j), schema.column(j), rows)
                 if ranges is not None:
-                    out[field.name] = [array[a:b] for a, b in ranges]
+                    out[field.name] = [{"bytes": array[a:b]} for a, b in ranges]
+            elif pa.types.is_list(field.type) and field.type.value_type in NUMPY_TYPES \
+                    and field.name in IN_PLACE_LISTS:
+                j = columns.get(f"{field.name}.list.element")
+                found = None if j is None else list_values(
+                    self._mapped, chunks.column(j), schema.column(j), rows)
+                if found is not None:
+                    values, offsets = found
+                    dtype = np.dtype(NUMPY_TYPES[field.type.value_type])
+                    values = (values.view(dtype) if dtype.itemsize == values.dtype.itemsize
+                              else values.astype(dtype))
+                    bounds = offsets.tolist()
+                    out[field.name] = [values[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
         return out
 
     def _spans(self, start: int, stop: int) -> Iterator[tuple[int, int, int]]:
@@ -307,8 +327,8 @@ class ShardReader:
         columns = None if fields is None else _parquet_columns(rest)
         table = self._parquet.read_row_group(read, columns=columns)
         block = _arrow_columns(table.slice(first, hi - lo))
-        for name, views in direct.items():
-            block[name] = [{"bytes": v} for v in views[first:first + hi - lo]]
+        for name, values in direct.items():
+            block[name] = values[first:first + hi - lo]
         return block
 
     def _named(self, start: int, stop: int, exc: Exception) -> GeoprepError:

@@ -13,6 +13,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import pyarrow as pa
 
 from geoprep.errors import GeoprepError
@@ -44,6 +45,20 @@ NULL_FREE: frozenset[str] = frozenset(
 ``required`` (image and mask: nullable in Arrow only because Hugging Face ``datasets``
 applies their ``Image`` feature to a field equal to its own, nullable, one). Only the
 other fields have a ``/valid/<name>`` dataset in HDF5."""
+
+
+LIST_LENGTHS: dict[str, int] = {c["name"]: int(c["length"])
+                                for c in load_schema(SCHEMA_NAME)["columns"] if "length" in c}
+"""List fields whose every non-null value holds exactly this many items (the poses:
+variable-size lists in Arrow so that a null reads back at pyarrow < 26, apache/arrow
+GH-35692; (N, k) datasets in HDF5)."""
+
+
+def hdf5_type(field: pa.Field) -> pa.DataType:
+    """The Arrow type an HDF5 dataset of ``field`` holds: ``fixed_size_list<T>[k]``
+    ((N, k), NaN where null) for a list of :data:`LIST_LENGTHS`, else the field's own."""
+    length = LIST_LENGTHS.get(field.name)
+    return field.type if length is None else pa.list_(field.type.value_type, length)
 
 
 def record_document() -> dict[str, Any]:
@@ -138,6 +153,13 @@ def validate_table(table: pa.Table | pa.Schema, path: str | Path) -> tuple[Codec
         for field in expected:
             if field.name in required and table.column(field.name).null_count:
                 raise GeoprepError(f"field {field.name!r} has nulls (mode {mode})", path)
+        for name, length in LIST_LENGTHS.items():
+            for chunk in table.column(name).chunks:
+                lengths = np.diff(chunk.offsets.to_numpy())
+                valid = chunk.is_valid().to_numpy(zero_copy_only=False)
+                if np.any(lengths[valid] != length):
+                    raise GeoprepError(f"field {name!r} has a value of other than {length} "
+                                       "items", path)
     return codec, mode
 
 

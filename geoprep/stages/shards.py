@@ -370,6 +370,11 @@ class _Planner:
             T_next_cur=_pose(ctx, f + 1, f, camera) if mono else None)
 
 
+POINTS_IN_VIEW = 19_000
+"""LiDAR points a KITTI camera sees of one 64-beam scan (~19k of its ~120k, on 466k
+pixels), for the size estimate; at most one point every two pixels of a small image."""
+
+
 def record_bytes(options: ShardOptions, depth_size: tuple[int, int], image_bytes: list[int],
                  mask_bytes: int) -> int:
     """A deterministic size estimate of a record of source images of ``image_bytes`` each
@@ -381,8 +386,8 @@ def record_bytes(options: ShardOptions, depth_size: tuple[int, int], image_bytes
         w, h = options.resize
         per_image = {"raw": 3 * w * h, "png": 2 * w * h, "jpeg": w * h // 3}
         size = len(image_bytes) * per_image[options.image_codec] + w * h // 8
-    width, height = depth_size  # ~4% of native pixels hold a LiDAR point (KITTI: 19k
-    return size + 6 * width * height // 25  # of 466k), 6 bytes each; the same without scans
+    width, height = depth_size  # 8 bytes a LiDAR point (PLAIN); the same without scans
+    return size + 8 * min(width * height // 2, POINTS_IN_VIEW)
 
 
 def estimated_bytes(job: SampleJob, options: ShardOptions) -> int:
