@@ -38,9 +38,15 @@ def _binary_column(items: Sequence[bytes | None]) -> pa.Array:
     return pa.Array.from_buffers(pa.binary(), len(items), [validity, pa.py_buffer(offsets), data])
 
 
-def _struct_column(values: Sequence[dict | None], kind: pa.StructType) -> pa.Array:
+def _struct_column(values: Sequence[dict | None], kind: pa.StructType
+                   ) -> pa.Array | pa.ChunkedArray:
     """A struct column from one dict (or None = null) per row, built member by member
-    (binary members by :func:`_binary_column`)."""
+    (binary members by :func:`_binary_column`): one chunk per row where a row holds
+    bytes, so that each row's bytes are wrapped, not copied (a ``bytes.join`` of a
+    window's images cost ~0.2 ms a KITTI-size sample; Parquet copies them into its pages
+    either way)."""
+    if len(values) > 1 and any(v is not None for v in values):
+        return pa.chunked_array([_struct_column([v], kind) for v in values], kind)
     members = []
     for member in kind:
         items = [None if v is None else v[member.name] for v in values]
