@@ -232,6 +232,13 @@ def test_a_shard_opens_with_plain_h5py(shards):
         assert bool(f["valid/T_prev_cur"][0])
 
 
+def _hf_list(datasets, dtype: str, length: int = -1):
+    """The ``datasets`` feature of a list of ``dtype``: ``List`` since datasets 4,
+    ``Sequence`` before (the dev floor is 2.14)."""
+    kind = getattr(datasets, "List", datasets.Sequence)
+    return kind(datasets.Value(dtype), length=length)
+
+
 def test_parquet_shards_load_with_hugging_face_datasets(shards, tmp_path, monkeypatch):
     datasets = pytest.importorskip("datasets", reason="Hugging Face datasets not installed "
                                    "(optional test dependency)")
@@ -245,8 +252,8 @@ def test_parquet_shards_load_with_hugging_face_datasets(shards, tmp_path, monkey
     assert ds.features == datasets.Features.from_dict(written)
     for name in ("image", "image_stereo", "mask"):
         assert isinstance(ds.features[name], datasets.Image), name
-    assert ds.features["K"] == datasets.List(datasets.Value("float64"), length=9)
-    assert ds.features["depth_index"] == datasets.List(datasets.Value("uint32"))
+    assert ds.features["K"] == _hf_list(datasets, "float64", 9)
+    assert ds.features["depth_index"] == _hf_list(datasets, "uint32")
     record = next(iter_records(files[0]))
     row = ds[0]
     assert (row["drive"], row["frame"], row["side"]) == \
@@ -323,4 +330,4 @@ def test_a_shard_with_a_missing_neighbour_loads_with_hugging_face_datasets(
                                split="train", cache_dir=str(tmp_path / "hf"))
     assert ds[0]["T_prev_cur"] is None and ds[1]["T_next_cur"] is None
     assert len(ds[0]["T_next_cur"]) == 16
-    assert ds.features["T_prev_cur"] == datasets.List(datasets.Value("float64"))
+    assert ds.features["T_prev_cur"] == _hf_list(datasets, "float64")
