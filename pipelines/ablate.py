@@ -23,11 +23,11 @@ paired difference to ``none`` (same seed: same initialisation and data order) wi
 runs stopped part-way resume (runs are independent jobs; ``--jobs`` runs them in parallel processes). Writes
 ``OUT/ablation.md`` and ``OUT/ablation.json``.
 
-Usage:
-  python pipelines/ablate.py OUT [--drives 8] [--test-drives 2] [--frames 12]
-      [--size 416x128] [--resize 256x64] [--steps 300] [--lr 1e-3] [--lr-schedule step]
-      [--flip/--no-flip] [--seeds 0,1,2] [--singles flat,construction,vehicle] [--jobs 2]
-      [--no-train]
+Usage (the defaults are the budget of pipelines/ablation_results.md):
+  python pipelines/ablate.py OUT [--drives 24] [--test-drives 4] [--frames 10]
+      [--size 416x128] [--resize 256x64] [--steps 800] [--lr 1e-3] [--lr-schedule step]
+      [--flip/--no-flip] [--seeds 0,1,2] [--singles vehicle,construction,flat,nature,object,sky]
+      [--jobs 2] [--no-train]
 """
 
 from __future__ import annotations
@@ -209,12 +209,12 @@ def run_jobs(jobs: list[tuple[str, int, argparse.Namespace]], workers: int, done
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path)
-    parser.add_argument("--drives", type=int, default=8)
-    parser.add_argument("--test-drives", type=int, default=2)
-    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--drives", type=int, default=24)
+    parser.add_argument("--test-drives", type=int, default=4)
+    parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--size", default="416x128", help="synthetic frame size WxH")
     parser.add_argument("--resize", default="256x64", help="training size WxH (multiples of 32)")
-    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=800)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--lr-schedule", default="step", choices=LR_SCHEDULES)
@@ -223,9 +223,11 @@ def main() -> None:
     parser.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
                         help="mirror half the training samples (geoprep train --flip)")
     parser.add_argument("--seeds", default="0,1,2")
-    parser.add_argument("--singles", default="flat,construction,vehicle",
+    parser.add_argument("--singles", default="vehicle,construction,flat,nature,object,sky",
                         help="single-category variants of the better form, in this order "
-                             "('': none); the paper's Table 4 rows of V+C+F, largest gain first")
+                             "('': none): the paper's Table 4 rows. Its `human` row is left "
+                             "out: the synthetic streets have no people, so that run is "
+                             "`none`'s, weight for weight")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=True,
                         help="--no-train: summarise the runs already trained to --steps only")

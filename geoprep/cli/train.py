@@ -94,10 +94,10 @@ def train(
              "region of an image. window: the authors' published code, std ratios of the "
              "points in --sigl-window windows (stride --sigl-stride) along gravity and 4 "
              "horizontal directions, averaged over each category's windows (scale-free; "
-             "0.5^s per scale). Default category: the two tie in the ablation (3 seeds, "
-             "held-out streets; neither beats --no-sigl) and category is the paper's text, "
-             "lower on 4 of the 6 paired seeds of both ablations. See docs/sigl.md and "
-             "pipelines/ablation_results.md.")] = SiglRegion.category,
+             "0.5^s per scale). Default category: the two tie in the ablations (3 seeds, "
+             "held-out streets; neither is shown to beat --no-sigl) and category is the "
+             "paper's text, lower on 6 of the 9 paired seeds of the three ablations. See "
+             "docs/sigl.md and pipelines/ablation_results.md.")] = SiglRegion.category,
     sigl_window: Annotated[int, typer.Option(min=2, help="Window size (pixels) of --sigl-region window.")] = 8,
     sigl_stride: Annotated[int, typer.Option(min=1, help="Window stride (pixels) of --sigl-region window.")] = 4,
     categories: Annotated[str | None, typer.Option(

@@ -49,9 +49,9 @@ LR_SCHEDULES = ("constant", "step", "cosine")
 decay at epoch 15 of 20); ``cosine``: lr * (1 + cos(pi * step / total)) / 2."""
 STEP_DECAY_AT, STEP_DECAY = 0.75, 0.1
 DEFAULT_REGION = "category"
-"""``--sigl-region``'s default: the paper's Eqs. 3-4. The two forms tie in the ablation
-(pipelines/ablation_results.md; neither beats no SIGL); category is the paper's text and
-leans lower over both ablations' 6 paired seeds (see docs/sigl.md)."""
+"""``--sigl-region``'s default: the paper's Eqs. 3-4. The two forms tie in the ablations
+(pipelines/ablation_results.md; neither is shown to beat no SIGL); category is the paper's
+text and leans lower, on 6 of the three ablations' 9 paired seeds (see docs/sigl.md)."""
 RESUMABLE_CHANGES = frozenset({"epochs", "max_steps", "device", "precision", "checkpoint_every",
                                "keep_checkpoints"})
 """Config fields a resumed run may change; any other difference is refused."""
