@@ -269,6 +269,8 @@ def test_the_first_batch_reads_only_the_blocks_of_its_records(shards, monkeypatc
     own = {int(np.searchsorted(starts, p, "right")) - 1 for p in order[:2]}
     streamed = int(np.searchsorted(starts, max(order[:2]), "right"))  # runs up to the furthest
     assert len(set(reads)) <= len(own) + READ_AHEAD < streamed
+    # local Parquet is memory-mapped and read in the caller, nothing ahead: exactly its own
+    assert len(set(reads)) == len(own)
 
 
 def test_reading_batches_imports_neither_pandas_nor_pyarrow_compute(shards):

@@ -14,9 +14,10 @@ from __future__ import annotations
 import bisect
 import functools
 import itertools
+import os
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any
 
 import numpy as np
@@ -38,7 +39,7 @@ from geoprep.shards.order import (
     segments,
     shard_order,
 )
-from geoprep.shards.reader import Columns, Row, ShardReader, shard_layout
+from geoprep.shards.reader import Columns, Row, ShardReader, mapped, shard_layout
 from geoprep.shards.schema import Mode
 from geoprep.shards.source import Location, resolve_shards
 
@@ -54,18 +55,33 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
 
 
 READ_AHEAD = 2
-"""Block reads in flight ahead of the decoding, without DataLoader workers (in threads:
-pyarrow and HDF5 release the GIL; the first batch's blocks are read side by side)."""
+"""Block reads in flight ahead of the decoding, without DataLoader workers, of shards
+that are not memory-mapped (HDF5, remote Parquet: in threads, as pyarrow and HDF5
+release the GIL; the first batch's blocks are read side by side)."""
+
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _read_pool() -> ThreadPoolExecutor:
+    """The process's read-ahead threads (``READ_AHEAD``), started at the first use and
+    kept: starting them for every epoch cost ~7 ms of its first batch on a busy machine.
+    A forked child makes its own (the parent's threads do not exist there)."""
+    global _POOL
+    if _POOL is None or _POOL[0] != os.getpid():
+        _POOL = (os.getpid(), ThreadPoolExecutor(READ_AHEAD, thread_name_prefix="geoprep-read"))
+    return _POOL[1]
 
 
 def _read_ahead(reads: Iterator[tuple[Any, ...]], ahead: int = READ_AHEAD
                 ) -> Iterator[tuple[Any, ...]]:
     """The items of ``reads``, each ``(*fields, read, closing)``, as ``(*fields, read(),
-    closing)``, in order, with up to ``ahead`` further reads running in a thread pool
+    closing)``, in order, with up to ``ahead`` further reads running in the read pool
     while the caller works on the current item; a read that no thread has started by
     the time the caller needs it runs in the caller (no wait for a thread to be
-    scheduled, on a busy machine). Same items, same order."""
-    pool = ThreadPoolExecutor(ahead, thread_name_prefix="geoprep-read")
+    scheduled, on a busy machine, or for another reader's reads). Same items, same
+    order."""
+    pool = _read_pool()
     queue: deque[tuple[tuple[Any, ...], Callable[[], Any], Future, Any]] = deque()
 
     def done() -> tuple[Any, ...]:
@@ -78,8 +94,9 @@ def _read_ahead(reads: Iterator[tuple[Any, ...]], ahead: int = READ_AHEAD
                 yield done()
         while queue:
             yield done()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    finally:  # no read of this epoch left running once its shards are closed
+        running = [future for _, _, future, _ in queue if not future.cancel()]
+        wait(running)
         for *_, closing in queue:
             if closing is not None:
                 closing.close()
@@ -238,10 +255,13 @@ class ShardDataset(IterableDataset):
         order, holding only the rows of blocks read and not yet emitted. The order is
         computed on positions, so the records themselves are read only as they are
         needed (the first batch reads only its own blocks). Without DataLoader workers
-        the next blocks are read ahead in threads (with them, the workers overlap
-        reading and decoding, and a thread more each only contends for the cores)."""
+        the next blocks of shards that are not memory-mapped are read ahead in threads
+        (with workers, the workers overlap reading and decoding, and a thread more each
+        only contends for the cores; a mapped block is read in ~0.3 ms, and a thread's
+        hand-off cost the first batch more: 34 against 27 ms at load 3-4)."""
         reads = self._needed_reads(runs, positions)
-        blocks = (_read_ahead(reads) if get_worker_info() is None else
+        ahead = get_worker_info() is None and not all(mapped(s) for s in self.shards)
+        blocks = (_read_ahead(reads) if ahead else
                   ((*fields, read(), closing) for *fields, read, closing in reads))
         wanted = set(positions)
         pending: dict[int, tuple[str, Row]] = {}

@@ -101,35 +101,40 @@ def _read(data: memoryview, pos: int, kind: int) -> tuple[Any, int]:
     raise ValueError(f"Thrift compact type {kind}")
 
 
-def _levels(data: memoryview, pos: int, end: int, count: int, width: int
-            ) -> np.ndarray | None:
-    """(count,) uint8: the ``count`` levels of ``width`` bits of the RLE / bit-packed
-    hybrid run in ``data[pos:end]``, or None if it holds fewer. One step per run: a
-    list column's repetition levels are a few runs a row."""
-    out = np.empty(count, np.uint8)
+def _level_positions(data: memoryview, pos: int, end: int, count: int, width: int,
+                     level: int, equal: bool = True) -> np.ndarray | None:
+    """(k,) int64 ascending: the positions among the ``count`` levels of ``width`` bits
+    of the RLE / bit-packed hybrid run in ``data[pos:end]`` whose level equals
+    ``level`` (``equal``) or differs from it; None if the run holds fewer levels. One
+    step per run, nothing per level: a list column's repetition levels are a run of
+    1s a row with the row's 0 among 8 bit-packed ones."""
+    found = []
     seen = 0
     while seen < count and pos < end:
         header, pos = _varint(data, pos)
         if header & 1 == 0:  # a run of one value
-            size = (width + 7) // 8
-            out[seen:seen + (header >> 1)] = int.from_bytes(data[pos:pos + size], "little")
-            seen, pos = seen + (header >> 1), pos + size
+            size, run = (width + 7) // 8, min(header >> 1, count - seen)
+            if (int.from_bytes(data[pos:pos + size], "little") == level) == equal:
+                found.append(np.arange(seen, seen + run))
+            seen, pos = seen + run, pos + size
         else:  # groups of 8 bit-packed values
             nbytes = (header >> 1) * width
             bits = np.unpackbits(np.frombuffer(data[pos:pos + nbytes], np.uint8),
                                  bitorder="little").reshape(-1, width)
-            values = bits @ (1 << np.arange(width))
-            out[seen:seen + len(values)] = values[:count - seen]
+            values = (bits @ (1 << np.arange(width)))[:count - seen]
+            found.append(np.flatnonzero((values == level) == equal) + seen)
             seen, pos = seen + len(values), pos + nbytes
-    return out if seen >= count else None
+    if seen < count:
+        return None
+    return np.concatenate(found) if found else np.zeros(0, np.int64)
 
 
 def _all_levels(data: memoryview, pos: int, end: int, count: int, width: int, level: int
                 ) -> bool:
     """Whether the RLE / bit-packed hybrid run in ``data[pos:end]`` holds ``count``
     levels of ``width`` bits, each equal to ``level``."""
-    levels = _levels(data, pos, end, count, width)
-    return levels is not None and bool(np.all(levels == level))
+    other = _level_positions(data, pos, end, count, width, level, equal=False)
+    return other is not None and len(other) == 0
 
 
 def _page_values(data: memoryview, body: int, end: int, count: int, max_level: int,
@@ -222,7 +227,7 @@ def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Colu
             or not set(chunk.encodings) <= {"PLAIN", "RLE"}):
         return None
     dtype = np.dtype(f"<{'i' if chunk.physical_type.startswith('INT') else 'f'}{width}")
-    reps, values = [], []
+    starts, values = [], []
     try:
         pages = _chunk_pages(data, chunk)
         for header, body, end in pages or ():
@@ -232,7 +237,7 @@ def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Colu
                     return None
                 count = page[1]
                 rep_size = int.from_bytes(data[body:body + 4], "little")
-                rep = _levels(data, body + 4, body + 4 + rep_size, count, 1)
+                rep = _level_positions(data, body + 4, body + 4 + rep_size, count, 1, 0)
                 body += 4 + rep_size
                 def_size = int.from_bytes(data[body:body + 4], "little")
                 defined = _all_levels(data, body + 4, body + 4 + def_size, count,
@@ -244,7 +249,7 @@ def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Colu
                 count, def_size, rep_size = page[1], page.get(5, 0), page.get(6, 0)
                 if page.get(4) != PLAIN or page.get(2, 0):
                     return None
-                rep = _levels(data, body, body + rep_size, count, 1)
+                rep = _level_positions(data, body, body + rep_size, count, 1, 0)
                 defined = _all_levels(data, body + rep_size, body + rep_size + def_size,
                                       count, column.max_definition_level.bit_length(),
                                       column.max_definition_level)
@@ -253,14 +258,14 @@ def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Colu
                 return None
             if rep is None or not defined or end - body != count * width:
                 return None
-            reps.append(rep)
+            starts.append(rep + sum(len(v) for v in values))  # rows begin at level 0
             values.append(np.frombuffer(data, dtype, count, body))
     except (IndexError, ValueError, KeyError, AttributeError, TypeError):
         return None
     if pages is None or not values:
         return None
-    starts = np.flatnonzero(np.concatenate(reps) == 0)
-    if len(starts) != rows or starts[0] != 0:
+    first = np.concatenate(starts)
+    if len(first) != rows or first[0] != 0:
         return None
     flat = values[0] if len(values) == 1 else np.concatenate(values)
-    return flat, np.append(starts, len(flat))
+    return flat, np.append(first, len(flat))

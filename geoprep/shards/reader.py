@@ -213,6 +213,13 @@ def _records(columns: Columns) -> Iterator[dict[str, Any]]:
         yield record
 
 
+def mapped(shard: ShardFile) -> bool:
+    """Whether ``shard`` is read from a memory map (a local Parquet file): its images,
+    mask and depth then come in place (:meth:`ShardReader.blocks`), and a block read
+    costs little beside decoding its rows."""
+    return shard.format == "parquet" and isinstance(shard.fs, pafs.LocalFileSystem)
+
+
 class ShardReader:
     """One open shard (use as a context manager). ``codec``, ``mode``: the shard's
     ``geoprep.image_codec`` and ``geoprep.mode``; ``num_rows``: its record count.
@@ -231,11 +238,11 @@ class ShardReader:
             if shard.format == "parquet":
                 # local files memory-mapped: a quarter less time per row group than a
                 # buffered read (the column chunks are copied once, from the page cache)
-                self._stream = (pa.memory_map(shard.path) if local
+                self._stream = (pa.memory_map(shard.path) if mapped(shard)
                                 else shard.fs.open_input_file(shard.path))
                 # the whole mapped file, for the values read in place (parquet_pages)
                 self._mapped = (memoryview(np.frombuffer(self._stream.read_buffer(), np.uint8))
-                                if local else None)
+                                if mapped(shard) else None)
                 self._parquet: pq.ParquetFile | None = pq.ParquetFile(self._stream)
                 self._hdf5: h5py.File | None = None
                 self.codec, self.mode = validate_table(self._parquet.schema_arrow, shard.uri)
@@ -292,9 +299,10 @@ class ShardReader:
                     self._mapped, chunks.column(j), schema.column(j), rows)
                 if found is not None:
                     values, offsets = found
-                    dtype = np.dtype(NUMPY_TYPES[field.type.value_type])
-                    values = (values.view(dtype) if dtype.itemsize == values.dtype.itemsize
-                              else values.astype(dtype))
+                    dtype = np.dtype(NUMPY_TYPES[field.type.value_type]).newbyteorder("<")
+                    # a narrower integer (uint16 in Parquet's INT32): the low bytes of each
+                    # little-endian value, a strided view (the truncation pyarrow applies)
+                    values = values.view(dtype)[::values.dtype.itemsize // dtype.itemsize]
                     bounds = offsets.tolist()
                     out[field.name] = [values[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
         return out
