@@ -137,10 +137,7 @@ def _lists(path, column: str):
     group = parquet.metadata.row_group(0)
     found = list_values(mapped, group.column(j), parquet.schema.column(j), group.num_rows)
     rows = parquet.read_row_group(0, columns=[column.split(".")[0]]).column(0).to_pylist()
-    if found is None:
-        return None, rows
-    values, offsets = found
-    return [values[a:b].tolist() for a, b in zip(offsets[:-1], offsets[1:])], rows
+    return None if found is None else [v.tolist() for v in found], rows
 
 
 def test_shard_depth_lists_are_pyarrows_values(tmp_path_factory):

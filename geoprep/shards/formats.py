@@ -66,7 +66,7 @@ def _parquet_options(schema: pa.Schema) -> dict:
     return {"compression": compression,
             "use_dictionary": ["date", "drive", "side", "split"],
             "write_statistics": list(IDENTITY), "version": "2.6",
-            "data_page_size": 8 << 20, "store_schema": True}
+            "data_page_size": 1 << 20, "store_schema": True}
 
 class ParquetShard:
     """Append record batches to one Parquet file (one row group per batch); checksummed

@@ -213,14 +213,13 @@ def value_ranges(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Col
 
 
 def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.ColumnSchema,
-                rows: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(values, offsets) of the column chunk ``chunk`` of a list of fixed-width numbers
-    (schema column ``column``, ``rows`` rows) in the file ``data``: ``values`` (V,) a
-    read-only view of the file (a copy where the chunk has several pages) in the PLAIN
-    physical type (int32 for Parquet INT32, also for Arrow's uint16 / uint32), ``offsets``
-    (rows + 1,) int64: row i is ``values[offsets[i]:offsets[i + 1]]``. None unless the
-    chunk is uncompressed PLAIN, one level of repetition, and no row is null or empty
-    and no value null (every definition level the maximum)."""
+                rows: int) -> list[np.ndarray] | None:
+    """The values of each of the ``rows`` rows of the column chunk ``chunk`` of a list of
+    fixed-width numbers (schema column ``column``) in the file ``data``: (n_i,) read-only
+    views of the file (a copy only for a row split across two pages) in the PLAIN
+    physical type (int32 for Parquet INT32, also for Arrow's uint16 / uint32). None
+    unless the chunk is uncompressed PLAIN, one level of repetition, and no row is null
+    or empty and no value null (every definition level the maximum)."""
     width = PLAIN_WIDTHS.get(chunk.physical_type)
     if (width is None or chunk.compression != "UNCOMPRESSED" or column.max_repetition_level != 1
             or chunk.dictionary_page_offset is not None
@@ -264,8 +263,15 @@ def list_values(data: memoryview, chunk: pq.ColumnChunkMetaData, column: pq.Colu
         return None
     if pages is None or not values:
         return None
-    first = np.concatenate(starts)
-    if len(first) != rows or first[0] != 0:
+    bounds = np.append(np.concatenate(starts), sum(len(v) for v in values)).tolist()
+    if len(bounds) != rows + 1 or bounds[0] != 0:
         return None
-    flat = values[0] if len(values) == 1 else np.concatenate(values)
-    return flat, np.append(first, len(flat))
+    if len(values) == 1:
+        return [values[0][a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    flat = np.cumsum([0] + [len(v) for v in values]).tolist()  # each page's first value
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        pieces = [v[max(a - lo, 0):b - lo] for v, lo, hi in zip(values, flat, flat[1:])
+                  if lo < b and a < hi]
+        out.append(pieces[0] if len(pieces) == 1 else np.concatenate(pieces))
+    return out

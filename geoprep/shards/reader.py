@@ -298,13 +298,11 @@ class ShardReader:
                 found = None if j is None else list_values(
                     self._mapped, chunks.column(j), schema.column(j), rows)
                 if found is not None:
-                    values, offsets = found
                     dtype = np.dtype(NUMPY_TYPES[field.type.value_type]).newbyteorder("<")
                     # a narrower integer (uint16 in Parquet's INT32): the low bytes of each
                     # little-endian value, a strided view (the truncation pyarrow applies)
-                    values = values.view(dtype)[::values.dtype.itemsize // dtype.itemsize]
-                    bounds = offsets.tolist()
-                    out[field.name] = [values[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+                    out[field.name] = [v.view(dtype)[::v.dtype.itemsize // dtype.itemsize]
+                                       for v in found]
         return out
 
     def _spans(self, start: int, stop: int) -> Iterator[tuple[int, int, int]]:
