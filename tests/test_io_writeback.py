@@ -100,17 +100,45 @@ def test_a_file_system_that_refuses_direct_io_gets_the_page_cache(tmp_path, monk
             raise OSError(errno.EINVAL, "Invalid argument")
         return real_pwrite(fd, data, offset)
 
+    monkeypatch.setattr(writeback, "_direct_devices", {})  # a device not probed yet
     if where == "open":
         monkeypatch.setattr(os, "open", refuse_open)
     else:
         monkeypatch.setattr(os, "pwrite", refuse_write)
     data = np.random.default_rng(0).bytes(100_000)
-    path = tmp_path / "out.bin"
-    sink = WritebackFile(path, "sha256")
-    sink.write(data)
-    sink.close()
-    assert not sink.direct
-    assert path.read_bytes() == data and sink.hexdigest() == hashlib.sha256(data).hexdigest()
+    for name in ("out.bin", "second.bin"):  # the second takes the device's probe result
+        path = tmp_path / name
+        sink = WritebackFile(path, "sha256")
+        sink.write(data)
+        sink.close()
+        assert not sink.direct
+        assert path.read_bytes() == data and sink.hexdigest() == hashlib.sha256(data).hexdigest()
+    assert list(writeback._direct_devices.values()) == [False]
+
+
+def test_a_device_is_probed_once(tmp_path, monkeypatch, small_buffers):
+    """The first file on a device probes direct I/O with a one-block write; later files
+    on it are opened for direct writes without one, and write the same bytes."""
+    if not writeback._O_DIRECT:
+        pytest.skip("no O_DIRECT on this platform")
+    monkeypatch.setattr(writeback, "_direct_devices", {})
+    probes, real_pwrite = [], os.pwrite
+
+    def counted(fd, data, offset):
+        probes.append(len(data)) if len(data) == BLOCK and offset == 0 else None
+        return real_pwrite(fd, data, offset)
+
+    monkeypatch.setattr(os, "pwrite", counted)
+    data = np.random.default_rng(1).bytes(40 * BLOCK + 123)
+    sinks = []
+    for name in ("a.bin", "b.bin", "c.bin"):
+        sink = WritebackFile(tmp_path / name, "blake3")
+        sink.write(data)
+        sink.close()
+        sinks.append(sink)
+        assert (tmp_path / name).read_bytes() == data
+    if sinks[0].direct:  # a file system that takes direct I/O
+        assert all(s.direct for s in sinks) and len(probes) == 1
 
 
 @pytest.mark.parametrize("direct", MODES)

@@ -63,10 +63,20 @@ def _release(buffers: list[mmap.mmap]) -> None:
         _free.extend(buffers[:max(0, 4 - len(_free))])
 
 
+_direct_devices: dict[int, bool] = {}
+"""Per device (``st_dev`` of a file's folder), whether its file system took the probe
+write of :func:`_open_direct`: probed once a process. A probe (a direct write of one
+block, then ``ftruncate``) cost ~0.2 ms of CPU and ~3.5 ms of wall time a file on the
+project's VM (ext4 with discard), i.e. per shard."""
+
+
 def _open_direct(path: str | Path) -> int | None:
     """A new file at ``path`` open for direct writes, or None where the platform or
-    the file system refuses them (probed by writing one block)."""
+    the file system refuses them (probed by writing one block, once per device)."""
     if not _O_DIRECT:
+        return None
+    device = os.stat(Path(path).parent).st_dev
+    if _direct_devices.get(device) is False:
         return None
     flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
     try:
@@ -74,7 +84,10 @@ def _open_direct(path: str | Path) -> int | None:
     except OSError as exc:
         if exc.errno != errno.EINVAL:
             raise
+        _direct_devices[device] = False
         return None
+    if _direct_devices.get(device):
+        return fd
     probe = _anonymous(BLOCK)
     try:
         os.pwrite(fd, probe, 0)  # some file systems take the flag but refuse the write
@@ -82,10 +95,12 @@ def _open_direct(path: str | Path) -> int | None:
         os.close(fd)
         if exc.errno != errno.EINVAL:
             raise
+        _direct_devices[device] = False
         return None
     finally:
         probe.close()
     os.ftruncate(fd, 0)
+    _direct_devices[device] = True
     return fd
 
 
