@@ -257,7 +257,7 @@ class ShardDataset(IterableDataset):
         needed (the first batch reads only its own blocks). Without DataLoader workers
         the next blocks of shards that are not memory-mapped are read ahead in threads
         (with workers, the workers overlap reading and decoding, and a thread more each
-        only contends for the cores; a mapped block is read in ~0.3 ms, and a thread's
+        only contends for the cores; a mapped block is read in ~0.5-1 ms, and a thread's
         hand-off cost the first batch more: 34 against 27 ms at load 3-4)."""
         reads = self._needed_reads(runs, positions)
         ahead = get_worker_info() is None and not all(mapped(s) for s in self.shards)
