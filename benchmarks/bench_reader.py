@@ -66,6 +66,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from geoprep.shards.dataset import ShardDataset  # noqa: E402
 from geoprep.shards.reader import iter_records  # noqa: E402
+from geoprep.shards.schema import SCHEMA_VERSION  # noqa: E402
 from geoprep.stages.depth import DepthOptions, run_depth  # noqa: E402
 from geoprep.stages.oracle import synth_workdir  # noqa: E402
 from geoprep.stages.shards import ShardOptions, run_build_shards  # noqa: E402
@@ -280,15 +281,18 @@ def check_identical(batches: dict[str, dict[str, Any]]) -> list[str]:
 def build(root: Path, frames: int, size: tuple[int, int], resize: tuple[int, int],
           workers: int) -> tuple[Path, Path]:
     """(raw root, workdir) of the synthetic drives, shards built in ``workdir/shards``
-    (reused when already there)."""
+    (reused when already there, rebuilt when of another record schema version)."""
     raw, work = root / "raw", root / "work"
-    if not (work / "shards" / "manifest.json").is_file():
+    manifest = work / "shards" / "manifest.json"
+    if not manifest.is_file():
         raw, work = synth_workdir(root, frames=frames, drives=(1, 2), size=size)
         run_depth(raw, work, DepthOptions(cameras=(2, 3), workers=workers), progress=False)
-        run_build_shards(raw, work, ShardOptions(samples_per_shard=16, val_fraction=0.0,
-                                                 workers=workers, resize=resize,
-                                                 formats=("parquet", "hdf5")),
-                         progress=False, command="bench_reader")
+    elif json.loads(manifest.read_text()).get("schema_version") == SCHEMA_VERSION:
+        return raw, work
+    run_build_shards(raw, work, ShardOptions(samples_per_shard=16, val_fraction=0.0,
+                                             workers=workers, resize=resize,
+                                             formats=("parquet", "hdf5")),
+                     progress=False, command="bench_reader")
     return raw, work
 
 
