@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from geoprep.shards.parquet_pages import list_values, value_ranges
+from geoprep.shards.parquet_pages import _chunk_pages, list_values, value_ranges
 from geoprep.shards.reader import ShardReader
 from geoprep.shards.source import resolve_shards
 from tests.reader_fixtures import built_shards
@@ -183,3 +183,18 @@ def test_list_layouts_it_does_not_handle_give_none(tmp_path, case):
     pq.write_table(pa.table({"v": pa.array(lists, pa.list_(pa.int32()))}),
                    tmp_path / "t.parquet", **options)
     assert _lists(tmp_path / "t.parquet", "v.list.element")[0] is None
+
+
+def test_a_damaged_list_page_gives_none_not_wrong_values(tmp_path):
+    path = tmp_path / "t.parquet"
+    pq.write_table(pa.table({"v": pa.array(LISTS, pa.list_(pa.uint32()))}), path,
+                   compression="none", use_dictionary=False)
+    parquet = pq.ParquetFile(path)
+    mapped = memoryview(np.frombuffer(pa.memory_map(str(path)).read_buffer(), np.uint8))
+    _, body, _ = _chunk_pages(mapped, parquet.metadata.row_group(0).column(0))[0]
+    data = bytearray(path.read_bytes())
+    data[body:body + 4] = (10 ** 6).to_bytes(4, "little")  # the repetition levels' length
+    path.write_bytes(bytes(data))
+    damaged = memoryview(np.frombuffer(pa.memory_map(str(path)).read_buffer(), np.uint8))
+    group = pq.ParquetFile(path).metadata.row_group(0)
+    assert list_values(damaged, group.column(0), parquet.schema.column(0), len(LISTS)) is None
