@@ -15,7 +15,6 @@ has the input's size), then ``ArgMax`` (first index on ties, as
 
 from __future__ import annotations
 
-from pathlib import Path
 
 CLASS_OUTPUT = "geoprep_class_ids"
 NONFINITE_OUTPUT = "geoprep_nonfinite"
@@ -86,30 +85,33 @@ def trailing_resize(graph, output_name: str) -> str | None:
 
 
 def cut_before(model, tensor: str) -> bytes:
-    """The ONNX ``model`` (a ModelProto, edited in place) with ``tensor`` as its one
+    """The ONNX ``model`` (a ModelProto, left as it was) with ``tensor`` as its one
     output (what only fed the old output is dropped by onnxruntime), serialized."""
     from onnx import TensorProto, helper
 
+    outputs = list(model.graph.output)
     del model.graph.output[:]
     model.graph.output.append(helper.make_tensor_value_info(tensor, TensorProto.FLOAT, None))
-    return model.SerializeToString()
+    try:
+        return model.SerializeToString()
+    finally:
+        del model.graph.output[:]
+        model.graph.output.extend(outputs)
 
 
-def with_class_ids(path: Path, input_name: str, output_name: str, probabilities: bool,
+def with_class_ids(model, input_name: str, output_name: str, probabilities: bool,
                    classes: int) -> bytes | None:
-    """The model at ``path`` with :data:`CLASS_OUTPUT` (N, H, W) uint8 and
-    :data:`NONFINITE_OUTPUT` appended, as serialized ONNX; None where the graph cannot
-    take it (opset < 13, or more classes than uint8 holds), so that the caller keeps the
-    CPU path.
+    """The ONNX ``model`` (a ModelProto, edited in place) with :data:`CLASS_OUTPUT`
+    (N, H, W) uint8 and :data:`NONFINITE_OUTPUT` appended, as serialized ONNX; None
+    where the graph cannot take it (opset < 13, or more classes than uint8 holds), so
+    that the caller keeps the CPU path.
 
     Shape: input (N, 3, H, W) float32 -> ``output_name`` (N, C, h, w) ->
     :data:`CLASS_OUTPUT` (N, H, W).
     """
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
     import numpy as np
 
-    model = onnx.load(str(path))
     opset = max((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")),
                 default=0)
     if opset < MIN_OPSET or classes > 256:

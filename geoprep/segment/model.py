@@ -146,14 +146,19 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
     num_classes = out_shape[1] if isinstance(out_shape[1], int) else None
     check_class_count(num_classes, categories, path)
     fixed = (shape[2], shape[3]) if all(isinstance(d, int) for d in shape[2:]) else None
-    cut = None
-    if fixed is None and session.get_providers()[0] == "CPUExecutionProvider" \
-            and preprocess.output == "logits":
-        cut = _cut_upsampling(path, session, inputs[0].name, outputs[0].name, options,
-                              preprocess.pad_multiple)
-    edited = None if fixed is not None or cut is not None else with_class_ids(
-        path, inputs[0].name, outputs[0].name, preprocess.output == "probabilities",
-        num_classes or categories.num_classes)
+    cut = edited = None
+    if fixed is None:  # dynamic size: the graph is edited, read once here
+        import onnx
+
+        graph_model = onnx.load(str(path))
+        if session.get_providers()[0] == "CPUExecutionProvider" \
+                and preprocess.output == "logits":
+            cut = _cut_upsampling(graph_model, session, inputs[0].name, outputs[0].name,
+                                  options, preprocess.pad_multiple)
+        if cut is None:
+            edited = with_class_ids(graph_model, inputs[0].name, outputs[0].name,
+                                    preprocess.output == "probabilities",
+                                    num_classes or categories.num_classes)
     binder = None
     if cut is not None:
         session = cut[0]
@@ -169,16 +174,15 @@ def load_model(path: str | Path, providers: list[str] | None = None, threads: in
                     coarse_output=None if cut is None else cut[1])
 
 
-def _cut_upsampling(path: Path, session: Any, input_name: str, output_name: str,
+def _cut_upsampling(model: Any, session: Any, input_name: str, output_name: str,
                     options: Any, multiple: int) -> tuple[Any, str] | None:
-    """A session of the model cut before its trailing bilinear upsampling and the tensor
-    it returns (:func:`~geoprep.segment.class_graph.trailing_resize`), where a probe
-    frame shows that the upsampling goes to the input's size; else None."""
+    """A session of the ONNX ``model`` (a ModelProto, left as it was) cut before its
+    trailing bilinear upsampling and the tensor it returns
+    (:func:`~geoprep.segment.class_graph.trailing_resize`), where a probe frame shows
+    that the upsampling goes to the input's size; else None."""
     import numpy as np
-    import onnx
     import onnxruntime as ort
 
-    model = onnx.load(str(path))
     tensor = trailing_resize(model.graph, output_name)
     if tensor is None:
         return None
