@@ -13,13 +13,16 @@ The arms alternate over ``--rounds`` rounds (bare first in even rounds, geoprep 
 in odd ones), so that a change in the machine's load hits all of them.
 ``--graph-arm`` adds an arm: the bare loop on geoprep's own session (the model with the
 appended upsampling + argmax; onnxruntime runs the whole graph even when asked for the
-logits only), the baseline this benchmark used before 2026-12-17.
+logits only), the baseline this benchmark used before 2026-12-17. ``--io-overlap-arm``
+adds ``geoprep segment`` with the other I/O schedule than the one ``--io-overlap auto``
+picks here (decoding and writing beside ``session.run``, or between runs).
 Prints frames/s of each arm (best and median over the rounds) and its CPU seconds a
 frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine,
 <= 5% for PSPNet-50), the median of the per-round overheads (the figure to quote), the
 CPU overhead, and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
+      [--io-overlap-arm]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
 PSPNet-50 (random weights: the overhead does not depend on them):
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
@@ -34,6 +37,7 @@ import shutil
 import statistics
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -81,12 +85,14 @@ def main() -> None:
     parser.add_argument("--no-io-binding", dest="io_binding", action="store_false")
     parser.add_argument("--graph-arm", action="store_true",
                         help="also time the bare loop on geoprep's session (appended nodes)")
+    parser.add_argument("--io-overlap-arm", action="store_true",
+                        help="also time geoprep with the I/O schedule auto does not pick")
     args = parser.parse_args()
 
     from geoprep.models import model_path
     from geoprep.segment.preprocess import pad_to_multiple, to_input
     from geoprep.segment.sessions import cached_model
-    from geoprep.stages.segment import SegmentOptions, run_segment
+    from geoprep.stages.segment import SegmentOptions, overlaps_io, run_segment
     from geoprep.stages.synth import run_synth
 
     work = Path(tempfile.mkdtemp(prefix="bench_segment_"))
@@ -119,24 +125,30 @@ def main() -> None:
 
         stages = []
 
-        def geoprep_arm() -> None:
+        def geoprep_arm(name: str = "geoprep", io_overlap: str = "auto") -> None:
             shutil.rmtree(work / "work", ignore_errors=True)
             start_cpu = time.process_time()
-            summary = run_segment(synth.root, work / "work", options, progress=False)
-            cpu.setdefault("geoprep", []).append(time.process_time() - start_cpu)
-            wall.setdefault("geoprep", []).append(summary.pipeline_seconds)
-            stages.append(summary.stage_seconds)
+            summary = run_segment(synth.root, work / "work",
+                                  replace(options, io_overlap=io_overlap), progress=False)
+            cpu.setdefault(name, []).append(time.process_time() - start_cpu)
+            wall.setdefault(name, []).append(summary.pipeline_seconds)
+            if name == "geoprep":
+                stages.append(summary.stage_seconds)
 
+        auto_overlaps = overlaps_io("auto", model, args.threads)
         arms = [lambda name=name, session=session: bare_arm(name, session)
                 for name, session in bare.items()] + [geoprep_arm]
         if args.graph_arm:
             arms.append(lambda: bare_arm("graph", model.session, model.run_output))
+        if args.io_overlap_arm:
+            arms.append(lambda: geoprep_arm("other", "off" if auto_overlaps else "on"))
         for arm in arms:  # warm-up
             arm()
         cpu.clear(), wall.clear(), stages.clear()
         n = len(images)
         print(f"model {args.model.name} ({model.providers[0]}, I/O binding "
-              f"{'on: ' + model.binder.device if model.binder else 'off'}), {n} frames "
+              f"{'on: ' + model.binder.device if model.binder else 'off'}; I/O "
+              f"{'beside' if auto_overlaps else 'between'} the runs), {n} frames "
               f"{width}x{height}, batch {args.batch}, {args.rounds} rounds, load "
               f"{os.getloadavg()[0]:.2f}")
         baseline = []  # per round: the faster bare loop
@@ -149,7 +161,8 @@ def main() -> None:
                   f"{100 * (wall['geoprep'][-1] / baseline[-1] - 1):+.1f}%  "
                   f"(load {os.getloadavg()[0]:.2f})")
         titles = {**{name: f"bare, {name}" for name in bare}, "geoprep": "geoprep segment",
-                  "graph": "bare, geoprep's session"}
+                  "graph": "bare, geoprep's session",
+                  "other": f"geoprep, I/O {'between' if auto_overlaps else 'beside'} runs"}
         for name, values in wall.items():
             print(f"  {titles[name]:32s} best {n / min(values):7.3f} frames/s, median "
                   f"{n / statistics.median(values):7.3f} frames/s, CPU "
@@ -170,6 +183,10 @@ def main() -> None:
             graph = statistics.median(o / g - 1 for o, g in zip(ours, wall["graph"]))
             print(f"  overhead over the bare loop on geoprep's session: median per round "
                   f"{100 * graph:+.1f}%")
+        if "other" in wall:
+            other = statistics.median(o / b - 1 for o, b in zip(wall["other"], baseline))
+            print(f"  {titles['other']}: overhead median per round {100 * other:+.1f}%, CPU "
+                  f"{100 * (statistics.median(cpu['other']) / bare_cpu - 1):+.1f}%")
         print("  geoprep ms/frame by stage, median over rounds (decode, preprocess, encode run "
               "in threads beside run):")
         for stage in stages[0]:

@@ -165,3 +165,76 @@ def test_decodes_the_threads_have_not_started_run_on_the_models_thread(tmp_path,
     for frame in range(6):
         assert (mask_path(tmp_path / "starved", drive, 2, frame).read_bytes()
                 == mask_path(tmp_path / "normal", drive, 2, frame).read_bytes())
+
+
+def _runs_and_io(monkeypatch, stage) -> list[tuple[str, bool]]:
+    """Spies on the stage: each decode and mask write records whether a (slowed)
+    ``session.run`` was in progress."""
+    running, seen = threading.Event(), []
+
+    def slow(function):
+        def run(*args, **kwargs):
+            running.set()
+            try:
+                time.sleep(0.15)  # the decodes due ahead have time to start beside it
+                return function(*args, **kwargs)
+            finally:
+                running.clear()
+        return run
+
+    def spy(kind, function):
+        def wrapped(*args):
+            seen.append((kind, running.is_set()))
+            return function(*args)
+        return wrapped
+
+    for name in ("predict_classes", "predict_coarse"):
+        monkeypatch.setattr(stage, name, slow(getattr(stage, name)))
+    monkeypatch.setattr(stage, "read_camera_image", spy("decode", stage.read_camera_image))
+    monkeypatch.setattr(stage, "atomic_write_bytes", spy("write", stage.atomic_write_bytes))
+    return seen
+
+
+def test_io_between_runs_never_overlaps_a_run_and_writes_the_same_bytes(tmp_path,
+                                                                         monkeypatch):
+    import geoprep.stages.segment as stage
+
+    raw, _ = synth_workdir(tmp_path, frames=9, size=(64, 32))
+    drive = next(raw.glob("*/*_sync"))
+    bad = drive / "image_02" / "data" / "0000000004.png"
+    bad.write_bytes(bad.read_bytes()[:-40])  # a frame of the second batch, skipped
+    model = colour_classes(tmp_path / "c.onnx", pool=2)
+    seen = _runs_and_io(monkeypatch, stage)
+    outcomes = {}
+    for mode in ("on", "off"):
+        seen.clear()
+        summary = run_segment(raw, tmp_path / mode, SegmentOptions(
+            model=model, batch=2, threads=1, force=True, on_error="skip", io_overlap=mode),
+            progress=False)
+        outcomes[mode] = (list(seen), summary.skipped)
+    beside = outcomes["on"][0]
+    assert ("decode", True) in beside  # decoded ahead, beside the run
+    assert all(not during for _, during in outcomes["off"][0])
+    assert len(outcomes["off"][0]) == len(beside) == 9 + 8  # 9 decodes, 8 masks
+    assert outcomes["on"][1] == outcomes["off"][1] and len(outcomes["on"][1]) == 1
+    for frame in range(9):
+        on, off = (mask_path(tmp_path / m, drive.name, 2, frame) for m in ("on", "off"))
+        assert on.exists() == off.exists() == (frame != 4)
+        if frame != 4:
+            assert on.read_bytes() == off.read_bytes()
+
+
+def test_auto_runs_io_between_runs_only_where_a_cpu_model_fills_every_core(monkeypatch):
+    from types import SimpleNamespace
+
+    from geoprep.stages.segment import overlaps_io
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    cpu = SimpleNamespace(providers=["CPUExecutionProvider"])
+    cuda = SimpleNamespace(providers=["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert not overlaps_io("auto", cpu, 0)  # onnxruntime's default: every core
+    assert not overlaps_io("auto", cpu, 2)
+    assert overlaps_io("auto", cpu, 1)  # a core left to the I/O threads
+    assert overlaps_io("auto", cuda, 0)  # the GPU runs the model
+    assert overlaps_io("on", cpu, 0) and not overlaps_io("off", cuda, 0)

@@ -15,6 +15,12 @@ class FixedModeChoice(str, Enum):
     resize = "resize"
 
 
+class IoOverlapChoice(str, Enum):
+    auto = "auto"
+    on = "on"
+    off = "off"
+
+
 class ColorOrderChoice(str, Enum):
     RGB = "RGB"
     BGR = "BGR"
@@ -97,9 +103,17 @@ def segment(
              "out and record it in `masks/report.json` and the summary.")
     ] = OnErrorChoice.fail,
     io_workers: Annotated[int, typer.Option(
-        min=1, help="Threads decoding images beside the model (two batches ahead), and as "
-                    "many encoding and writing masks; they run at a lower priority than it.")
+        min=1, help="Threads decoding images (two batches ahead where --io-overlap runs "
+                    "them beside the model), and as many encoding and writing masks; they "
+                    "run at a lower priority than the model.")
     ] = 2,
+    io_overlap: Annotated[IoOverlapChoice, typer.Option(
+        help="on: decode images and write masks beside session.run; off: between runs, "
+             "on every core. auto: off where the model runs on the CPU with intra-op "
+             "threads on every core (--threads 0, or as many as the cores), where a "
+             "thread beside the model takes a core from one of onnxruntime's and its "
+             "parallel sections wait for it; else on (GPU providers, or fewer threads "
+             "than cores). Masks are identical either way.")] = IoOverlapChoice.auto,
     workers: Annotated[int, typer.Option(
         min=0, help="Processes segmenting in parallel (tasks of up to 32 frames of one drive "
                     "and camera), each opening the model once; 1 = in this process; 0 = "
@@ -133,7 +147,8 @@ def segment(
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
         io_binding=io_binding, overrides=overrides, fixed_mode=fixed_mode.value,
         save_classes=save_classes, preview=preview, force=force, on_error=on_error.value,
-        io_workers=io_workers, workers=workers, scheduler=scheduler)
+        io_workers=io_workers, io_overlap=io_overlap.value, workers=workers,
+        scheduler=scheduler)
     with workdir_lock(wd, "segment"):
         summary = run_segment(root, wd, options, progress=show_progress(quiet))
         record_raw_root(wd, root)

@@ -5,9 +5,9 @@ order, 255 = void), with ``--save-classes`` also ``image_0X_classes/`` (raw clas
 ``<workdir>/masks/report.json`` and optional colour previews. The stage runner's tasks
 are chunks of frames of one drive and camera (inline, process pool or Dask); each
 process opens the model once (:mod:`geoprep.segment.sessions`). Within a task, images
-are decoded into the next batches' input buffers and masks encoded and written, in
-lower-priority threads, while ``session.run`` works on the current batch
-(:func:`process`). Finished masks are kept on re-run unless ``--force``; the report
+are decoded into the batches' input buffers and masks encoded and written in
+lower-priority threads: beside ``session.run``, or between runs where the model's
+threads fill every core (:func:`process`, :func:`overlaps_io`). Finished masks are kept on re-run unless ``--force``; the report
 covers every frame of the plan, those of earlier, interrupted runs included.
 """
 
@@ -21,9 +21,10 @@ import sys
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -49,6 +50,7 @@ from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_op
 STAGES = ("decode", "preprocess", "run", "postprocess", "encode")
 CHUNK_FRAMES = 32
 """Frames of one drive and camera per runner task."""
+IoOverlap = Literal["auto", "on", "off"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,7 @@ class SegmentOptions:
     force: bool = False
     on_error: OnError = "fail"
     io_workers: int = 2
+    io_overlap: IoOverlap = "auto"
     workers: int = 1
     scheduler: str | None = None
     chunk: int = CHUNK_FRAMES
@@ -199,6 +202,7 @@ class SegmentChunk:
     fixed_mode: FixedMode
     io_workers: int
     force: bool
+    io_overlap: IoOverlap = "auto"
 
 
 def _mask_counts(item: Item) -> np.ndarray | None:
@@ -229,7 +233,8 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
         else:
             pixels[item.drive] = pixels.get(item.drive, 0) + counts
             existing += 1
-    tally = process(todo, model, chunk, policy)
+    tally = process(todo, model, chunk, policy,
+                    overlaps_io(chunk.io_overlap, model, chunk.model.threads))
     for drive, counts in tally.pixels.items():
         pixels[drive] = pixels.get(drive, 0) + counts
     return {"written": tally.frames, "existing": existing, "seconds": tally.seconds,
@@ -244,6 +249,21 @@ on a busy machine the scheduler gives the cores to ``session.run`` first, and th
 threads the time its threads leave idle (they sleep between ops)."""
 
 
+def overlaps_io(mode: IoOverlap, model: SegModel, threads: int) -> bool:
+    """Whether decoding and writing run beside ``session.run`` (else between runs, on
+    every core). ``auto``: beside it, unless the model runs on the CPU with intra-op
+    threads (``threads``, 0 = onnxruntime's default) on every core this process may use.
+    There a thread beside the model takes a core from one of onnxruntime's, whose
+    parallel sections then wait for it: on 2 cores the model's CPU time grows by about
+    as much as the I/O threads use, where between runs the I/O is spread over both cores
+    (``benchmarks/bench_segment.py --io-overlap-arm``)."""
+    if mode != "auto":
+        return mode == "on"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+        else os.cpu_count() or 1
+    return model.providers[0] != "CPUExecutionProvider" or 0 < threads < cores
+
+
 def _lower_priority() -> None:
     """Thread initializer: this thread's niceness up by :data:`IO_NICENESS` (Linux
     only: elsewhere ``setpriority`` would renice the whole process)."""
@@ -255,30 +275,34 @@ def _lower_priority() -> None:
 
 class _Inputs:
     """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
-    place, one per batch in flight (the :data:`PREFETCH` ahead and the running one).
+    place, one per batch in flight (``count``: those decoded ahead and the running one).
     A buffer is refilled once its batch's run has returned: what the run returns never
     aliases its input (class ids are copied out of the binding, logits concatenated)."""
 
-    def __init__(self, items: list[Item], batch: int, multiple: int):
+    def __init__(self, items: list[Item], batch: int, multiple: int, count: int):
         sizes = {padded_size((i.size[1], i.size[0]), multiple) for i in items}
         shape = (min(batch, len(items)), 3, *next(iter(sizes))) if len(sizes) == 1 else None
         self.buffers = None if shape is None else [np.empty(shape, np.float32)
-                                                   for _ in range(PREFETCH + 1)]
+                                                   for _ in range(count)]
 
     def batch(self, index: int, count: int) -> np.ndarray | None:
         """Batch ``index``'s buffer for its ``count`` frames (None: frames of several sizes)."""
         return None if self.buffers is None else self.buffers[index % len(self.buffers)][:count]
 
 
-def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy) -> Tally:
-    """Decode + preprocess into the next batches' buffers (threads, :data:`PREFETCH`
-    batches ahead; one not started when its batch is due runs on this thread) -> run
-    (this thread) -> argmax + encode + write (threads of their own, so that a slow write
-    never holds up decoding), so that ``session.run`` is never kept waiting. Masks,
+def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy,
+            overlap: bool = True) -> Tally:
+    """Decode + preprocess into the batches' buffers (threads; one not started when its
+    batch is due runs on this thread) -> run (this thread) -> argmax + encode + write
+    (threads of their own, so that a slow write never holds up decoding). ``overlap``:
+    the decodes run :data:`PREFETCH` batches ahead, beside ``session.run``, so that it
+    is never kept waiting; else (:func:`overlaps_io`) each batch is decoded after the
+    last run, beside that batch's writes, and both are done before the next run. Masks,
     their order and the errors are those of a serial loop."""
     tally = Tally()
+    ahead = PREFETCH if overlap else 0
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
-    inputs = _Inputs(items, chunk.batch, input_multiple(model))
+    inputs = _Inputs(items, chunk.batch, input_multiple(model), ahead + 1)
     workers = max(1, chunk.io_workers)
     with ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
             ThreadPoolExecutor(workers, initializer=_lower_priority) as writer:
@@ -294,12 +318,14 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
             return load_input(*args) if future.cancel() else future.result()
 
         pending: deque[list[tuple[Future, tuple]]] = deque(
-            submit(i) for i in range(min(PREFETCH, len(chunks))))
+            submit(i) for i in range(min(ahead, len(chunks))))
         finishing: list[tuple[str, Future]] = []
         for index, batch_items in enumerate(chunks):
+            if not pending:  # no overlap: decoded now, beside the last batch's writes
+                pending.append(submit(index))
             results = [collect(*entry) for entry in pending.popleft()]
-            if index + PREFETCH < len(chunks):
-                pending.append(submit(index + PREFETCH))
+            if ahead and index + ahead < len(chunks):
+                pending.append(submit(index + ahead))
             loaded = []
             for item, result in zip(batch_items, results):
                 if isinstance(result, GeoprepError):
@@ -311,6 +337,8 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
             buffer = inputs.batch(index, len(batch_items))
             runs = ([(loaded, buffer)] if buffer is not None and len(loaded) == len(buffer)
                     else _same_size_runs(loaded))
+            if not overlap:
+                wait([future for _, future in finishing])
             for run, batch in runs:
                 start = time.perf_counter()
                 if model.class_ids:
@@ -415,7 +443,8 @@ def segment_tasks(items: list[Item], model: SegModel, options: SegmentOptions) -
         tasks.append(Task(
             key=f"{drive}-image_0{camera}-{block:06d}", units=len(group),
             payload=SegmentChunk(tuple(group), options.spec, model.sha256, options.batch,
-                                 options.fixed_mode, options.io_workers, options.force),
+                                 options.fixed_mode, options.io_workers, options.force,
+                                 options.io_overlap),
             fingerprint=hashlib.sha256(json.dumps(content).encode()).hexdigest()))
     return tasks
 
