@@ -6,9 +6,11 @@ threads) on already-decoded, already-normalised, already-padded inputs and only 
 twice, with geoprep's session options (intra-op threads that sleep between ops) and
 with onnxruntime's defaults (they spin); each round's overhead is over the faster of
 the two, so that geoprep's options never weaken the baseline. geoprep also decodes
-PNGs, preprocesses, maps categories and encodes/writes masks (in threads, overlapped
-with the model); the upsampling and argmax run inside the graph (appended at load),
-with I/O binding unless ``--no-io-binding``, and the frames go through the stage runner.
+PNGs, preprocesses, maps categories and encodes/writes masks (in threads, beside the
+model or between runs as ``--io-overlap auto`` picks); on CPU a model ending in its own
+upsampling runs cut before it, class ids decided from the coarse logits, else the
+upsampling and argmax run inside the graph (appended at load, with I/O binding unless
+``--no-io-binding``); the frames go through the stage runner.
 The arms alternate over ``--rounds`` rounds (bare first in even rounds, geoprep first
 in odd ones), so that a change in the machine's load hits all of them.
 ``--graph-arm`` adds an arm: the bare loop on geoprep's own session (the model with the
@@ -187,8 +189,8 @@ def main() -> None:
             other = statistics.median(o / b - 1 for o, b in zip(wall["other"], baseline))
             print(f"  {titles['other']}: overhead median per round {100 * other:+.1f}%, CPU "
                   f"{100 * (statistics.median(cpu['other']) / bare_cpu - 1):+.1f}%")
-        print("  geoprep ms/frame by stage, median over rounds (decode, preprocess, encode run "
-              "in threads beside run):")
+        print("  geoprep ms/frame by stage, median over rounds (wall time; decode, preprocess, "
+              "postprocess and encode run in threads):")
         for stage in stages[0]:
             print(f"    {stage:12s} {1000 * statistics.median(s[stage] for s in stages) / n:8.1f}")
     finally:
