@@ -14,7 +14,7 @@ python - <<'PY'
 from importlib.metadata import version
 print("versions:", ", ".join(f"{p} {version(p)}" for p in (
     "numpy", "scipy", "opencv-python-headless", "onnxruntime", "onnx", "h5py", "pyarrow", "blake3",
-    "isal", "typer", "tqdm")))
+    "isal", "imagecodecs", "typer", "tqdm")))
 PY
 geoprep --version
 # a usage error is a one-screen message and exit 2, not a traceback

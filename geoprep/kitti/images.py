@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
+from imagecodecs import PngError, png_decode
 
 from geoprep.errors import GeoprepError
 from geoprep.io.png_check import PngInfo, check_png
@@ -23,7 +23,10 @@ def _size_problem(info: PngInfo, size: tuple[int, int], camera: int) -> str | No
 
 
 def read_camera_image(path: str | Path, size: tuple[int, int], camera: int) -> np.ndarray:
-    """(H, W, 3) uint8 BGR (OpenCV order) of one camera image, checked before decoding.
+    """(H, W, 3) uint8 RGB (the PNG's own order) of one camera image, checked before
+    decoding. Decoded by ``imagecodecs`` (libpng over zlib-ng, the GIL released): the
+    same pixels as OpenCV's decoder in 0.7 (synthetic frames) to 0.9 (KITTI's) of its CPU
+    (``benchmarks/bench_png_decode.py``).
 
     Raises:
         GeoprepError: naming the file: missing, corrupt PNG, or not 8-bit RGB of ``size``
@@ -38,10 +41,10 @@ def read_camera_image(path: str | Path, size: tuple[int, int], camera: int) -> n
     problem = _size_problem(check_png(data, path), size, camera)
     if problem:
         raise GeoprepError(problem, path)
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise GeoprepError("image does not decode (corrupt PNG data)", path)
-    return image
+    try:
+        return png_decode(data)
+    except PngError:
+        raise GeoprepError("image does not decode (corrupt PNG data)", path) from None
 
 
 def check_calibrated_size(drive: DriveRef, calib: Calibration, camera: int) -> None:

@@ -90,30 +90,31 @@ def padded_size(size: tuple[int, int], multiple: int) -> tuple[int, int]:
     return size[0] + -size[0] % multiple, size[1] + -size[1] % multiple
 
 
-def frame_to_input(image_bgr: np.ndarray, prep: Preprocess, multiple: int = 1,
-                   out: np.ndarray | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 BGR image -> (3, H', W') float32 model input, padded bottom/right
-    by edge replication to multiples of ``multiple`` (as :func:`pad_to_multiple`, which
-    commutes with the per-pixel mapping, so the uint8 image is padded), written into
-    ``out`` where given (C-contiguous, e.g. one frame of a batch).
+def frame_to_input(image: np.ndarray, prep: Preprocess, multiple: int = 1,
+                   out: np.ndarray | None = None, image_order: str = "BGR") -> np.ndarray:
+    """(H, W, 3) uint8 image, channels in ``image_order`` (BGR: OpenCV's; RGB: the PNG's)
+    -> (3, H', W') float32 model input, padded bottom/right by edge replication to
+    multiples of ``multiple`` (as :func:`pad_to_multiple`, which commutes with the
+    per-pixel mapping, so the uint8 image is padded), written into ``out`` where given
+    (C-contiguous, e.g. one frame of a batch).
 
     ``(pixel * scale - mean) / std`` per channel in the model's order, computed as one
     256-entry float32 lookup table per channel (exactly that float32 arithmetic) applied
     by ``cv2.LUT`` to each colour plane.
     """
-    height, width = padded_size(image_bgr.shape[:2], multiple)
-    if (height, width) != image_bgr.shape[:2]:
-        image_bgr = cv2.copyMakeBorder(image_bgr, 0, height - image_bgr.shape[0], 0,
-                                       width - image_bgr.shape[1], cv2.BORDER_REPLICATE)
+    height, width = padded_size(image.shape[:2], multiple)
+    if (height, width) != image.shape[:2]:
+        image = cv2.copyMakeBorder(image, 0, height - image.shape[0], 0,
+                                   width - image.shape[1], cv2.BORDER_REPLICATE)
     if out is None:
         out = np.empty((3, height, width), dtype=np.float32)
     elif out.shape != (3, height, width) or out.dtype != np.float32 \
             or not out.flags.c_contiguous:  # cv2 would write elsewhere
         raise ValueError(f"out must be C-contiguous (3, {height}, {width}) float32, got "
                          f"{out.shape} {out.dtype}")
-    planes = cv2.split(image_bgr)
+    planes = cv2.split(image)
     for channel, table in enumerate(_tables(prep)):
-        source = 2 - channel if prep.color_order == "RGB" else channel
+        source = channel if prep.color_order == image_order else 2 - channel
         cv2.LUT(planes[source], table, dst=out[channel])
     return out
 

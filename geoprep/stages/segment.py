@@ -125,7 +125,7 @@ def load_input(item: Item, model: SegModel, out: np.ndarray | None
     except GeoprepError as error:
         return error
     decoded = time.perf_counter()
-    tensor = frame_to_input(image, model.preprocess, input_multiple(model), out)
+    tensor = frame_to_input(image, model.preprocess, input_multiple(model), out, "RGB")
     return tensor, decoded - start, time.perf_counter() - decoded
 
 
