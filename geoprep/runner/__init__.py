@@ -8,10 +8,10 @@ shard) and one pure, picklable task function ``fn(payload, policy) -> dict`` (JS
 value) that writes its outputs atomically; :func:`run_tasks` does the rest.
 """
 
-from geoprep.runner.execute import Backend, run_tasks
+from geoprep.runner.execute import Backend, run_tasks, usable_cores
 from geoprep.runner.records import TaskRecords
 from geoprep.runner.task import Task, TaskResult, chunked
 from geoprep.runner.temp import remove_temp_files
 
 __all__ = ["Backend", "Task", "TaskRecords", "TaskResult", "chunked", "remove_temp_files",
-           "run_tasks"]
+           "run_tasks", "usable_cores"]

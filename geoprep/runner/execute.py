@@ -18,17 +18,25 @@ from geoprep.runner.task import Task, TaskFn, TaskResult, run_one
 RESUME_HINT = "; outputs finished so far are kept and a re-run resumes after them"
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 @dataclass(frozen=True)
 class Backend:
     """Where tasks run: ``scheduler`` (a Dask address, ``tcp://host:8786``) if given, else
-    ``workers`` local processes (0 = one per CPU core; 1 = inline, in this process)."""
+    ``workers`` local processes (0 = one per usable CPU core; 1 = inline, in this
+    process)."""
 
     workers: int = 0
     scheduler: str | None = None
 
     @property
     def processes(self) -> int:
-        return self.workers or os.cpu_count() or 1
+        return self.workers or usable_cores()
 
 
 def run_tasks(fn: TaskFn, tasks: list[Task], on_error: OnError, backend: Backend = Backend(),

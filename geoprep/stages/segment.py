@@ -7,8 +7,9 @@ are chunks of frames of one drive and camera (inline, process pool or Dask); eac
 process opens the model once (:mod:`geoprep.segment.sessions`). Within a task, images
 are decoded into the batches' input buffers and masks encoded and written in
 lower-priority threads: beside ``session.run``, or between runs where the model's
-threads fill every core (:func:`process`, :func:`overlaps_io`). Finished masks are kept on re-run unless ``--force``; the report
-covers every frame of the plan, those of earlier, interrupted runs included.
+threads fill every core (:func:`process`, :func:`overlaps_io`). Finished masks are kept
+on re-run unless ``--force``; the report covers every frame of the plan, those of
+earlier, interrupted runs included.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ from geoprep.segment.categories import VOID, CategoryMap
 from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_classes,
                                        predict_coarse)
 from geoprep.segment.model import SegModel
-from geoprep.runner import Backend, Task, TaskRecords, TaskResult, remove_temp_files, run_tasks
+from geoprep.runner import (Backend, Task, TaskRecords, TaskResult, remove_temp_files,
+                            run_tasks, usable_cores)
 from geoprep.segment.preprocess import frame_to_input, padded_size
 from geoprep.segment.sessions import ModelSpec, cached_model
 from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_options_path,
@@ -259,9 +261,7 @@ def overlaps_io(mode: IoOverlap, model: SegModel, threads: int) -> bool:
     (``benchmarks/bench_segment.py --io-overlap-arm``)."""
     if mode != "auto":
         return mode == "on"
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
-        else os.cpu_count() or 1
-    return model.providers[0] != "CPUExecutionProvider" or 0 < threads < cores
+    return model.providers[0] != "CPUExecutionProvider" or 0 < threads < usable_cores()
 
 
 def _lower_priority() -> None:
@@ -275,15 +275,16 @@ def _lower_priority() -> None:
 
 class _Inputs:
     """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
-    place, one per batch in flight (``count``: those decoded ahead and the running one).
+    place, one per batch in flight (``in_flight``: those decoded ahead and the running
+    one).
     A buffer is refilled once its batch's run has returned: what the run returns never
     aliases its input (class ids are copied out of the binding, logits concatenated)."""
 
-    def __init__(self, items: list[Item], batch: int, multiple: int, count: int):
+    def __init__(self, items: list[Item], batch: int, multiple: int, in_flight: int):
         sizes = {padded_size((i.size[1], i.size[0]), multiple) for i in items}
         shape = (min(batch, len(items)), 3, *next(iter(sizes))) if len(sizes) == 1 else None
         self.buffers = None if shape is None else [np.empty(shape, np.float32)
-                                                   for _ in range(count)]
+                                                   for _ in range(in_flight)]
 
     def batch(self, index: int, count: int) -> np.ndarray | None:
         """Batch ``index``'s buffer for its ``count`` frames (None: frames of several sizes)."""
@@ -291,7 +292,7 @@ class _Inputs:
 
 
 def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy,
-            overlap: bool = True) -> Tally:
+            overlap: bool) -> Tally:
     """Decode + preprocess into the batches' buffers (threads; one not started when its
     batch is due runs on this thread) -> run (this thread) -> argmax + encode + write
     (threads of their own, so that a slow write never holds up decoding). ``overlap``:
