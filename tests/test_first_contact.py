@@ -113,12 +113,39 @@ def test_evaluate_takes_test_else_val_else_lists_the_splits(tmp_path, built):
     assert default_split(again / "shards") == "test"
     run_build_shards(raw, again, ShardOptions(resize=(128, 64), workers=1, val_fraction=0.0),
                      progress=False)  # the same workdir rebuilt with a train split alone
+    assert default_split(again / "shards") == "train"  # with a warning (next test)
+    mine = tmp_path / "mine.txt"
+    mine.write_text(f"2011_01_01/{DRIVE} 0000000003 l\n")
+    run_build_shards(raw, again, ShardOptions(splits=(f"mine={mine}",), resize=(128, 64),
+                                              workers=1), progress=False)
     checkpoint = tmp_path / "any.pt"
     checkpoint.write_bytes(b"")
     result = invoke("evaluate", checkpoint, again / "shards")
     assert result.exit_code == 1
-    assert "no test or val split to evaluate; the manifest has train: pass --split NAME" in result.output
+    assert ("no test, val or train split to evaluate; the manifest has mine: pass --split NAME"
+            in result.output)
     assert len(result.output.strip().splitlines()) == 1
+
+
+def test_a_drive_of_one_validation_block_trains_and_evaluates_on_train(tmp_path, monkeypatch):
+    """Six frames (the real KITTI sample's length) are one validation block: build-shards'
+    default fraction keeps it for train, and evaluate falls back on train, saying so."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("GEOPREP_WORKDIR", raising=False)
+    ok("synth", "raw", "--frames", 6, "--size", "160x64", "-q")
+    ok("gravity", "raw", "-q")
+    ok("segment", "--model", "demo", "-q")
+    ok("build-shards", "-q")
+    work = tmp_path / "geoprep-work"
+    manifest = json.loads((work / "shards" / "manifest.json").read_text())
+    assert set(manifest["splits"]) == {"train"}
+    ok("train", "--height", 64, "--width", 128, "--batch-size", 4, "--min-region-pixels", 32,
+       "--epochs", 1, "-q")
+    output = ok("evaluate", "stereo-sigl-seed0", "--pictures", 0, "-q")
+    assert "warning: the shards have no test or val split: evaluating on train" in output
+    report = json.loads((work / "runs" / "stereo-sigl-seed0" / "eval.json").read_text())
+    assert report["split"] == "train"
+    assert report["caps"]["80"]["images"] == manifest["splits"]["train"]["samples"]
 
 
 def test_keep_checkpoints_keeps_the_newest_epochs(tmp_path, built):

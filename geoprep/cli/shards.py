@@ -75,7 +75,9 @@ def build_shards(
     val_fraction: Annotated[float, typer.Option(
         min=0.0, max=0.99, help="Without train/val split files: the fraction of frames put "
                                 "in val, chosen per block of 10 consecutive frames by a "
-                                "hash of (drive, block), so the same on every machine.")] = 0.1,
+                                "hash of (drive, block), so the same on every machine. "
+                                "Train and val each keep at least one block where there are "
+                                "two; a single block (a drive under 10 frames) is train.")] = 0.1,
     workers: Annotated[int, typer.Option(
         min=0, help="Processes writing shards in parallel (one shard each at a time); 0 = "
                     "one per CPU core.")] = 0,

@@ -235,7 +235,8 @@ def evaluate(
         show_default=False)] = None,
     shards: ShardsArg = None,
     split: Annotated[str | None, typer.Option(
-        help="Manifest split to evaluate. Default: test if the shards have one, else val.",
+        help="Manifest split to evaluate. Default: test if the shards have one, else val, else train "
+             "(with a warning that the scores are not held out).",
         show_default=False)] = None,
     cap: Annotated[list[float] | None, typer.Option(
         help="Depth cap (m), repeatable: --cap 80 --cap 50. Default 80.", show_default=False)] = None,

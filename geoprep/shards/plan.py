@@ -121,17 +121,23 @@ def fraction_splits(samples: Sequence[Sample], val_fraction: float,
     """``train`` and ``val`` from all samples: blocks of :data:`VAL_BLOCK` consecutive
     frames of a drive go to val when the hash of (drive, block) is below the fraction.
 
-    Samples of ``exclude_drives`` (the test drives) are left out of both. A positive
-    fraction that draws no block from two or more gives val the block of lowest hash, so a
-    small build still has a val split to validate and evaluate on.
+    Samples of ``exclude_drives`` (the test drives) are left out of both. A small build
+    keeps both splits where it can: a positive fraction that draws no block from two or
+    more gives val the block of lowest hash, and one that draws every block gives train
+    back the block of highest hash. A single block is always train (a drive shorter than
+    :data:`VAL_BLOCK` frames trains; ``evaluate`` then falls back on train).
     """
     if not 0.0 <= val_fraction < 1.0:
         raise GeoprepError(f"--val-fraction must be in [0, 1), got {val_fraction}")
     kept = [s for s in sorted(samples) if s.drive not in exclude_drives]
     rank = {b: _unit_hash(b) for b in {f"{s.drive}/{s.frame // VAL_BLOCK}" for s in kept}}
     val_blocks = {b for b, h in rank.items() if h < val_fraction}
-    if val_fraction > 0 and not val_blocks and len(rank) > 1:
+    if len(rank) < 2:
+        val_blocks = set()
+    elif val_fraction > 0 and not val_blocks:
         val_blocks = {min(rank, key=rank.__getitem__)}
+    elif val_blocks == set(rank):
+        val_blocks.discard(max(rank, key=rank.__getitem__))
     out: dict[str, list[Sample]] = {"train": [], "val": []}
     for s in kept:
         out["val" if f"{s.drive}/{s.frame // VAL_BLOCK}" in val_blocks else "train"].append(s)

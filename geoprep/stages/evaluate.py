@@ -20,6 +20,7 @@ from geoprep.evaluate.protocol import EvalOptions, EvalResult, aggregate
 from geoprep.evaluate.table import format_table
 from geoprep.io.atomic import atomic_write_text
 from geoprep.io.preview import write_png
+from geoprep.log import logger
 from geoprep.segment.categories import category_map
 from geoprep.shards.source import filesystem, read_manifest_at, shards_category_map
 from geoprep.train.checkpoint import CHECKPOINT_DIR, last_checkpoint, load_checkpoint, load_weights
@@ -60,17 +61,23 @@ def load_model(checkpoint: Path, device: torch.device) -> tuple[DepthNet, TrainC
 
 def default_split(shards: Path) -> str:
     """The split ``geoprep evaluate`` takes without ``--split``: test if the manifest has
-    one, else val.
+    one, else val, else train with a warning that the scores are not held out (a drive
+    too short for a validation block builds train alone).
 
     Raises:
-        GeoprepError: neither (lists the manifest's splits).
+        GeoprepError: none of the three (lists the manifest's splits).
     """
     fs, root, name = filesystem(shards)
     splits = read_manifest_at(fs, root, name)["splits"]
     for split in ("test", "val"):
         if split in splits:
             return split
-    raise GeoprepError(f"no test or val split to evaluate; the manifest has "
+    if "train" in splits:
+        logger.warning("the shards have no test or val split: evaluating on train, so the "
+                       "scores are not held out (build with --splits or more frames for a val "
+                       "split; --split NAME picks another)")
+        return "train"
+    raise GeoprepError(f"no test, val or train split to evaluate; the manifest has "
                        f"{', '.join(sorted(splits)) or 'none'}: pass --split NAME", shards)
 
 
