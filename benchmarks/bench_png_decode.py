@@ -1,12 +1,14 @@
-"""Camera-image PNG decode: imagecodecs (what ``read_camera_image`` uses) against OpenCV.
+"""Camera-image PNG decode: geoprep's (``geoprep.io.png_decode.decode_png``, what
+``read_camera_image`` uses) against libpng (``imagecodecs.png_decode``) and OpenCV.
 
-Decodes 1242x375 synthetic frames (``geoprep synth``, mostly Paeth-filtered rows) and,
-where ``../shared`` (or ``$GEOPREP_SHARED``) holds it, the real KITTI sample's image_02
-and image_03 frames (Sub-filtered rows), from bytes in memory, alternating the two
-decoders over ``--rounds`` rounds. Prints each decoder's CPU ms a frame on one thread
-(median over the rounds), the ratio, and the wall time of two threads decoding at once
-against one thread doing the same work (below 1: the decoder releases the GIL, so the
-I/O threads of ``geoprep segment`` decode in parallel). The pixels are checked equal.
+Decodes 1242x375 synthetic frames (``geoprep synth``: Sub-filtered rows, as KITTI's),
+the same frames re-encoded with Paeth rows (a PNG off the fast path: what it costs
+there) and, where ``../shared`` (or ``$GEOPREP_SHARED``) holds it, the real KITTI
+sample's image_02 and image_03 frames, from bytes in memory, alternating the decoders
+over ``--rounds`` rounds. Prints each decoder's CPU ms a frame on one thread (median
+over the rounds), the ratios, and the wall time of two threads decoding at once against
+one thread doing the same work (below 1: the decoder releases the GIL, so the I/O
+threads of ``geoprep segment`` decode in parallel). The pixels are checked equal.
 Usage:
   python benchmarks/bench_png_decode.py [--frames 16] [--rounds 5]
 """
@@ -25,7 +27,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from imagecodecs import png_decode
+from imagecodecs import PNG, png_decode, png_encode
+
+from geoprep.io.png_decode import decode_png
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -74,15 +78,19 @@ def main() -> None:
     try:
         synth = run_synth(work / "raw", frames=args.frames, size=(1242, 375), seed=11,
                           progress=False)
-        sets = {"synthetic": sorted((synth.drive_dir / "image_02/data").glob("*.png"))}
+        synthetic = [p.read_bytes() for p in
+                     sorted((synth.drive_dir / "image_02/data").glob("*.png"))]
+        sets = {"synthetic": synthetic,
+                "synthetic, Paeth rows": [png_encode(png_decode(d), level=1,
+                                                     filter=PNG.FILTER.PAETH) for d in synthetic]}
         shared = Path(os.environ.get("GEOPREP_SHARED", REPO.parent / "shared"))
         kitti = sorted(shared.glob("kitti_sample/*/*_sync/image_0[23]/data/*.png"))
         if kitti:
-            sets["KITTI sample"] = kitti
-        decoders = {"OpenCV": opencv, "imagecodecs": png_decode}
-        for name, paths in sets.items():
-            frames = [p.read_bytes() for p in paths]
+            sets["KITTI sample"] = [p.read_bytes() for p in kitti]
+        decoders = {"OpenCV": opencv, "libpng": png_decode, "geoprep": decode_png}
+        for name, frames in sets.items():
             for data in frames:
+                assert np.array_equal(decode_png(data), opencv(data)), "pixels differ"
                 assert np.array_equal(png_decode(data), opencv(data)), "pixels differ"
             times: dict[str, list[float]] = {}
             for round_ in range(args.rounds):
@@ -92,7 +100,8 @@ def main() -> None:
             print(f"{name}: {len(frames)} frames, {np.mean([len(f) for f in frames]) / 1e3:.0f}"
                   f" kB each, CPU ms a frame (median of {args.rounds}): " + ", ".join(
                       f"{d} {m:.2f}" for d, m in medians.items())
-                  + f"; imagecodecs / OpenCV {medians['imagecodecs'] / medians['OpenCV']:.2f}")
+                  + f"; geoprep / libpng {medians['geoprep'] / medians['libpng']:.2f}, "
+                  f"geoprep / OpenCV {medians['geoprep'] / medians['OpenCV']:.2f}")
             print("  two threads at once / one thread, wall: " + ", ".join(
                 f"{d} {two_thread_ratio(f, frames):.2f}" for d, f in decoders.items()))
     finally:

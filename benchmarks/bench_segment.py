@@ -18,13 +18,17 @@ appended upsampling + argmax; onnxruntime runs the whole graph even when asked f
 logits only), the baseline this benchmark used before 2026-12-17. ``--io-overlap-arm``
 adds ``geoprep segment`` with the other I/O schedule than the one ``--io-overlap auto``
 picks here (decoding and writing beside ``session.run``, or between runs).
+``--images kitti`` puts the real KITTI sample's image_02 and image_03 frames (from
+``../shared`` or ``$GEOPREP_SHARED``, cycled) in place of the synthetic drive's: KITTI's
+own PNG encoding (Sub-filtered rows, ~890 kB a frame, decoded by geoprep's fast path),
+where ``geoprep synth`` writes OpenCV's (mostly Paeth rows, ~400 kB, decoded by libpng).
 Prints frames/s of each arm (best and median over the rounds) and its CPU seconds a
 frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine,
 <= 5% for PSPNet-50), the median of the per-round overheads (the figure to quote), the
 CPU overhead, and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
-      [--io-overlap-arm]
+      [--io-overlap-arm] [--images synthetic|kitti]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
 PSPNet-50 (random weights: the overhead does not depend on them):
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
@@ -76,6 +80,17 @@ def bare_session(path: Path, threads: int, geoprep_options: bool = True):
     return ort.InferenceSession(str(path), options, providers=default_providers())
 
 
+def kitti_frames(drive_dir: Path, size: tuple[int, int]) -> None:
+    """Overwrite the synthetic drive's image_02 frames with the real KITTI sample's
+    image_02 and image_03 frames, cycled (exits where the sample is absent)."""
+    shared = Path(os.environ.get("GEOPREP_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+    kitti = sorted(shared.glob("kitti_sample/*/*_sync/image_0[23]/data/*.png"))
+    if not kitti or size != (1242, 375):
+        raise SystemExit(f"--images kitti needs {shared}/kitti_sample and --size 1242x375")
+    for i, path in enumerate(sorted((drive_dir / "image_02/data").glob("*.png"))):
+        path.write_bytes(kitti[i % len(kitti)].read_bytes())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default=None, help="an ONNX file or `demo` (the bundled one)")
@@ -89,6 +104,8 @@ def main() -> None:
                         help="also time the bare loop on geoprep's session (appended nodes)")
     parser.add_argument("--io-overlap-arm", action="store_true",
                         help="also time geoprep with the I/O schedule auto does not pick")
+    parser.add_argument("--images", choices=("synthetic", "kitti"), default="synthetic",
+                        help="the synthetic drive's frames, or the real KITTI sample's")
     args = parser.parse_args()
 
     from geoprep.models import model_path
@@ -104,6 +121,8 @@ def main() -> None:
         width, height = (int(v) for v in args.size.split("x"))
         synth = run_synth(work / "raw", frames=args.frames, size=(width, height), seed=11,
                           progress=False)
+        if args.images == "kitti":
+            kitti_frames(synth.drive_dir, (width, height))
         options = SegmentOptions(model=args.model, batch=args.batch, threads=args.threads,
                                  io_binding=args.io_binding, force=True)
         model = cached_model(options.spec)  # the session run_segment uses
@@ -150,7 +169,7 @@ def main() -> None:
         n = len(images)
         print(f"model {args.model.name} ({model.providers[0]}, I/O binding "
               f"{'on: ' + model.binder.device if model.binder else 'off'}; I/O "
-              f"{'beside' if auto_overlaps else 'between'} the runs), {n} frames "
+              f"{'beside' if auto_overlaps else 'between'} the runs), {n} {args.images} frames "
               f"{width}x{height}, batch {args.batch}, {args.rounds} rounds, load "
               f"{os.getloadavg()[0]:.2f}")
         baseline = []  # per round: the faster bare loop

@@ -1,4 +1,4 @@
-"""Camera images (geoprep/kitti/images.py): decoded by imagecodecs to exactly OpenCV's
+"""Camera images (geoprep/kitti/images.py): decoded (geoprep.io.png_decode) to exactly OpenCV's
 pixels (RGB, the PNG's order), checked before decoding, and a PNG whose chunks are whole
 but whose image data does not inflate is one error naming the file."""
 

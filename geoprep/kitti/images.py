@@ -6,10 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from imagecodecs import PngError, png_decode
-
 from geoprep.errors import GeoprepError
 from geoprep.io.png_check import PngInfo, check_png
+from geoprep.io.png_decode import PngDataError, decode_png
 from geoprep.kitti.calib import CAM_TO_CAM, Calibration
 from geoprep.kitti.discovery import DriveRef
 
@@ -24,9 +23,9 @@ def _size_problem(info: PngInfo, size: tuple[int, int], camera: int) -> str | No
 
 def read_camera_image(path: str | Path, size: tuple[int, int], camera: int) -> np.ndarray:
     """(H, W, 3) uint8 RGB (the PNG's own order) of one camera image, checked before
-    decoding. Decoded by ``imagecodecs`` (libpng over zlib-ng, the GIL released): the
-    same pixels as OpenCV's decoder in 0.7 (synthetic frames) to 0.9 (KITTI's) of its CPU
-    (``benchmarks/bench_png_decode.py``).
+    decoding, decoded by :func:`geoprep.io.png_decode.decode_png` (KITTI's Sub-filtered
+    rows by libdeflate and a prefix sum, others by libpng; the GIL released): the same
+    pixels as OpenCV's decoder (``benchmarks/bench_png_decode.py``).
 
     Raises:
         GeoprepError: naming the file: missing, corrupt PNG, or not 8-bit RGB of ``size``
@@ -42,8 +41,8 @@ def read_camera_image(path: str | Path, size: tuple[int, int], camera: int) -> n
     if problem:
         raise GeoprepError(problem, path)
     try:
-        return png_decode(data)
-    except PngError:
+        return decode_png(data)
+    except PngDataError:
         raise GeoprepError("image does not decode (corrupt PNG data)", path) from None
 
 
