@@ -17,16 +17,18 @@ import numpy as np
 
 from geoprep.errors import GeoprepError
 from geoprep.io.png_check import check_png, read_png_checked
+from geoprep.io.png_decode import PngDataError, decode_png
 from geoprep.shards.schema import Codec
 
 JPEG_QUALITY = 95
 
 
-def _decode_png(data: bytes, path: str | Path, flags: int) -> np.ndarray:
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    if image is None:
-        raise GeoprepError("PNG not decodable", path)
-    return image
+def _decode_png(data: bytes, path: str | Path) -> np.ndarray:
+    """(H, W, 3) RGB or (H, W) pixels of checked PNG bytes (:func:`decode_png`)."""
+    try:
+        return decode_png(data)
+    except PngDataError:
+        raise GeoprepError("PNG not decodable (corrupt image data)", path) from None
 
 
 def _encode(image: np.ndarray, codec: Codec) -> bytes:
@@ -67,10 +69,10 @@ def stored_image(path: str | Path, native_size: tuple[int, int],
     data = read_png_checked(path, native_size, 3, "image")
     if resize is None:
         return data
-    image = resize_image(_decode_png(data, path, cv2.IMREAD_COLOR), resize)
+    image = resize_image(_decode_png(data, path), resize)
     if codec == "raw":
-        return np.ascontiguousarray(image[..., ::-1]).tobytes()
-    return _encode(image, codec)
+        return image.tobytes()
+    return _encode(np.ascontiguousarray(image[..., ::-1]), codec)
 
 
 def stored_mask(path: str | Path, image_size: tuple[int, int], resize: tuple[int, int] | None
@@ -85,8 +87,7 @@ def stored_mask(path: str | Path, image_size: tuple[int, int], resize: tuple[int
     data = read_png_checked(path, image_size, 1, "mask")
     if resize is None:
         return data
-    mask = _decode_png(data, path, cv2.IMREAD_UNCHANGED)
-    return _encode(resize_mask(mask, resize), "png")
+    return _encode(resize_mask(_decode_png(data, path), resize), "png")
 
 
 def _bytes(data: bytes | np.ndarray) -> bytes:
@@ -97,8 +98,9 @@ def _bytes(data: bytes | np.ndarray) -> bytes:
 def decode_image(data: bytes | np.ndarray, codec: Codec, size: tuple[int, int],
                  where: str | Path = "", resize_to: tuple[int, int] | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB from stored image bytes; ``size`` is the record's (W, H); with
-    ``resize_to`` (W', H'), resized to it by :func:`resize_image` (before the BGR -> RGB
-    view, which would cost a copy).
+    ``resize_to`` (W', H'), resized to it by :func:`resize_image`. PNGs are decoded by
+    :func:`~geoprep.io.png_decode.decode_png` (RGB), JPEGs by OpenCV (BGR, resized before
+    the RGB view, which would cost a copy).
 
     Raises:
         GeoprepError: undecodable bytes (a PNG's structure and CRCs are checked first, so
@@ -112,23 +114,28 @@ def decode_image(data: bytes | np.ndarray, codec: Codec, size: tuple[int, int],
         rgb = np.frombuffer(data, np.uint8).reshape(height, width, 3)
         return rgb if resize_to is None else resize_image(rgb, resize_to)
     if codec == "png":
-        check_png(_bytes(data), where)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise GeoprepError(f"{codec} image not decodable", where)
-    if image.shape[:2] != (height, width):
-        raise GeoprepError(f"image decodes to {image.shape[1]}x{image.shape[0]}, record says "
-                           f"{width}x{height}", where)
-    return (image if resize_to is None else resize_image(image, resize_to))[..., ::-1]
+        data = _bytes(data)
+        check_png(data, where)
+        image = _decode_png(data, where)
+    else:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise GeoprepError(f"{codec} image not decodable", where)
+    if image.shape != (height, width, 3) or image.dtype != np.uint8:
+        raise GeoprepError(f"image decodes to {image.shape[1]}x{image.shape[0]} "
+                           f"{image.dtype}, record says {width}x{height} uint8 RGB", where)
+    image = image if resize_to is None else resize_image(image, resize_to)
+    return image if codec == "png" else image[..., ::-1]
 
 
 def decode_mask(data: bytes | np.ndarray, size: tuple[int, int], where: str | Path = ""
                 ) -> np.ndarray:
     """(H, W) uint8 category ids from stored mask PNG bytes of ``size`` (W, H) (structure
     and CRCs checked first)."""
-    check_png(_bytes(data), where)
-    mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if mask is None or mask.ndim != 2 or mask.shape != (size[1], size[0]):
+    data = _bytes(data)
+    check_png(data, where)
+    mask = _decode_png(data, where)
+    if mask.ndim != 2 or mask.dtype != np.uint8 or mask.shape != (size[1], size[0]):
         raise GeoprepError(f"mask not decodable as {size[0]}x{size[1]} single-channel PNG",
                            where)
     return mask
