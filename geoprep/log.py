@@ -25,8 +25,9 @@ class _StderrHandler(logging.StreamHandler):
 
 
 def setup_logging(verbose: int = 0) -> None:
-    """Level WARNING, INFO at ``verbose`` 1, DEBUG at 2+; Python warnings logged too.
-    Idempotent: one handler however often it is called."""
+    """Level WARNING, INFO at ``verbose`` 1, DEBUG at 2+; Python warnings logged too, and
+    imagecodecs' (libpng's) warnings at ``verbose`` 1+. Idempotent: one handler however
+    often it is called."""
     level = logging.WARNING - 10 * min(verbose, 2)
     for name in ("geoprep", "py.warnings"):
         log = logging.getLogger(name)
@@ -37,6 +38,12 @@ def setup_logging(verbose: int = 0) -> None:
             handler.addFilter(_lower_level)
             log.addHandler(handler)
     logging.captureWarnings(True)
+    # libpng's warnings on files it decodes anyway (e.g. surplus image data) name no file:
+    # shown at -v only, in geoprep's format
+    codecs = logging.getLogger("imagecodecs")
+    codecs.setLevel(logging.WARNING if verbose else logging.ERROR)
+    if not any(isinstance(h, _StderrHandler) for h in codecs.handlers):
+        codecs.addHandler(next(h for h in logger.handlers if isinstance(h, _StderrHandler)))
 
 
 def _lower_level(record: logging.LogRecord) -> bool:

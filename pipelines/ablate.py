@@ -23,16 +23,22 @@ paired difference to ``none`` (same seed: same initialisation and data order) wi
 runs stopped part-way resume (runs are independent jobs; ``--jobs`` runs them in parallel processes). Writes
 ``OUT/ablation.md`` and ``OUT/ablation.json``.
 
+``--curve VARIANT`` instead trains one run of VARIANT (seed: the first of ``--seeds``),
+keeping every epoch checkpoint, in ``OUT/curves/``, and scores each on the held-out
+drives: the learning curve of ablation_results.md ("Why the baseline stalled", item 1),
+written to ``OUT/curve-<variant>-<steps>steps.md``.
+
 Usage (the defaults are the budget of pipelines/ablation_results.md):
   python pipelines/ablate.py OUT [--drives 24] [--test-drives 4] [--frames 10]
       [--size 416x128] [--resize 256x64] [--steps 800] [--lr 1e-3] [--lr-schedule step]
       [--flip/--no-flip] [--seeds 0,1,2] [--singles vehicle,construction,flat,nature,object,sky]
-      [--jobs 2] [--no-train]
+      [--jobs 2] [--no-train] [--curve none]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -206,6 +212,29 @@ def run_jobs(jobs: list[tuple[str, int, argparse.Namespace]], workers: int, done
     return out
 
 
+def curve(args: argparse.Namespace, name: str, seed: int) -> str:
+    """Held-out AbsRel (dense truth, as the ablation scores) at every epoch end of one run
+    of ``name``, trained as the ablation trains it but keeping every epoch checkpoint, in
+    ``OUT/curves/`` (resumed where stopped); returns the markdown table."""
+    shards = args.out / "work" / "shards"
+    run = args.out / "curves" / f"{name.replace(':', '-')}-seed{seed}-{args.steps}steps"
+    last = run / "checkpoints" / "last.pt"
+    done = load_checkpoint(last)["step"] if last.is_file() else None
+    if done is None or done < args.steps:
+        config = dataclasses.replace(variant_config(name, args, seed), keep_checkpoints=10**6)
+        run_train(shards, config, run, resume=done is not None, progress=False)
+    points: dict[int, float] = {}
+    for path in sorted((run / "checkpoints").glob("epoch_*.pt")) + [last]:
+        step = int(load_checkpoint(path)["step"])
+        if step not in points:
+            points[step] = dense_truth_result(path, shards, args.out / "raw" / "truth").metrics["abs_rel"]
+            print(f"{name} seed {seed}, step {step}: abs_rel {points[step]:.4f}", flush=True)
+    steps = sorted(points)
+    return "\n".join([f"| step | {' | '.join(str(s) for s in steps)} |",
+                      f"| --- | {' | '.join('---' for _ in steps)} |",
+                      f"| held-out AbsRel | {' | '.join(f'{points[s]:.3f}' for s in steps)} |"])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path)
@@ -232,6 +261,9 @@ def main() -> None:
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=True,
                         help="--no-train: summarise the runs already trained to --steps only")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--curve", default=None, metavar="VARIANT",
+                        help="instead of the ablation: the held-out AbsRel at each epoch end of "
+                             "one run of VARIANT (e.g. none; seed: the first of --seeds)")
     args = parser.parse_args()
     args.out = args.out.resolve()
     args.recorded = recorded(args.out)
@@ -242,6 +274,13 @@ def main() -> None:
         resize = tuple(int(v) for v in args.resize.split("x"))
         build(args.out, args.drives, args.test_drives, args.frames, size, resize)
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.curve:
+        torch.set_num_threads(args.threads)
+        text = curve(args, args.curve, seeds[0])
+        atomic_write_text(args.out / f"curve-{args.curve.replace(':', '-')}-{args.steps}steps.md",
+                          text + "\n")
+        print(text)
+        return
     variants = ["none", "category", "window"]
     records: list[dict] = []
     run_jobs([(v, s, args) for s in seeds for v in variants], args.jobs, records)

@@ -85,7 +85,7 @@ def test_a_file_whose_later_rows_need_libpng_decodes_right():
     assert np.array_equal(decode_png(mixed), image) and np.array_equal(decode_png(png), image)
 
 
-@pytest.mark.parametrize("fault", ["zeroed", "short", "long"])
+@pytest.mark.parametrize("fault", ["zeroed", "short"])
 def test_image_data_that_does_not_inflate_to_the_image_is_an_error(fault):
     image = make((10, 8, 3, 5))
     png = bytearray(encode(image, [1] * 10, idat_size=10 ** 6))
@@ -94,13 +94,64 @@ def test_image_data_that_does_not_inflate_to_the_image_is_an_error(fault):
         png[start + 20:start + 40] = bytes(20)
         body = bytes(png[start - 4:-16])
         png[-16:-12] = struct.pack(">I", zlib.crc32(body))
-    else:
-        rows = 9 if fault == "short" else 11
-        other = encode(make((rows, 8, 3, 5)), [1] * rows, idat_size=10 ** 6)
-        header = encode(image, [1] * 10)[:33]  # the 10-row header over 9 or 11 rows' data
-        png = bytearray(header + other[33:])
+    else:  # the 10-row header over 9 rows' data
+        png = bytearray(encode(image, [1] * 10)[:33] + encode(make((9, 8, 3, 5)), [1] * 9)[33:])
     with pytest.raises(PngDataError):
         decode_png(bytes(png))
+
+
+def libpngs_verdict(png: bytes):
+    try:
+        return imagecodecs.png_decode(png)
+    except Exception:  # noqa: BLE001 - any refusal
+        return None
+
+
+def head(width: int, height: int, colour: int = 2, method: int = 0, filtering: int = 0,
+         length: int = 13) -> bytes:
+    return chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, colour, method, filtering, 0)
+                 + bytes(length - 13))
+
+
+def test_files_libpng_judges_get_its_verdict_and_a_refusal_is_png_data_error():
+    """Where libpng decodes a file the fast path could misjudge (surplus rows, chunks it
+    does not know, odd headers), the pixels are libpng's; where libpng refuses, however
+    its error surfaces, the refusal is PngDataError."""
+    image = make((6, 5, 3, 3))
+    good = encode(image, [1] * 6)
+    signature, ihdr, rest = good[:8], good[8:33], good[33:]
+    idat = rest[:-12]
+    seven = make((7, 5, 3, 4))
+    surplus = encode(seven, [1] * 7)[33:]  # a seventh row past the header's six
+    cases = {
+        "surplus rows": signature + ihdr + surplus,
+        "no image data": signature + ihdr + chunk(b"IEND", b""),
+        "unknown critical chunk": signature + ihdr + chunk(b"ZZZZ", b"x") + rest,
+        "second IHDR": signature + ihdr + ihdr + rest,
+        "IHDR of 14 bytes": signature + head(5, 6, length=14) + rest,
+        "compression method 1": signature + head(5, 6, method=1) + rest,
+        "filter method 1": signature + head(5, 6, filtering=1) + rest,
+        "IDAT split by tEXt": signature + ihdr + idat[:20] + chunk(b"tEXt", b"a\0b") + idat[20:]
+        if len(idat) > 20 else good,
+        "zero height": signature + head(5, 0) + rest,
+    }
+    for name, png in cases.items():
+        expected = libpngs_verdict(png)
+        if expected is None:
+            with pytest.raises(PngDataError):
+                decode_png(png)
+        else:
+            assert np.array_equal(decode_png(png), expected), name
+    assert np.array_equal(decode_png(cases["surplus rows"]), seven[:6])  # libpng keeps 6 rows
+
+
+def test_not_a_png_and_a_huge_header_are_refused_at_once():
+    for data in (b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff\xe0" + bytes(40)):
+        with pytest.raises(PngDataError, match="not a PNG"):
+            decode_png(data)
+    huge = b"\x89PNG\r\n\x1a\n" + head(100_000, 100_000) + chunk(b"IEND", b"")
+    with pytest.raises(PngDataError, match="too large"):
+        decode_png(huge)
 
 
 def test_kitti_frames_take_the_fast_path_to_libpngs_pixels(real_drive, monkeypatch):

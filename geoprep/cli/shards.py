@@ -77,7 +77,8 @@ def build_shards(
                                 "in val, chosen per block of 10 consecutive frames by a "
                                 "hash of (drive, block), so the same on every machine. "
                                 "Train and val each keep at least one block where there are "
-                                "two; a single block (a drive under 10 frames) is train.")] = 0.1,
+                                "two; a single block (e.g. the 6 frames of the KITTI sample) "
+                                "is train.")] = 0.1,
     workers: Annotated[int, typer.Option(
         min=0, help="Processes writing shards in parallel (one shard each at a time); 0 = "
                     "one per CPU core.")] = 0,

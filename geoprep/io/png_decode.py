@@ -16,7 +16,7 @@ import struct
 import zlib
 
 import numpy as np
-from imagecodecs import DeflateError, PngError, deflate_decode, png_decode
+from imagecodecs import DeflateError, deflate_decode, png_decode
 
 _HEAD = struct.Struct(">I4s").unpack_from  # a chunk's length and type
 _IHDR = struct.Struct(">IIBBBBB").unpack_from  # width, height, depth, colour, -, -, interlace
@@ -30,33 +30,46 @@ libpng, so that it is inflated once."""
 
 
 class PngDataError(ValueError):
-    """The PNG's image data does not inflate, or inflates to the wrong size."""
+    """The PNG does not decode (libpng's verdict, or too large to decode)."""
+
+
+MAX_ROW_BYTES = 1 << 30
+"""Largest inflated image (bytes of rows) decoded: OpenCV's pixel limit, against a
+header that claims a huge image."""
+KNOWN_CHUNKS = frozenset({b"IHDR", b"IDAT", b"IEND"})
+"""The critical chunks of the fast path; any other critical chunk (PLTE, an unknown
+one) and tRNS send the file to libpng, which maps or refuses it."""
 
 
 def decode_png(data: bytes) -> np.ndarray:
-    """The pixels of a structurally valid PNG file (:func:`geoprep.io.png_check.check_png`
-    passed), as ``imagecodecs.png_decode`` gives them.
+    """The pixels of a PNG file as libpng (``imagecodecs.png_decode``) gives them, and
+    its verdict on a file it refuses. Meant for files whose structure and CRCs
+    :func:`geoprep.io.png_check.check_png` has checked.
 
     Shape: returns (H, W, 3) uint8 RGB for an 8-bit RGB file, (H, W) for 8-bit grey;
     other files as ``png_decode`` returns them.
 
     Raises:
-        PngDataError: the image data is corrupt.
+        PngDataError: the file does not decode (corrupt, or over :data:`MAX_ROW_BYTES`).
     """
-    width, height, depth, colour, _, _, interlace = _IHDR(data, 16)
-    channels = FAST_CHANNELS.get(colour)
-    idat = None if channels is None or depth != 8 or interlace else _image_data(data)
-    if idat is None:
-        return _libpng(data)
+    if len(data) < 33 or not data.startswith(b"\x89PNG\r\n\x1a\n") or data[12:16] != b"IHDR":
+        raise PngDataError("not a PNG file")
+    width, height, depth, colour, method, filtering, interlace = _IHDR(data, 16)
+    channels = FAST_CHANNELS.get(colour, 4)
     stride = width * channels + 1
-    if not _sub_or_none(idat, stride, min(height, PROBE_ROWS)):
+    if height * stride > MAX_ROW_BYTES:
+        raise PngDataError(f"image of {width}x{height} too large to decode")
+    fast = (colour in FAST_CHANNELS and depth == 8 and not (method or filtering or interlace)
+            and width and height)
+    idat = _image_data(data) if fast else None
+    if idat is None or not _sub_or_none(idat, stride, min(height, PROBE_ROWS)):
         return _libpng(data)
     try:
         rows = deflate_decode(idat, out=height * stride)
-    except DeflateError as exc:
-        raise PngDataError(str(exc)) from None
+    except DeflateError:  # corrupt, or more data than rows (libpng warns and decodes)
+        return _libpng(data)
     if len(rows) != height * stride:
-        raise PngDataError(f"image data inflates to {len(rows)} bytes, {height * stride} expected")
+        return _libpng(data)
     rows = np.frombuffer(rows, np.uint8).reshape(height, stride)
     filters = rows[:, 0]
     if filters.max(initial=0) > SUB_OR_NONE:  # past the probed rows: inflated twice
@@ -71,19 +84,26 @@ def decode_png(data: bytes) -> np.ndarray:
 
 
 def _image_data(data: bytes) -> bytes | None:
-    """The concatenated IDAT chunks of ``data``, or None if it has a chunk (PLTE, tRNS)
-    that changes how libpng would map the samples."""
+    """The IDAT chunks of ``data`` joined, or None where libpng must judge the file: a
+    critical chunk but IHDR, IDAT and IEND (PLTE, an unknown one), tRNS, a second IHDR,
+    IHDR of another length than 13, IDAT chunks that are not consecutive, or a zlib
+    window under 32 kB (libpng checks the distances against it)."""
     view, size, pos, parts = memoryview(data), len(data), 8, []
+    kinds: list[bytes] = []
     while pos + 8 <= size:
         length, kind = _HEAD(data, pos)
+        if (kind == b"tRNS" or (kind[0] < 97 and kind not in KNOWN_CHUNKS)
+                or (kind == b"IHDR" and (kinds or length != 13))
+                or (kind == b"IDAT" and parts and kinds[-1] != b"IDAT")):
+            return None
         if kind == b"IDAT":
             parts.append(view[pos + 8:pos + 8 + length])
-        elif kind in (b"PLTE", b"tRNS"):
-            return None
-        elif kind == b"IEND":
+        kinds.append(kind)
+        if kind == b"IEND":
             break
         pos += 12 + length
-    return b"".join(parts)
+    idat = b"".join(parts)
+    return idat if idat[:1] and idat[0] >> 4 == 7 and idat[0] & 15 == 8 else None
 
 
 def _sub_or_none(idat: bytes, stride: int, rows: int) -> bool:
@@ -97,7 +117,11 @@ def _sub_or_none(idat: bytes, stride: int, rows: int) -> bool:
 
 
 def _libpng(data: bytes) -> np.ndarray:
+    """``png_decode``, any failure of which (its errors, and the odd exception its error
+    text raises) is :class:`PngDataError`."""
     try:
         return png_decode(data)
-    except PngError as exc:
-        raise PngDataError(str(exc)) from None
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the decoder's verdict, whatever its type
+        raise PngDataError(f"{type(exc).__name__} from libpng") from None

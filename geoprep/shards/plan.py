@@ -124,8 +124,8 @@ def fraction_splits(samples: Sequence[Sample], val_fraction: float,
     Samples of ``exclude_drives`` (the test drives) are left out of both. A small build
     keeps both splits where it can: a positive fraction that draws no block from two or
     more gives val the block of lowest hash, and one that draws every block gives train
-    back the block of highest hash. A single block is always train (a drive shorter than
-    :data:`VAL_BLOCK` frames trains; ``evaluate`` then falls back on train).
+    back the block of highest hash. A single block is always train (``evaluate`` then
+    falls back on train).
     """
     if not 0.0 <= val_fraction < 1.0:
         raise GeoprepError(f"--val-fraction must be in [0, 1), got {val_fraction}")

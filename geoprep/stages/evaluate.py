@@ -74,8 +74,9 @@ def default_split(shards: Path) -> str:
             return split
     if "train" in splits:
         logger.warning("the shards have no test or val split: evaluating on train, so the "
-                       "scores are not held out (build with --splits or more frames for a val "
-                       "split; --split NAME picks another)")
+                       "scores are not held out (for a val split, build with --splits or a "
+                       "--val-fraction above 0 over two or more blocks of 10 frames; --split "
+                       "NAME picks another)")
         return "train"
     raise GeoprepError(f"no test, val or train split to evaluate; the manifest has "
                        f"{', '.join(sorted(splits)) or 'none'}: pass --split NAME", shards)
