@@ -63,3 +63,24 @@ def test_whole_chunks_with_data_that_does_not_inflate_name_the_file(tmp_path):
     with pytest.raises(GeoprepError, match="image does not decode") as caught:
         read_camera_image(path, (40, 30), 2)
     assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_a_png_with_no_image_data_is_one_error_in_the_segment_and_shard_paths(tmp_path):
+    """Whole chunks and CRCs, no IDAT: libpng's refusal (whose error text once escaped as
+    a UnicodeDecodeError) is one error naming the file, where segment and build-shards
+    decode."""
+    from geoprep.shards.codec import decode_image, stored_image
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    data = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 40, 30, 8, 2, 0, 0, 0))
+            + chunk(b"IEND", b""))
+    path = tmp_path / "0000000000.png"
+    path.write_bytes(data)
+    for decode in (lambda: read_camera_image(path, (40, 30), 2),
+                   lambda: stored_image(path, (40, 30), (20, 16), "raw"),
+                   lambda: decode_image(data, "png", (40, 30), path)):
+        with pytest.raises(GeoprepError, match="decod") as caught:
+            decode()
+        assert str(path) in str(caught.value) and "\n" not in str(caught.value)
