@@ -8,7 +8,9 @@ Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth mas
 shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
 steps (stereo + SIGL flat/vehicle/construction, batch ``--batch-size``) from each source
 after ``--warmup`` untimed steps, and ``--steps`` steps from memory with SIGL off.
-Goal: the shard loader reaches >= 90% of the in-memory rate. The native row trains on
+The two arms alternate over ``--rounds`` rounds (shards first in even rounds, memory
+first in odd ones); the ratio is the median of the per-round ratios. Goal: the shard
+loader reaches >= 90% of the in-memory rate. The native row trains on
 shards of the same drive stored at its native size (``--native-size``, KITTI's 1242x375 by
 default), resized to the input in the DataLoader workers; goal: >= 80% of the pre-resized
 shards' rate at 320x96 with ``--workers 2``. Epochs must be long enough
@@ -16,7 +18,7 @@ that the DataLoader's start-up per epoch (worker processes are not persistent, s
 they see each epoch's order) is not what is measured: with --frames 12 (6 batches an
 epoch) it costs ~20%; the default 40 frames give ~19 batches an epoch. Usage:
   python benchmarks/bench_train.py [--frames 40] [--resize 320x96] [--steps 36] [--workers 1]
-      [--native-size 1242x375]
+      [--native-size 1242x375] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import argparse
 import dataclasses
 import itertools
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -137,6 +140,17 @@ def streamed(shards: ShardBatches):
     return itertools.chain.from_iterable(shards.batches(e) for e in itertools.count())
 
 
+def first_batch_s(shards: ShardBatches, epoch: int) -> float:
+    """Seconds from asking for ``epoch``'s batches to the first one (the DataLoader's
+    workers start anew each epoch)."""
+    start = time.perf_counter()
+    batches = shards.batches(epoch)
+    next(batches)
+    elapsed = time.perf_counter() - start
+    batches.close()
+    return elapsed
+
+
 def native_rate(raw: Path, work: Path, config: TrainConfig, args: argparse.Namespace) -> float:
     """Training samples/s from native-size shards of ``work``'s drive (a copy of the
     workdir, built without --resize), resized to the input as the workers decode them."""
@@ -155,6 +169,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=36)
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="rounds of the shards and memory arms, alternating (medians)")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--repeat", type=int, default=10, help="best of N for the SIGL rows")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -173,17 +189,28 @@ def main() -> None:
         epochs = range(total // len(shards) + 1)
         memory = list(itertools.islice(itertools.chain.from_iterable(shards.batches(e) for e in epochs), total))
         config = TrainConfig(height=height, width=width, batch_size=args.batch_size, min_region_pixels=64)
-        rate_shards = timed_steps(config, streamed(shards), args.steps, args.warmup)
-        rate_memory = timed_steps(config, memory, args.steps, args.warmup)
+        rates: dict[str, list[float]] = {"shards": [], "memory": []}
+        for round_ in range(args.rounds):  # alternating, so that neither arm is always first
+            for arm in (("shards", "memory") if round_ % 2 == 0 else ("memory", "shards")):
+                rates[arm].append(timed_steps(config, streamed(shards) if arm == "shards" else memory,
+                                              args.steps, args.warmup))
+        rate_shards, rate_memory = (statistics.median(rates[arm]) for arm in ("shards", "memory"))
+        startup = statistics.median(first_batch_s(shards, epoch) for epoch in range(3))
+        paired = statistics.median(s / m for s, m in zip(rates["shards"], rates["memory"]))
         rate_native = native_rate(raw, work, config, args)
         loss_sigl = loss_ms(config, memory, 5)
         loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
         region_rows = sigl_region_rows(config, memory[0], args.repeat)
     print(f"input {width}x{height}, batch {args.batch_size}, {args.steps} timed steps, "
           f"{args.workers} loader worker(s), torch threads {torch.get_num_threads()}")
-    print(f"from memory:  {rate_memory:7.2f} samples/s")
-    print(f"from shards:  {rate_shards:7.2f} samples/s  ({rate_shards / rate_memory:.0%} of memory; "
-          f"goal >= {GOAL:.0%}: {'PASS' if rate_shards >= GOAL * rate_memory else 'FAIL'})")
+    print(f"from memory:  {rate_memory:7.2f} samples/s (median of {args.rounds} rounds: "
+          f"{', '.join(f'{r:.2f}' for r in rates['memory'])})")
+    print(f"from shards:  {rate_shards:7.2f} samples/s (rounds: {', '.join(f'{r:.2f}' for r in rates['shards'])}); "
+          f"per round {paired:.0%} of memory (median; goal >= {GOAL:.0%}: "
+          f"{'PASS' if paired >= GOAL else 'FAIL'})")
+    epoch_s = len(shards) * args.batch_size / rate_memory
+    print(f"  a new epoch's first batch from shards (loader workers start): {startup:.2f} s, "
+          f"{startup / epoch_s:.0%} of an epoch of {len(shards)} steps at the in-memory rate")
     print(f"from native {native_size[0]}x{native_size[1]} shards, resized in the loader: "
           f"{rate_native:7.2f} samples/s  ({rate_native / rate_shards:.0%} of the pre-resized shards; "
           f"goal >= {NATIVE_GOAL:.0%}: {'PASS' if rate_native >= NATIVE_GOAL * rate_shards else 'FAIL'})")

@@ -1,0 +1,114 @@
+"""The floor of ``geoprep segment``'s overhead on this machine: the CPU time of the work
+it does for each frame besides ``session.run``, one stage at a time on one thread,
+against the model's own time a frame in a bare ``session.run`` loop on the model file
+(as ``bench_segment.py``'s baseline: its own session, geoprep's session options).
+
+The stages are those of ``geoprep/stages/segment.py`` (``load_input``, ``finish``), on a
+1242x375 synthetic frame and, where ``../shared`` (or ``$GEOPREP_SHARED``) holds it, a
+real KITTI frame: the PNG decode (``read_camera_image``), preprocessing
+(``frame_to_input``), class ids from the model's coarse logits
+(``classes_from_logits``), the category map and pixel counts, the mask's PNG encode and
+its atomic write. Between runs that work can use every core while the model waits, so
+with ``C`` cores its wall time is at least (sum of the stages) / C a frame: over the
+bare loop's wall time a frame, the least overhead any schedule of that work can have
+(``bench_segment.py`` measures the overhead itself). Usage:
+  python benchmarks/bench_segment_floor.py [--model demo] [--repeat 30] [--frames 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cpu_ms(work: Callable[[], object], repeat: int) -> float:
+    """Median CPU ms of ``work`` on this thread over ``repeat`` calls (after one)."""
+    work()
+    times = []
+    for _ in range(repeat):
+        start = time.thread_time()
+        work()
+        times.append(time.thread_time() - start)
+    return 1000 * statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="demo")
+    parser.add_argument("--repeat", type=int, default=30)
+    parser.add_argument("--frames", type=int, default=16, help="frames a bare-loop round")
+    args = parser.parse_args()
+    cv2.setNumThreads(1)
+
+    from geoprep.io.atomic import atomic_write_bytes
+    from geoprep.kitti.images import read_camera_image
+    from geoprep.models import model_path
+    from geoprep.runner import usable_cores
+    import onnxruntime as ort
+
+    from geoprep.segment.inference import classes_from_logits, predict_coarse
+    from geoprep.segment.model import default_providers, session_options
+    from geoprep.segment.preprocess import frame_to_input
+    from geoprep.segment.sessions import cached_model
+    from geoprep.stages.segment import SegmentOptions, input_multiple, pixel_counts
+    from geoprep.stages.synth import run_synth
+
+    model = cached_model(SegmentOptions(model=model_path(args.model)).spec)
+    bare = ort.InferenceSession(str(model.path), session_options(0), providers=default_providers())
+    cores = usable_cores()
+    work = Path(tempfile.mkdtemp(prefix="bench_segment_floor_"))
+    synth = run_synth(work / "raw", frames=1, size=(1242, 375), seed=11, progress=False)
+    frames = {"synthetic": sorted((synth.drive_dir / "image_02/data").glob("*.png"))[0]}
+    shared = Path(os.environ.get("GEOPREP_SHARED", REPO.parent / "shared"))
+    kitti = sorted(shared.glob("kitti_sample/*/*_sync/image_02/data/*.png"))
+    if kitti:
+        frames["KITTI sample"] = kitti[0]
+    for name, path in frames.items():
+        image = read_camera_image(path, (1242, 375), 2)
+        tensor = frame_to_input(image, model.preprocess, input_multiple(model), None, "RGB")
+        batch = np.ascontiguousarray(np.repeat(tensor[None], 4, axis=0))
+        if model.class_ids:
+            raise SystemExit("the model's class ids come from its graph here: no coarse logits")
+        logits, padded = predict_coarse(model, batch[:1])
+        classes = classes_from_logits(logits[0], padded, (375, 1242))
+        mask = model.categories.to_categories(classes)
+        data = cv2.imencode(".png", mask)[1].tobytes()
+        stages = {
+            "PNG decode": lambda: read_camera_image(path, (1242, 375), 2),
+            "preprocess": lambda: frame_to_input(image, model.preprocess, input_multiple(model),
+                                                 None, "RGB"),
+            "class ids": lambda: classes_from_logits(logits[0], padded, (375, 1242)),
+            "category map + counts": lambda: pixel_counts(model.categories.to_categories(classes)),
+            "mask PNG encode": lambda: cv2.imencode(".png", mask),
+            "atomic write": lambda: atomic_write_bytes(work / "mask.png", data),
+        }
+        costs = {stage: cpu_ms(fn, args.repeat) for stage, fn in stages.items()}
+        walls, cpus = [], []
+        for _ in range(3):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            for _ in range(args.frames // 4):
+                bare.run([model.output_name], {model.input_name: batch})
+            walls.append((time.perf_counter() - start) / (args.frames // 4 * 4))
+            cpus.append((time.process_time() - start_cpu) / (args.frames // 4 * 4))
+        wall, cpu = 1000 * min(walls), 1000 * statistics.median(cpus)
+        total = sum(costs.values())
+        print(f"{name} frame ({path.stat().st_size / 1e3:.0f} kB), {model.path.name}, CPU ms a "
+              "frame on one thread (median of {}): ".format(args.repeat)
+              + ", ".join(f"{s} {c:.2f}" for s, c in costs.items()) + f"; sum {total:.2f}")
+        print(f"  bare session.run on the model file, batch 4: {wall:.1f} ms of wall time a frame (best of 3 rounds), "
+              f"{cpu:.1f} ms of CPU; floor of the overhead on {cores} cores: "
+              f"{total:.2f} / {cores} / {wall:.1f} = {100 * total / cores / wall:+.1f}%")
+
+
+if __name__ == "__main__":
+    main()
