@@ -9,9 +9,12 @@ real KITTI frame: the PNG decode (``read_camera_image``), preprocessing
 (``frame_to_input``), class ids from the model's coarse logits
 (``classes_from_logits``), the category map and pixel counts, the mask's PNG encode and
 its atomic write. Between runs that work can use every core while the model waits, so
-with ``C`` cores its wall time is at least (sum of the stages) / C a frame: over the
-bare loop's wall time a frame, the least overhead any schedule of that work can have
-(``bench_segment.py`` measures the overhead itself). Usage:
+with ``C`` cores its wall time is at least (sum of the stages) / C a frame; geoprep's own
+run of the model (cut before a trailing upsampling on CPU) is timed too. The floor of the
+overhead is (geoprep's run + sum / C) over the bare loop's wall time a frame, less one:
+the least that any schedule of that work can add (``bench_segment.py`` measures the
+overhead itself; its excess over the floor is what scheduling and contention cost).
+Usage:
   python benchmarks/bench_segment_floor.py [--model demo] [--repeat 30] [--frames 16]
 """
 
@@ -93,21 +96,24 @@ def main() -> None:
             "atomic write": lambda: atomic_write_bytes(work / "mask.png", data),
         }
         costs = {stage: cpu_ms(fn, args.repeat) for stage, fn in stages.items()}
-        walls, cpus = [], []
-        for _ in range(3):
-            start, start_cpu = time.perf_counter(), time.process_time()
-            for _ in range(args.frames // 4):
-                bare.run([model.output_name], {model.input_name: batch})
-            walls.append((time.perf_counter() - start) / (args.frames // 4 * 4))
-            cpus.append((time.process_time() - start_cpu) / (args.frames // 4 * 4))
-        wall, cpu = 1000 * min(walls), 1000 * statistics.median(cpus)
+        runs = {"bare": lambda: bare.run([model.output_name], {model.input_name: batch}),
+                "geoprep": lambda: predict_coarse(model, batch)}
+        walls: dict[str, list[float]] = {arm: [] for arm in runs}
+        for round_ in range(3):  # alternating
+            for arm in (list(runs) if round_ % 2 == 0 else list(runs)[::-1]):
+                start = time.perf_counter()
+                for _ in range(args.frames // 4):
+                    runs[arm]()
+                walls[arm].append((time.perf_counter() - start) / (args.frames // 4 * 4))
+        wall, ours = (1000 * min(walls[arm]) for arm in runs)
         total = sum(costs.values())
         print(f"{name} frame ({path.stat().st_size / 1e3:.0f} kB), {model.path.name}, CPU ms a "
               "frame on one thread (median of {}): ".format(args.repeat)
               + ", ".join(f"{s} {c:.2f}" for s, c in costs.items()) + f"; sum {total:.2f}")
-        print(f"  bare session.run on the model file, batch 4: {wall:.1f} ms of wall time a frame (best of 3 rounds), "
-              f"{cpu:.1f} ms of CPU; floor of the overhead on {cores} cores: "
-              f"{total:.2f} / {cores} / {wall:.1f} = {100 * total / cores / wall:+.1f}%")
+        print(f"  ms of wall time a frame, batch 4, best of 3 rounds: bare session.run on the "
+              f"model file {wall:.1f}, geoprep's run {ours:.1f}; floor of the overhead on "
+              f"{cores} cores: ({ours:.1f} + {total:.2f} / {cores}) / {wall:.1f} - 1 = "
+              f"{100 * ((ours + total / cores) / wall - 1):+.1f}%")
 
 
 if __name__ == "__main__":
