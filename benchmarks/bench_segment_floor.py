@@ -67,53 +67,54 @@ def main() -> None:
     from geoprep.stages.synth import run_synth
 
     model = cached_model(SegmentOptions(model=model_path(args.model)).spec)
+    if model.class_ids:
+        raise SystemExit("the model's class ids come from its graph here: no coarse logits")
     bare = ort.InferenceSession(str(model.path), session_options(0), providers=default_providers())
     cores = usable_cores()
-    work = Path(tempfile.mkdtemp(prefix="bench_segment_floor_"))
-    synth = run_synth(work / "raw", frames=1, size=(1242, 375), seed=11, progress=False)
-    frames = {"synthetic": sorted((synth.drive_dir / "image_02/data").glob("*.png"))[0]}
-    shared = Path(os.environ.get("GEOPREP_SHARED", REPO.parent / "shared"))
-    kitti = sorted(shared.glob("kitti_sample/*/*_sync/image_02/data/*.png"))
-    if kitti:
-        frames["KITTI sample"] = kitti[0]
-    for name, path in frames.items():
-        image = read_camera_image(path, (1242, 375), 2)
-        tensor = frame_to_input(image, model.preprocess, input_multiple(model), None, "RGB")
-        batch = np.ascontiguousarray(np.repeat(tensor[None], 4, axis=0))
-        if model.class_ids:
-            raise SystemExit("the model's class ids come from its graph here: no coarse logits")
-        logits, padded = predict_coarse(model, batch[:1])
-        classes = classes_from_logits(logits[0], padded, (375, 1242))
-        mask = model.categories.to_categories(classes)
-        data = cv2.imencode(".png", mask)[1].tobytes()
-        stages = {
-            "PNG decode": lambda: read_camera_image(path, (1242, 375), 2),
-            "preprocess": lambda: frame_to_input(image, model.preprocess, input_multiple(model),
-                                                 None, "RGB"),
-            "class ids": lambda: classes_from_logits(logits[0], padded, (375, 1242)),
-            "category map + counts": lambda: pixel_counts(model.categories.to_categories(classes)),
-            "mask PNG encode": lambda: cv2.imencode(".png", mask),
-            "atomic write": lambda: atomic_write_bytes(work / "mask.png", data),
-        }
-        costs = {stage: cpu_ms(fn, args.repeat) for stage, fn in stages.items()}
-        runs = {"bare": lambda: bare.run([model.output_name], {model.input_name: batch}),
-                "geoprep": lambda: predict_coarse(model, batch)}
-        walls: dict[str, list[float]] = {arm: [] for arm in runs}
-        for round_ in range(3):  # alternating
-            for arm in (list(runs) if round_ % 2 == 0 else list(runs)[::-1]):
-                start = time.perf_counter()
-                for _ in range(args.frames // 4):
-                    runs[arm]()
-                walls[arm].append((time.perf_counter() - start) / (args.frames // 4 * 4))
-        wall, ours = (1000 * min(walls[arm]) for arm in runs)
-        total = sum(costs.values())
-        print(f"{name} frame ({path.stat().st_size / 1e3:.0f} kB), {model.path.name}, CPU ms a "
-              "frame on one thread (median of {}): ".format(args.repeat)
-              + ", ".join(f"{s} {c:.2f}" for s, c in costs.items()) + f"; sum {total:.2f}")
-        print(f"  ms of wall time a frame, batch 4, best of 3 rounds: bare session.run on the "
-              f"model file {wall:.1f}, geoprep's run {ours:.1f}; floor of the overhead on "
-              f"{cores} cores: ({ours:.1f} + {total:.2f} / {cores}) / {wall:.1f} - 1 = "
-              f"{100 * ((ours + total / cores) / wall - 1):+.1f}%")
+    with tempfile.TemporaryDirectory(prefix="bench_segment_floor_") as tmp:
+        work = Path(tmp)
+        synth = run_synth(work / "raw", frames=1, size=(1242, 375), seed=11, progress=False)
+        frames = {"synthetic": sorted((synth.drive_dir / "image_02/data").glob("*.png"))[0]}
+        shared = Path(os.environ.get("GEOPREP_SHARED", REPO.parent / "shared"))
+        kitti = sorted(shared.glob("kitti_sample/*/*_sync/image_02/data/*.png"))
+        if kitti:
+            frames["KITTI sample"] = kitti[0]
+        for name, path in frames.items():
+            image = read_camera_image(path, (1242, 375), 2)
+            tensor = frame_to_input(image, model.preprocess, input_multiple(model), None, "RGB")
+            batch = np.ascontiguousarray(np.repeat(tensor[None], 4, axis=0))
+            logits, padded = predict_coarse(model, batch[:1])
+            classes = classes_from_logits(logits[0], padded, (375, 1242))
+            mask = model.categories.to_categories(classes)
+            data = cv2.imencode(".png", mask)[1].tobytes()
+            stages = {
+                "PNG decode": lambda: read_camera_image(path, (1242, 375), 2),
+                "preprocess": lambda: frame_to_input(image, model.preprocess, input_multiple(model),
+                                                     None, "RGB"),
+                "class ids": lambda: classes_from_logits(logits[0], padded, (375, 1242)),
+                "category map + counts": lambda: pixel_counts(model.categories.to_categories(classes)),
+                "mask PNG encode": lambda: cv2.imencode(".png", mask),
+                "atomic write": lambda: atomic_write_bytes(work / "mask.png", data),
+            }
+            costs = {stage: cpu_ms(fn, args.repeat) for stage, fn in stages.items()}
+            runs = {"bare": lambda: bare.run([model.output_name], {model.input_name: batch}),
+                    "geoprep": lambda: predict_coarse(model, batch)}
+            walls: dict[str, list[float]] = {arm: [] for arm in runs}
+            for round_ in range(3):  # alternating
+                for arm in (list(runs) if round_ % 2 == 0 else list(runs)[::-1]):
+                    start = time.perf_counter()
+                    for _ in range(args.frames // 4):
+                        runs[arm]()
+                    walls[arm].append((time.perf_counter() - start) / (args.frames // 4 * 4))
+            wall, ours = (1000 * min(walls[arm]) for arm in runs)
+            total = sum(costs.values())
+            print(f"{name} frame ({path.stat().st_size / 1e3:.0f} kB), {model.path.name}, CPU ms a "
+                  f"frame on one thread (median of {args.repeat}): "
+                  + ", ".join(f"{s} {c:.2f}" for s, c in costs.items()) + f"; sum {total:.2f}")
+            print(f"  ms of wall time a frame, batch 4, best of 3 rounds: bare session.run on the "
+                  f"model file {wall:.1f}, geoprep's run {ours:.1f}; floor of the overhead on "
+                  f"{cores} cores: ({ours:.1f} + {total:.2f} / {cores}) / {wall:.1f} - 1 = "
+                  f"{100 * ((ours + total / cores) / wall - 1):+.1f}%")
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ def setup_logging(verbose: int = 0) -> None:
     imagecodecs' (libpng's) warnings at ``verbose`` 1+. Idempotent: one handler however
     often it is called."""
     level = logging.WARNING - 10 * min(verbose, 2)
-    for name in ("geoprep", "py.warnings"):
+    for name in ("geoprep", "py.warnings", "imagecodecs"):
         log = logging.getLogger(name)
         log.setLevel(level)
         if not any(isinstance(h, _StderrHandler) for h in log.handlers):
@@ -38,12 +38,8 @@ def setup_logging(verbose: int = 0) -> None:
             handler.addFilter(_lower_level)
             log.addHandler(handler)
     logging.captureWarnings(True)
-    # libpng's warnings on files it decodes anyway (e.g. surplus image data) name no file:
-    # shown at -v only, in geoprep's format
-    codecs = logging.getLogger("imagecodecs")
-    codecs.setLevel(logging.WARNING if verbose else logging.ERROR)
-    if not any(isinstance(h, _StderrHandler) for h in codecs.handlers):
-        codecs.addHandler(next(h for h in logger.handlers if isinstance(h, _StderrHandler)))
+    # libpng's warnings on files it decodes anyway (e.g. surplus image data) name no file
+    logging.getLogger("imagecodecs").setLevel(logging.WARNING if verbose else logging.ERROR)
 
 
 def _lower_level(record: logging.LogRecord) -> bool:

@@ -120,7 +120,8 @@ def test_files_libpng_judges_get_its_verdict_and_a_refusal_is_png_data_error():
     image = make((6, 5, 3, 3))
     good = encode(image, [1] * 6)
     signature, ihdr, rest = good[:8], good[8:33], good[33:]
-    idat = rest[:-12]
+    split = encode(image, [1] * 6, idat_size=16)[33:]  # IDAT chunks of 16 bytes (28 a chunk)
+    assert split[4:8] == split[32:36] == b"IDAT"
     seven = make((7, 5, 3, 4))
     surplus = encode(seven, [1] * 7)[33:]  # a seventh row past the header's six
     cases = {
@@ -131,8 +132,7 @@ def test_files_libpng_judges_get_its_verdict_and_a_refusal_is_png_data_error():
         "IHDR of 14 bytes": signature + head(5, 6, length=14) + rest,
         "compression method 1": signature + head(5, 6, method=1) + rest,
         "filter method 1": signature + head(5, 6, filtering=1) + rest,
-        "IDAT split by tEXt": signature + ihdr + idat[:20] + chunk(b"tEXt", b"a\0b") + idat[20:]
-        if len(idat) > 20 else good,
+        "IDAT split by tEXt": signature + ihdr + split[:28] + chunk(b"tEXt", b"a\0b") + split[28:],
         "zero height": signature + head(5, 0) + rest,
     }
     for name, png in cases.items():

@@ -1,13 +1,13 @@
 """Decoding 8-bit PNGs, fast where every row is Sub- or un-filtered (KITTI's camera
-images and geoprep's synthetic ones are Sub-filtered throughout).
+images are Sub-filtered throughout).
 
 There the pixels are the inflated rows' prefix sums along each row, per channel (PNG's
 Sub filter: ``x[i] = f[i] + x[i - channels]`` mod 256), so libdeflate's inflate
 (``imagecodecs.deflate_decode``: about half zlib's time) and one NumPy ``cumsum`` give
-libpng's pixels in ~0.6 of its CPU (``benchmarks/bench_png_decode.py``). Any other PNG
-(Up, Average or Paeth rows, 16-bit, palette, alpha, transparency, interlace) goes to
-libpng (``imagecodecs.png_decode``). Both release the GIL, so decode threads run in
-parallel.
+libpng's pixels in ~0.65 of its CPU (``benchmarks/bench_png_decode.py``). Any other PNG
+(Up, Average or Paeth rows, as OpenCV writes and so ``geoprep synth``; 16-bit, palette,
+alpha, transparency, interlace) goes to libpng (``imagecodecs.png_decode``). Both
+release the GIL, so decode threads run in parallel.
 """
 
 from __future__ import annotations
@@ -18,10 +18,12 @@ import zlib
 import numpy as np
 from imagecodecs import DeflateError, deflate_decode, png_decode
 
+from geoprep.io.png_check import COLOR_CHANNELS, SIGNATURE
+
 _HEAD = struct.Struct(">I4s").unpack_from  # a chunk's length and type
-_IHDR = struct.Struct(">IIBBBBB").unpack_from  # width, height, depth, colour, -, -, interlace
-FAST_CHANNELS = {0: 1, 2: 3}
-"""PNG colour types of the fast path (grey, RGB) -> channels."""
+_IHDR = struct.Struct(">IIBBBBB").unpack_from  # size, depth, colour, methods, interlace
+FAST_COLOURS = (0, 2)
+"""PNG colour types of the fast path: grey and RGB."""
 SUB_OR_NONE = 1
 """Largest filter type the fast path takes: 0 (None) and 1 (Sub)."""
 PROBE_ROWS = 8
@@ -52,14 +54,14 @@ def decode_png(data: bytes) -> np.ndarray:
     Raises:
         PngDataError: the file does not decode (corrupt, or over :data:`MAX_ROW_BYTES`).
     """
-    if len(data) < 33 or not data.startswith(b"\x89PNG\r\n\x1a\n") or data[12:16] != b"IHDR":
+    if len(data) < 33 or not data.startswith(SIGNATURE) or data[12:16] != b"IHDR":
         raise PngDataError("not a PNG file")
     width, height, depth, colour, method, filtering, interlace = _IHDR(data, 16)
-    channels = FAST_CHANNELS.get(colour, 4)
+    channels = COLOR_CHANNELS.get(colour, 4)
     stride = width * channels + 1
-    if height * stride > MAX_ROW_BYTES:
+    if height * stride * max(depth, 8) // 8 > MAX_ROW_BYTES:
         raise PngDataError(f"image of {width}x{height} too large to decode")
-    fast = (colour in FAST_CHANNELS and depth == 8 and not (method or filtering or interlace)
+    fast = (colour in FAST_COLOURS and depth == 8 and not (method or filtering or interlace)
             and width and height)
     idat = _image_data(data) if fast else None
     if idat is None or not _sub_or_none(idat, stride, min(height, PROBE_ROWS)):

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from geoprep.errors import GeoprepError
 from geoprep.io.png_check import PngInfo, check_png
 from geoprep.io.png_decode import PngDataError, decode_png
