@@ -12,11 +12,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from geoprep.errors import GeoprepError
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
+from geoprep.io.png_encode import encode_png
 from geoprep.schemas import load_schema
 from geoprep.synth.calib import cam_to_cam_text, imu_to_velo_text, velo_to_cam_text
 from geoprep.synth.drive import CAMERAS, FrameData, SynthDrive
@@ -57,13 +57,9 @@ def npy_bytes(array: np.ndarray) -> bytes:
 
 
 def png_bytes(image: np.ndarray) -> bytes:
-    """8-bit PNG of an (H, W, 3) RGB or (H, W) single-channel uint8 image."""
-    pixels = image[..., ::-1] if image.ndim == 3 else image
-    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(pixels),
-                               [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return encoded.tobytes()
+    """8-bit PNG of an (H, W, 3) RGB or (H, W) single-channel uint8 image, Sub-filtered
+    as KITTI's camera PNGs are (:func:`geoprep.io.png_encode.encode_png`)."""
+    return encode_png(np.ascontiguousarray(image))
 
 
 def oxts_line(packet: np.ndarray) -> str:
