@@ -12,6 +12,8 @@ import numpy as np
 import onnx
 import onnxruntime
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from onnx import helper, numpy_helper
 
 from geoprep.segment import upsample
@@ -19,7 +21,7 @@ from geoprep.segment.class_graph import trailing_resize
 from geoprep.segment.inference import argmax_channels, classes_from_logits, predict_coarse
 from geoprep.segment.model import load_model
 from geoprep.segment.preprocess import pad_to_multiple, to_input
-from geoprep.segment.upsample import linear_taps, top_two, upsampled_argmax
+from geoprep.segment.upsample import distinct_classes, linear_taps, top_two, upsampled_argmax
 from geoprep.stages.synth import run_synth
 from tests.onnx_models import DYNAMIC, save, tensor
 
@@ -67,6 +69,36 @@ def test_ids_equal_the_argmax_of_onnxruntimes_resize(shape, padded, size, monkey
     assert got is not None and got.dtype == np.uint8 and got.shape == size
     assert not ((got != expected) & ~tie).any()
     assert len(np.unique(expected)) >= 2  # region borders really crossed
+
+
+@settings(max_examples=60, deadline=None)
+@given(channels=st.integers(2, 9), height=st.integers(1, 14), width=st.integers(1, 14),
+       scale=st.tuples(st.floats(1.0, 9.0), st.floats(1.0, 9.0)),
+       crop=st.tuples(st.floats(0.3, 1.0), st.floats(0.3, 1.0)), seed=st.integers(0, 10 ** 6),
+       quantised=st.booleans())
+def test_any_geometry_gives_the_argmax_of_onnxruntimes_resize(channels, height, width, scale,
+                                                              crop, seed, quantised):
+    """Blocks of every size (edges, fractional scales, crops) and taps of 2-4 distinct
+    classes; quantised logits tie exactly (the first class wins, as argmax's)."""
+    padded = (max(height, round(height * scale[0])), max(width, round(width * scale[1])))
+    size = (max(1, round(padded[0] * crop[0])), max(1, round(padded[1] * crop[1])))
+    logits = regions(channels, height, width, seed)
+    if quantised:
+        logits = np.round(logits)
+    expected, tie = ort_resize_argmax(logits, padded, size)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(upsample, "BORDER_LIMIT", 1.0)  # small maps: mostly borders
+        got = upsampled_argmax(logits, padded, size)
+    assert got is not None and got.shape == size
+    assert not ((got != expected) & ~tie).any()
+
+
+def test_distinct_classes_ascending_then_the_largest_repeated():
+    classes = np.array([[3, 1, 3, 1], [0, 0, 0, 5], [2, 7, 4, 9], [255, 255, 0, 0]], np.uint8)
+    ordered, count = distinct_classes(classes)
+    np.testing.assert_array_equal(count, [2, 2, 4, 2])
+    np.testing.assert_array_equal(ordered, [[1, 3, 3, 3], [0, 5, 5, 5], [2, 4, 7, 9],
+                                            [0, 255, 255, 255]])
 
 
 def test_a_class_that_wins_no_tap_still_wins_between_them(monkeypatch):

@@ -17,6 +17,9 @@ precision.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import lru_cache
+
 import numpy as np
 
 BORDER_LIMIT = 0.3
@@ -63,32 +66,102 @@ def top_two(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return index, second
 
 
-def _border_pixels(disagree: np.ndarray, rows: np.ndarray, cols: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The output pixels whose top-left tap is a coarse pixel in ``disagree``.
+@dataclass(frozen=True)
+class Geometry:
+    """What upsampling (h, w) logits to ``padded`` and cropping to ``size`` (H, W) takes,
+    for every frame of that geometry (cached: :func:`geometry`).
 
-    Shape: ``disagree`` (h, w) bool; ``rows`` / ``cols`` (H,) / (W,) sorted ``i0`` taps;
-    returns ``ci, cj`` (m,) the disagreeing coarse pixels and, for the n output pixels,
-    ``cell`` (n,) their index into ``ci`` and ``ys, xs`` (n,) their rows and columns.
+    Attributes:
+        y0, x0: (H,), (W,) int64 top-left tap of each output row and column.
+        row_start, row_count / col_start, col_count: (h,) / (w,) int64: output rows
+            ``row_start[i] ..`` (``row_count[i]`` of them) have ``y0 == i``; columns alike.
+        weights: 4 x (H * W) float32, flat: each output pixel's w11, w21, w12, w22
+            (``wx0 * wy0``, ``wx1 * wy0``, ``wx0 * wy1``, ``wx1 * wy1``).
     """
-    ci, cj = np.nonzero(disagree)
-    row_start = np.searchsorted(rows, ci, "left")
-    row_count = np.searchsorted(rows, ci, "right") - row_start
-    col_start = np.searchsorted(cols, cj, "left")
-    col_count = np.searchsorted(cols, cj, "right") - col_start
-    counts = row_count * col_count
-    cell = np.repeat(np.arange(len(ci)), counts)
-    local = np.arange(len(cell)) - np.repeat(np.cumsum(counts) - counts, counts)
-    width = col_count[cell]
-    return ci, cj, cell, row_start[cell] + local // width, col_start[cell] + local % width
+
+    y0: np.ndarray
+    x0: np.ndarray
+    row_start: np.ndarray
+    row_count: np.ndarray
+    col_start: np.ndarray
+    col_count: np.ndarray
+    weights: tuple[np.ndarray, ...]
+
+
+@lru_cache(maxsize=4)
+def geometry(coarse: tuple[int, int], padded: tuple[int, int], size: tuple[int, int]
+             ) -> Geometry:
+    """The :class:`Geometry` of (h, w) ``coarse`` logits over a ``padded`` input cropped
+    to ``size`` (read-only arrays, ~16 bytes a pixel)."""
+    y0, _, wy0, wy1 = linear_taps(padded[0], coarse[0], size[0])
+    x0, _, wx0, wx1 = linear_taps(padded[1], coarse[1], size[1])
+    spans = [(np.searchsorted(taps, np.arange(n), "left"),
+              np.searchsorted(taps, np.arange(n), "right")) for taps, n in ((y0, coarse[0]),
+                                                                             (x0, coarse[1]))]
+    weights = tuple((wx[None, :] * wy[:, None]).reshape(-1)
+                    for wy in (wy0, wy1) for wx in (wx0, wx1))
+    arrays = (y0, x0, spans[0][0], spans[0][1] - spans[0][0], spans[1][0],
+              spans[1][1] - spans[1][0], *weights)
+    for array in arrays:
+        array.setflags(write=False)
+    return Geometry(*arrays[:6], weights)
 
 
 def _blend(values: tuple, weights: tuple) -> np.ndarray:
-    """onnxruntime's bilinear sum: ``w11 * X11 + w21 * X21 + w12 * X12 + w22 * X22``."""
+    """onnxruntime's bilinear sum: ``w11 * X11 + w21 * X21 + w12 * X12 + w22 * X22``,
+    in that order (in place: the same float32 roundings)."""
     total = weights[0] * values[0]
+    term = np.empty_like(total)
     for value, weight in zip(values[1:], weights[1:]):
-        total = total + weight * value
+        total += np.multiply(weight, value, out=term)
     return total
+
+
+def distinct_classes(classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's distinct values, ascending, first.
+
+    Shape: (m, 4) uint8 -> (m, 4) uint8 (the rest of a row: its largest value) and (m,)
+    how many are distinct.
+    """
+    ordered = np.sort(classes, axis=1)
+    repeated = ordered[:, 1:] == ordered[:, :-1]
+    ordered[:, 1:][repeated] = 255  # after the distinct ones once sorted again
+    ordered.sort(axis=1)
+    distinct = 4 - repeated.sum(axis=1)
+    largest = ordered[np.arange(len(ordered)), distinct - 1][:, None]
+    return np.where(np.arange(4) < distinct[:, None], ordered, largest), distinct
+
+
+def _decide_cells(ids: np.ndarray, pixels: np.ndarray, weights: tuple, classes: np.ndarray,
+                  values: np.ndarray, seconds: np.ndarray, logits: np.ndarray,
+                  taps: np.ndarray) -> None:
+    """Write into ``ids`` the class of every output pixel of g border cells with P
+    pixels each whose taps hold k distinct classes (the same P and k for all g).
+
+    Shape: ``ids`` (H * W,) uint8, flat; ``pixels`` (g, P) flat output indices;
+    ``weights`` 4 x (g, P) float32 (w11, w21, w12, w22 of each pixel); ``classes``
+    (g, k) the taps' distinct classes, ascending; ``values`` (k, 4 taps, g) each one's
+    logit at each tap; ``seconds`` (4, g) the taps' second-best logits; ``taps`` (g, 4)
+    flat coarse indices.
+    """
+    best = winner = None
+    for candidate, at_taps in zip(classes.T, values):  # ascending: a tie keeps the first
+        value = _blend(tuple(v[:, None] for v in at_taps), weights)
+        if best is None:
+            best, winner = value, np.repeat(candidate[:, None], pixels.shape[1], axis=1)
+            continue
+        take = (value > best).view(np.uint8)
+        np.maximum(best, value, out=best)
+        winner += take * (candidate[:, None] - winner)  # uint8: candidate where taken
+    ids[pixels] = winner
+    bound = _blend(tuple(s[:, None] for s in seconds), weights)
+    rest = best - bound <= BOUND_MARGIN * (np.abs(bound) + 1)
+    if rest.any():  # near the bound: every channel
+        planes = logits.reshape(logits.shape[0], -1).T
+        near = taps[np.nonzero(rest)[0]]
+        blended = _blend(tuple(planes[near[:, t]] for t in range(4)),
+                         tuple(w[rest][:, None] for w in weights))
+        ids[pixels[rest]] = blended.argmax(axis=1)
 
 
 def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[int, int]
@@ -96,47 +169,44 @@ def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[in
     """Class ids of ``logits`` upsampled (linear, half-pixel) to ``padded`` and cropped to
     ``size``; None where too many pixels are undecided (:data:`BORDER_LIMIT`).
 
+    The output pixels of a border cell (those whose top-left tap it is) form a block,
+    its row span by its column span (:class:`Geometry`; at a scale of 4: 4 x 4 inside,
+    more or fewer at the image's edges). Cells of one block size and number of distinct
+    tap classes are decided together, each cell's tap values broadcast over its block.
+
     Shape: ``logits`` (C, h, w) float32; ``padded`` (H', W'); ``size`` (H, W) <= (H', W');
     returns (H, W) uint8.
     """
     channels, height, width = logits.shape
-    y0, y1, wy0, wy1 = linear_taps(padded[0], height, size[0])
-    x0, x1, wx0, wx1 = linear_taps(padded[1], width, size[1])
+    grid = geometry((height, width), tuple(padded), tuple(size))
     index, second = top_two(logits)
-    ids = index.take(y0, 0).take(x0, 1)
+    ids = index.take(grid.y0, 0).take(grid.x0, 1)
     edge = np.pad(index, ((0, 1), (0, 1)), mode="edge")  # i1 = i0 + 1, clamped
     corner = edge[:-1, :-1]
     disagree = (corner != edge[1:, :-1]) | (corner != edge[:-1, 1:]) | (corner != edge[1:, 1:])
-    ci, cj, cell, ys, xs = _border_pixels(disagree, y0, x0)
-    if len(ys) > BORDER_LIMIT * ids.size:
+    ci, cj = np.nonzero(disagree)
+    block_rows, block_cols = grid.row_count[ci], grid.col_count[cj]
+    if int(np.dot(block_rows, block_cols)) > BORDER_LIMIT * ids.size:
         return None
-    if not len(ys):
+    if not len(ci):
         return ids
     ci1, cj1 = np.minimum(ci + 1, height - 1), np.minimum(cj + 1, width - 1)
     taps = np.stack([ci * width + cj, ci * width + cj1, ci1 * width + cj, ci1 * width + cj1],
                     axis=1)  # (m, 4): X11, X21, X12, X22
-    classes = index.reshape(-1)[taps]  # (m, 4)
-    # per coarse pixel, each tap's class valued at every tap: (4 candidates, 4 taps, m)
+    classes, distinct = distinct_classes(index.reshape(-1)[taps])  # (m, 4), (m,)
+    # per border cell, each distinct tap class valued at every tap: (4 classes, 4 taps, m)
     values = logits.reshape(-1)[classes.T[:, None, :].astype(np.int64) * (height * width)
                                 + taps.T[None, :, :]]
-    weights = tuple(wx[xs] * wy[ys] for wy in (wy0, wy1) for wx in (wx0, wx1))
-    bound = _blend(tuple(s[cell] for s in second.reshape(-1)[taps].T), weights)
-    best = winner = None
-    for candidate, at_taps in zip(classes.T, values):
-        value = _blend(tuple(v[cell] for v in at_taps), weights)
-        label = candidate[cell]
-        if best is None:
-            best, winner = value, label
-            continue
-        take = (value > best) | ((value == best) & (label < winner))
-        best, winner = np.where(take, value, best), np.where(take, label, winner)
-    sure = best - bound > BOUND_MARGIN * (np.abs(bound) + 1)
-    ids[ys[sure], xs[sure]] = winner[sure]
-    rest = ~sure
-    if rest.any():  # near the bound: every channel
-        planes = logits.reshape(channels, -1).T
-        near = taps[cell[rest]]
-        values = _blend(tuple(planes[near[:, t]] for t in range(4)),
-                        tuple(w[rest, None] for w in weights))
-        ids[ys[rest], xs[rest]] = values.argmax(axis=1)
+    seconds = second.reshape(-1)[taps].T  # (4, m)
+    corners = grid.row_start[ci] * size[1] + grid.col_start[cj]  # each block's first pixel
+    groups = (block_rows * (grid.col_count.max() + 1) + block_cols) * 5 + distinct
+    flat = ids.reshape(-1)
+    for group in np.unique(groups[(block_rows > 0) & (block_cols > 0)]):
+        cells = np.nonzero(groups == group)[0]
+        rows, cols, k = block_rows[cells[0]], block_cols[cells[0]], distinct[cells[0]]
+        offsets = (np.arange(rows)[:, None] * size[1] + np.arange(cols)).reshape(-1)
+        pixels = corners[cells][:, None] + offsets  # (g, rows * cols)
+        _decide_cells(flat, pixels, tuple(w.take(pixels) for w in grid.weights),
+                      classes[cells, :k], values[:k, :, cells], seconds[:, cells], logits,
+                      taps[cells])
     return ids
