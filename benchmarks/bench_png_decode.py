@@ -2,13 +2,16 @@
 ``read_camera_image`` uses) against libpng (``imagecodecs.png_decode``) and OpenCV.
 
 Decodes 1242x375 synthetic frames (``geoprep synth``: Sub-filtered rows, as KITTI's),
-the same frames re-encoded with Paeth rows (a PNG off the fast path: what it costs
-there) and, where ``../shared`` (or ``$GEOPREP_SHARED``) holds it, the real KITTI
+the same frames as OpenCV encodes them (libpng's adaptive filters, mostly Paeth rows:
+what ``geoprep synth`` wrote before 2026-12-24's sixth session) and with Paeth rows
+throughout (PNGs off the fast path: what it costs there) and, where ``../shared`` (or ``$GEOPREP_SHARED``) holds it, the real KITTI
 sample's image_02 and image_03 frames, from bytes in memory, alternating the decoders
 over ``--rounds`` rounds. Prints each decoder's CPU ms a frame on one thread (median
 over the rounds), the ratios, and the wall time of two threads decoding at once against
 one thread doing the same work (below 1: the decoder releases the GIL, so the I/O
-threads of ``geoprep segment`` decode in parallel). The pixels are checked equal.
+threads of ``geoprep segment`` decode in parallel). The pixels are checked equal. Then
+the synthetic frames' encode: OpenCV's (compression 1) against geoprep's
+(``geoprep.io.png_encode.encode_png``, what ``geoprep synth`` writes).
 Usage:
   python benchmarks/bench_png_decode.py [--frames 16] [--rounds 5]
 """
@@ -30,6 +33,7 @@ import numpy as np
 from imagecodecs import PNG, png_decode, png_encode
 
 from geoprep.io.png_decode import decode_png
+from geoprep.io.png_encode import encode_png
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -81,6 +85,9 @@ def main() -> None:
         synthetic = [p.read_bytes() for p in
                      sorted((synth.drive_dir / "image_02/data").glob("*.png"))]
         sets = {"synthetic": synthetic,
+                "synthetic, OpenCV's encoding": [
+                    cv2.imencode(".png", png_decode(d)[..., ::-1],
+                                 [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes() for d in synthetic],
                 "synthetic, Paeth rows": [png_encode(png_decode(d), level=1,
                                                      filter=PNG.FILTER.PAETH) for d in synthetic]}
         shared = Path(os.environ.get("GEOPREP_SHARED", REPO.parent / "shared"))
@@ -104,6 +111,19 @@ def main() -> None:
                   f"geoprep / OpenCV {medians['geoprep'] / medians['OpenCV']:.2f}")
             print("  two threads at once / one thread, wall: " + ", ".join(
                 f"{d} {two_thread_ratio(f, frames):.2f}" for d, f in decoders.items()))
+        pixels = [png_decode(d) for d in synthetic]
+        encoders = {"OpenCV (compression 1)": lambda image: cv2.imencode(
+                        ".png", image[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1]),
+                    "geoprep (encode_png)": encode_png}
+        times = {name: [] for name in encoders}
+        for round_ in range(args.rounds):
+            for name in (list(encoders) if round_ % 2 == 0 else list(encoders)[::-1]):
+                start = time.thread_time()
+                for image in pixels:
+                    encoders[name](image)
+                times[name].append(1000 * (time.thread_time() - start) / len(pixels))
+        print("synthetic frames' encode, CPU ms a frame (median): " + ", ".join(
+            f"{name} {statistics.median(t):.2f}" for name, t in times.items()))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

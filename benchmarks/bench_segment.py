@@ -19,9 +19,10 @@ logits only), the baseline this benchmark used before 2026-12-17. ``--io-overlap
 adds ``geoprep segment`` with the other I/O schedule than the one ``--io-overlap auto``
 picks here (decoding and writing beside ``session.run``, or between runs).
 ``--images kitti`` puts the real KITTI sample's image_02 and image_03 frames (from
-``../shared`` or ``$GEOPREP_SHARED``, cycled) in place of the synthetic drive's: KITTI's
-own PNG encoding (Sub-filtered rows, ~890 kB a frame, decoded by geoprep's fast path),
-where ``geoprep synth`` writes OpenCV's (mostly Paeth rows, ~400 kB, decoded by libpng).
+``../shared`` or ``$GEOPREP_SHARED``, cycled) in place of the synthetic drive's: real
+street scenes (more region borders for the demo segmenter, trained on synthetic drives
+only) in KITTI's own encoding (Sub-filtered rows, ~890 kB a frame; ``geoprep synth``
+writes Sub-filtered rows too, ~380 kB; both decoded by geoprep's fast path).
 Prints frames/s of each arm (best and median over the rounds) and its CPU seconds a
 frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine,
 <= 5% for PSPNet-50), the median of the per-round overheads (the figure to quote), the

@@ -4,10 +4,11 @@ images are Sub-filtered throughout).
 There the pixels are the inflated rows' prefix sums along each row, per channel (PNG's
 Sub filter: ``x[i] = f[i] + x[i - channels]`` mod 256), so libdeflate's inflate
 (``imagecodecs.deflate_decode``: about half zlib's time) and one NumPy ``cumsum`` give
-libpng's pixels in ~0.65 of its CPU (``benchmarks/bench_png_decode.py``). Any other PNG
-(Up, Average or Paeth rows, as OpenCV writes and so ``geoprep synth``; 16-bit, palette,
-alpha, transparency, interlace) goes to libpng (``imagecodecs.png_decode``). Both
-release the GIL, so decode threads run in parallel.
+libpng's pixels in ~0.65 of its CPU (``benchmarks/bench_png_decode.py``); ``geoprep
+synth`` writes such files (:mod:`geoprep.io.png_encode`). Any other PNG (Up, Average or
+Paeth rows, as OpenCV writes; 16-bit, palette, alpha, transparency, interlace) goes to
+libpng (``imagecodecs.png_decode``). Both release the GIL, so decode threads run in
+parallel.
 """
 
 from __future__ import annotations
