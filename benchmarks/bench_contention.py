@@ -1,6 +1,6 @@
 """What a thread beside ``session.run`` costs the model when its threads fill every core.
 
-The evidence behind ``geoprep segment --io-overlap auto`` (:func:`geoprep.stages.segment.
+The cost that ``geoprep segment --io-overlap`` trades (:func:`geoprep.stages.segment.
 overlaps_io`): a bare loop of geoprep's own session of the model (2 intra-op threads by
 default, onnxruntime's for this machine) over preprocessed 1242x375 frames, alone and
 with one thread beside it at the I/O threads' priority (10 nice levels down) that

@@ -157,7 +157,7 @@ def main() -> None:
             if name == "geoprep":
                 stages.append(summary.stage_seconds)
 
-        auto_overlaps = overlaps_io("auto", model, args.threads)
+        auto_overlaps = overlaps_io("auto")
         arms = [lambda name=name, session=session: bare_arm(name, session)
                 for name, session in bare.items()] + [geoprep_arm]
         if args.graph_arm:

@@ -224,17 +224,7 @@ def test_io_between_runs_never_overlaps_a_run_and_writes_the_same_bytes(tmp_path
             assert on.read_bytes() == off.read_bytes()
 
 
-def test_auto_runs_io_between_runs_only_where_a_cpu_model_fills_every_core(monkeypatch):
-    from types import SimpleNamespace
-
+def test_io_runs_beside_the_model_unless_off():
     from geoprep.stages.segment import overlaps_io
 
-    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
-    monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    cpu = SimpleNamespace(providers=["CPUExecutionProvider"])
-    cuda = SimpleNamespace(providers=["CUDAExecutionProvider", "CPUExecutionProvider"])
-    assert not overlaps_io("auto", cpu, 0)  # onnxruntime's default: every core
-    assert not overlaps_io("auto", cpu, 2)
-    assert overlaps_io("auto", cpu, 1)  # a core left to the I/O threads
-    assert overlaps_io("auto", cuda, 0)  # the GPU runs the model
-    assert overlaps_io("on", cpu, 0) and not overlaps_io("off", cuda, 0)
+    assert overlaps_io("auto") and overlaps_io("on") and not overlaps_io("off")

@@ -108,12 +108,12 @@ def segment(
                     "run at a lower priority than the model.")
     ] = 2,
     io_overlap: Annotated[IoOverlapChoice, typer.Option(
-        help="on: decode images and write masks beside session.run; off: between runs, "
-             "on every core. auto: off where the model runs on the CPU with intra-op "
-             "threads on every core (--threads 0, or as many as the cores), where a "
-             "thread beside the model takes a core from one of onnxruntime's and its "
-             "parallel sections wait for it; else on (GPU providers, or fewer threads "
-             "than cores). Masks are identical either way.")] = IoOverlapChoice.auto,
+        help="on: decode images and write masks beside session.run (the next two "
+             "batches decoded ahead), so that the model never waits; off: between runs, "
+             "on every core, for I/O heavier than the model's time hides (each batch "
+             "then waits for its decodes and the last batch's writes). auto: on (the "
+             "faster on 2 cores with the demo segmenter: docs/benchmarks.md). Masks are "
+             "identical either way.")] = IoOverlapChoice.auto,
     workers: Annotated[int, typer.Option(
         min=0, help="Processes segmenting in parallel (tasks of up to 32 frames of one drive "
                     "and camera), each opening the model once; 1 = in this process; 0 = "

@@ -6,8 +6,8 @@ order, 255 = void), with ``--save-classes`` also ``image_0X_classes/`` (raw clas
 are chunks of frames of one drive and camera (inline, process pool or Dask); each
 process opens the model once (:mod:`geoprep.segment.sessions`). Within a task, images
 are decoded into the batches' input buffers and masks encoded and written in
-lower-priority threads: beside ``session.run``, or between runs where the model's
-threads fill every core (:func:`process`, :func:`overlaps_io`). Finished masks are kept
+lower-priority threads: beside ``session.run``, or with ``--io-overlap off`` between
+runs (:func:`process`, :func:`overlaps_io`). Finished masks are kept
 on re-run unless ``--force``; the report covers every frame of the plan, those of
 earlier, interrupted runs included.
 """
@@ -43,7 +43,7 @@ from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_c
                                        predict_coarse)
 from geoprep.segment.model import SegModel
 from geoprep.runner import (Backend, Task, TaskRecords, TaskResult, remove_temp_files,
-                            run_tasks, usable_cores)
+                            run_tasks)
 from geoprep.segment.preprocess import frame_to_input, padded_size
 from geoprep.segment.sessions import ModelSpec, cached_model
 from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_options_path,
@@ -236,7 +236,7 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
             pixels[item.drive] = pixels.get(item.drive, 0) + counts
             existing += 1
     tally = process(todo, model, chunk, policy,
-                    overlaps_io(chunk.io_overlap, model, chunk.model.threads))
+                    overlaps_io(chunk.io_overlap))
     for drive, counts in tally.pixels.items():
         pixels[drive] = pixels.get(drive, 0) + counts
     return {"written": tally.frames, "existing": existing, "seconds": tally.seconds,
@@ -251,17 +251,16 @@ on a busy machine the scheduler gives the cores to ``session.run`` first, and th
 threads the time its threads leave idle (they sleep between ops)."""
 
 
-def overlaps_io(mode: IoOverlap, model: SegModel, threads: int) -> bool:
-    """Whether decoding and writing run beside ``session.run`` (else between runs, on
-    every core). ``auto``: beside it, unless the model runs on the CPU with intra-op
-    threads (``threads``, 0 = onnxruntime's default) on every core this process may use.
-    There a thread beside the model takes a core from one of onnxruntime's, whose
-    parallel sections then wait for it: on 2 cores the model's CPU time grows by about
-    as much as the I/O threads use, where between runs the I/O is spread over both cores
-    (``benchmarks/bench_segment.py --io-overlap-arm``)."""
-    if mode != "auto":
-        return mode == "on"
-    return model.providers[0] != "CPUExecutionProvider" or 0 < threads < usable_cores()
+def overlaps_io(mode: IoOverlap) -> bool:
+    """Whether decoding and writing run beside ``session.run`` (``on``, and ``auto``),
+    else between runs, on every core (``off``). Beside the model, an I/O thread takes
+    a core from one of onnxruntime's threads when they fill every core, and its parallel
+    sections wait for it: the model's time grows by about the I/O threads' CPU time.
+    Between runs that work is spread over the cores, but every batch waits for starting
+    and joining it. With ~5 ms of I/O CPU a frame the demo segmenter on 2 cores runs
+    faster beside the model (``benchmarks/bench_segment.py --io-overlap-arm``; figures
+    in docs/benchmarks.md); ``off`` is for I/O heavier than the model's time hides."""
+    return mode != "off"
 
 
 def _lower_priority() -> None:
