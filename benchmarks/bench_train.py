@@ -4,8 +4,9 @@ cost of SIGL per step relative to the baseline losses, and SIGL's share of a who
 training step in each form (``--sigl-region window`` and ``category``; goal <= 15% at
 320x96).
 
-Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth masks),
-shards it resized to ``--resize`` (mode both, raw uint8), then runs ``--steps`` training
+Builds a synthetic workdir (one drive of ``--frames`` frames, gravity, truth masks) in a
+child process, as ``geoprep train`` finds it, shards it resized to ``--resize`` (mode
+both, raw uint8), then runs ``--steps`` training
 steps (stereo + SIGL flat/vehicle/construction, batch ``--batch-size``) from each source
 after ``--warmup`` untimed steps, and ``--steps`` steps from memory with SIGL off.
 The two arms alternate over ``--rounds`` rounds (shards first in even rounds, memory
@@ -26,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import multiprocessing
 import shutil
 import statistics
 import sys
@@ -151,14 +153,31 @@ def first_batch_s(shards: ShardBatches, epoch: int) -> float:
     return elapsed
 
 
-def native_rate(raw: Path, work: Path, config: TrainConfig, args: argparse.Namespace) -> float:
-    """Training samples/s from native-size shards of ``work``'s drive (a copy of the
-    workdir, built without --resize), resized to the input as the workers decode them."""
+def build_workdirs(root: Path, frames: int, native_size: tuple[int, int],
+                   resize: tuple[int, int]) -> None:
+    """Child process: ``root/work`` (a synthetic drive, gravity, truth masks, shards
+    resized to ``resize``) and ``root/work-native`` (the same, shards at native size).
+    Built away from the timing process, whose heap then is that of a ``geoprep train``
+    process: synth's and build-shards' large transient buffers raise glibc's dynamic
+    mmap threshold, and then each epoch's DataLoader fork costs the trainer
+    copy-on-write faults (2026-12-24: the shard arm at 80-88% of the in-memory rate in
+    four runs so, 94% with the workdir built here, 102% with ``MALLOC_MMAP_THRESHOLD_``
+    fixed; docs/benchmarks.md)."""
+    raw, work = synth_workdir(root, frames=frames, size=native_size)
+    run_build_shards(raw, work, ShardOptions(resize=resize, val_fraction=0.0, workers=1),
+                     progress=False)
     native = work.parent / "work-native"
     shutil.copytree(work, native, ignore=shutil.ignore_patterns("shards"))
     run_build_shards(raw, native, ShardOptions(val_fraction=0.0, workers=1), progress=False)
-    shards = ShardBatches(native / "shards", "train", args.batch_size, num_workers=args.workers,
-                          views=config.mode, size=(config.width, config.height))
+
+
+def native_rate(work: Path, config: TrainConfig, args: argparse.Namespace) -> float:
+    """Training samples/s from native-size shards of ``work``'s drive (its copy built
+    without --resize by :func:`build_workdirs`), resized to the input as the workers
+    decode them."""
+    shards = ShardBatches(work.parent / "work-native" / "shards", "train", args.batch_size,
+                          num_workers=args.workers, views=config.mode,
+                          size=(config.width, config.height))
     return timed_steps(config, streamed(shards), args.steps, args.warmup)
 
 
@@ -180,9 +199,13 @@ def main() -> None:
     width, height = (int(v) for v in args.resize.split("x"))
     native_size = tuple(int(v) for v in args.native_size.split("x"))
     with tempfile.TemporaryDirectory() as tmp:
-        raw, work = synth_workdir(Path(tmp), frames=args.frames, size=native_size)
-        run_build_shards(raw, work, ShardOptions(resize=(width, height), val_fraction=0.0, workers=1),
-                         progress=False)
+        builder = multiprocessing.get_context("spawn").Process(
+            target=build_workdirs, args=(Path(tmp), args.frames, native_size, (width, height)))
+        builder.start()
+        builder.join()
+        if builder.exitcode:
+            raise SystemExit(f"building the workdir failed (exit {builder.exitcode})")
+        work = Path(tmp) / "work"
         shards = ShardBatches(work / "shards", "train", args.batch_size, num_workers=args.workers,
                               views="stereo")
         total = args.warmup + args.steps
@@ -197,7 +220,7 @@ def main() -> None:
         rate_shards, rate_memory = (statistics.median(rates[arm]) for arm in ("shards", "memory"))
         startup = statistics.median(first_batch_s(shards, epoch) for epoch in range(3))
         paired = statistics.median(s / m for s, m in zip(rates["shards"], rates["memory"]))
-        rate_native = native_rate(raw, work, config, args)
+        rate_native = native_rate(work, config, args)
         loss_sigl = loss_ms(config, memory, 5)
         loss_plain = loss_ms(dataclasses.replace(config, sigl=False), memory, 5)
         region_rows = sigl_region_rows(config, memory[0], args.repeat)
