@@ -4,8 +4,8 @@ deflated (libdeflate, ``imagecodecs.deflate_encode``) into one IDAT chunk.
 A Sub row is each byte less the one ``channels`` before it (one NumPy subtraction), and
 decodes by a prefix sum (:func:`geoprep.io.png_decode.decode_png`'s fast path). On a
 1242x375 synthetic frame this writes ~2% smaller files than OpenCV's encoder at
-compression 1 (libpng's adaptive filters, mostly Paeth rows) in ~0.35 of its CPU, and
-they decode in ~0.3 of the time (``benchmarks/bench_png_decode.py``). The bytes depend on
+compression 1 (libpng's adaptive filters, mostly Paeth rows) in ~0.3 of its CPU, and
+they decode in ~0.35 of the time (``benchmarks/bench_png_decode.py``). The bytes depend on
 the pixels and libdeflate's version only.
 """
 
