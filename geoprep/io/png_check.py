@@ -20,7 +20,8 @@ from isal.isal_zlib import crc32
 from geoprep.errors import GeoprepError
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_HEAD = struct.Struct(">I4s").unpack_from  # a chunk's length and type
+CHUNK_HEAD = struct.Struct(">I4s").unpack_from
+"""A chunk's length and type at an offset."""
 _CRC = struct.Struct(">I").unpack_from
 COLOR_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 """PNG colour type -> channels (3 = palette, one index per pixel)."""
@@ -54,7 +55,7 @@ def check_png(data: bytes, path: str | Path) -> PngInfo:
     while pos < size:  # kept tight: ~1 us a chunk of Python is most of the check's cost
         if pos + 12 > size:
             raise GeoprepError(f"PNG truncated at byte {pos} of {size}", path)
-        length, kind = _HEAD(data, pos)
+        length, kind = CHUNK_HEAD(data, pos)
         end = pos + 12 + length
         if end > size:
             raise GeoprepError(f"PNG truncated: chunk {kind!r} at byte {pos} needs {length} "

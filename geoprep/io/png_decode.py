@@ -19,9 +19,8 @@ import zlib
 import numpy as np
 from imagecodecs import DeflateError, deflate_decode, png_decode
 
-from geoprep.io.png_check import COLOR_CHANNELS, SIGNATURE
+from geoprep.io.png_check import CHUNK_HEAD, COLOR_CHANNELS, SIGNATURE
 
-_HEAD = struct.Struct(">I4s").unpack_from  # a chunk's length and type
 _IHDR = struct.Struct(">IIBBBBB").unpack_from  # size, depth, colour, methods, interlace
 FAST_COLOURS = (0, 2)
 """PNG colour types of the fast path: grey and RGB."""
@@ -94,7 +93,7 @@ def _image_data(data: bytes) -> bytes | None:
     view, size, pos, parts = memoryview(data), len(data), 8, []
     kinds: list[bytes] = []
     while pos + 8 <= size:
-        length, kind = _HEAD(data, pos)
+        length, kind = CHUNK_HEAD(data, pos)
         if (kind == b"tRNS" or (kind[0] < 97 and kind not in KNOWN_CHUNKS)
                 or (kind == b"IHDR" and (kinds or length != 13))
                 or (kind == b"IDAT" and parts and kinds[-1] != b"IDAT")):

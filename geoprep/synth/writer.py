@@ -56,12 +56,6 @@ def npy_bytes(array: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def png_bytes(image: np.ndarray) -> bytes:
-    """8-bit PNG of an (H, W, 3) RGB or (H, W) single-channel uint8 image, Sub-filtered
-    as KITTI's camera PNGs are (:func:`geoprep.io.png_encode.encode_png`)."""
-    return encode_png(np.ascontiguousarray(image))
-
-
 def oxts_line(packet: np.ndarray) -> str:
     """One OXTS packet file: floats as ``repr`` (exact round trip), flags as ints."""
     floats = (repr(float(v)) for v in packet[:_FLOAT_FIELDS])
@@ -135,11 +129,11 @@ def write_frame(paths: DrivePaths, frame: int, data: FrameData) -> None:
     stem = f"{frame:010d}"
     for camera, image in zip(CAMERAS, data.images):
         atomic_write_bytes(paths.drive_dir / f"image_0{camera}" / "data" / f"{stem}.png",
-                           png_bytes(image.rgb))
+                           encode_png(image.rgb))
         atomic_write_bytes(paths.truth_dir / f"depth_0{camera}" / f"{stem}.npy",
                            npy_bytes(image.depth))
         atomic_write_bytes(paths.truth_dir / f"labels_0{camera}" / f"{stem}.png",
-                           png_bytes(image.labels))
+                           encode_png(image.labels))
     atomic_write_bytes(paths.drive_dir / "velodyne_points" / "data" / f"{stem}.bin",
                        data.scan.points.tobytes())
     for folder, array in (("velodyne_labels", data.scan.labels),
