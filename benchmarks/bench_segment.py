@@ -44,6 +44,7 @@ import shutil
 import statistics
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -111,7 +112,7 @@ def main() -> None:
 
     from geoprep.models import model_path
     from geoprep.segment.preprocess import pad_to_multiple, to_input
-    from geoprep.segment.sessions import cached_model
+    from geoprep.segment.sessions import worker_model
     from geoprep.stages.segment import SegmentOptions, overlaps_io, run_segment
     from geoprep.stages.synth import run_synth
 
@@ -126,9 +127,11 @@ def main() -> None:
             kitti_frames(synth.drive_dir, (width, height))
         options = SegmentOptions(model=args.model, batch=args.batch, threads=args.threads,
                                  io_binding=args.io_binding, force=True)
-        model = cached_model(options.spec)  # the session run_segment uses
+        model, layout = worker_model(options.spec, 0)  # the session run_segment uses
         bare = {"geoprep's options": bare_session(args.model, args.threads),
                 "onnxruntime's defaults": bare_session(args.model, args.threads, False)}
+        if layout.runs > 1:  # geoprep's layout: concurrent runs of few threads each
+            bare[f"{layout.runs} concurrent runs"] = bare_session(args.model, layout.threads)
         images = [cv2.imread(str(p))
                   for p in sorted((synth.drive_dir / "image_02/data").glob("*.png"))]
         inputs = pad_to_multiple(to_input(np.stack(images), model.preprocess),
@@ -140,8 +143,13 @@ def main() -> None:
 
         def bare_arm(name: str, session, output: str = model.output_name) -> None:
             start, start_cpu = time.perf_counter(), time.process_time()
-            for batch in batches:
-                session.run([output], {model.input_name: batch})
+            if name.endswith("concurrent runs"):
+                with ThreadPoolExecutor(layout.runs) as pool:
+                    list(pool.map(lambda b: session.run([output], {model.input_name: b}),
+                                  batches))
+            else:
+                for batch in batches:
+                    session.run([output], {model.input_name: batch})
             cpu.setdefault(name, []).append(time.process_time() - start_cpu)
             wall.setdefault(name, []).append(time.perf_counter() - start)
 
@@ -196,8 +204,8 @@ def main() -> None:
               f"{100 * (statistics.median(ours) / statistics.median(baseline) - 1):+.1f}%, "
               f"median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
               "PSPNet-50 <= +5%)")
-        bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in ("geoprep's options",
-                                                                      "geoprep"))
+        same = f"{layout.runs} concurrent runs" if layout.runs > 1 else "geoprep's options"
+        bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in (same, "geoprep"))
         print(f"  CPU overhead over the bare loop with the same options (this process, all "
               f"threads; less sensitive to other jobs than wall time): "
               f"{100 * (ours_cpu / bare_cpu - 1):+.1f}%")

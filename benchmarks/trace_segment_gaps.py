@@ -67,10 +67,11 @@ def main() -> None:
             kitti_frames(synth.drive_dir, (1242, 375))
         options = segment.SegmentOptions(model=model_path("demo"), force=True,
                                          io_overlap=args.io_overlap)
-        model = segment.cached_model(options.spec)
+        model, layout = segment.worker_model(options.spec,
+                                             0 if args.io_overlap == "on" else 1)
         if model.class_ids:
             raise SystemExit("the demo segmenter is not cut here: no coarse runs to trace")
-        bare = bare_session(model.path, 0)
+        bare = bare_session(model.path, 0)  # one run at a time, every core
         images = [cv2.imread(str(p))
                   for p in sorted((synth.drive_dir / "image_02/data").glob("*.png"))]
         inputs = pad_to_multiple(to_input(np.stack(images), model.preprocess),
@@ -88,14 +89,19 @@ def main() -> None:
                                        progress=False).pipeline_seconds
             if not round_:
                 continue
-            runs = [e for e in events if e[0] == "run"]
-            gaps = [runs[i + 1][1] - runs[i][2] for i in range(len(runs) - 1)]
+            runs = sorted((e for e in events if e[0] == "run"), key=lambda e: e[1])
+            gaps, reach = [], runs[0][2]  # spans with no run going
+            for e in runs[1:]:
+                if e[1] > reach:
+                    gaps.append(e[1] - reach)
+                reach = max(reach, e[2])
             per = {kind: [e for e in events if e[0] == kind] for kind in ("load", "finish")}
             print(f"round {round_}: bare {1000 * bare_s / n:.2f} ms a frame, pipeline "
                   f"{1000 * wall / n:.2f} ({100 * (wall / bare_s - 1):+.1f}%); runs "
-                  f"{1000 * sum(e[2] - e[1] for e in runs) / n:.2f}, gaps "
+                  f"{1000 * sum(e[2] - e[1] for e in runs) / n:.2f} (CPU of their "
+                  f"threads {1000 * sum(e[3] for e in runs) / n:.2f}), gaps "
                   f"{1000 * sum(gaps) / n:.2f} ms a frame (median gap "
-                  f"{1000 * statistics.median(gaps):.1f} ms); " + "; ".join(
+                  f"{1000 * statistics.median(gaps or [0]):.1f} ms); " + "; ".join(
                       f"{kind} CPU {1000 * sum(e[3] for e in es) / n:.2f} wall "
                       f"{1000 * sum(e[2] - e[1] for e in es) / n:.2f}" for kind, es in per.items()))
         runs = [e for e in events if e[0] == "run"]

@@ -118,14 +118,14 @@ def test_decode_and_write_threads_run_below_the_model(tmp_path, monkeypatch):
     import geoprep.stages.segment as stage
 
     seen: dict[str, set[int]] = {"decode": set(), "write": set()}
-    model_thread = threading.get_native_id()
+    stage_thread = threading.get_native_id()
 
     def spy(kind, function):
         def wrapped(*args):
             thread = threading.get_native_id()
             # a decode the threads have not started when its batch is due runs on the
-            # model's thread, at the model's priority (the next test): not counted here
-            if thread != model_thread:
+            # stage's thread, at the model's priority (the next test): not counted here
+            if thread != stage_thread:
                 seen[kind].add(os.getpriority(os.PRIO_PROCESS, thread))
             return function(*args)
         return wrapped
@@ -133,7 +133,7 @@ def test_decode_and_write_threads_run_below_the_model(tmp_path, monkeypatch):
     monkeypatch.setattr(stage, "read_camera_image", spy("decode", stage.read_camera_image))
     monkeypatch.setattr(stage, "atomic_write_bytes", spy("write", stage.atomic_write_bytes))
     raw, _ = synth_workdir(tmp_path, frames=3, size=(64, 32))
-    main = os.getpriority(os.PRIO_PROCESS, model_thread)
+    main = os.getpriority(os.PRIO_PROCESS, stage_thread)
     run_segment(raw, tmp_path / "w", SegmentOptions(model=colour_classes(tmp_path / "c.onnx"),
                                                     threads=1, force=True), progress=False)
     expected = {min(19, main + stage.IO_NICENESS)}
@@ -142,7 +142,7 @@ def test_decode_and_write_threads_run_below_the_model(tmp_path, monkeypatch):
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main
 
 
-def test_decodes_the_threads_have_not_started_run_on_the_models_thread(tmp_path,
+def test_decodes_the_threads_have_not_started_run_on_the_stages_thread(tmp_path,
                                                                         monkeypatch):
     import geoprep.stages.segment as stage
 
@@ -228,3 +228,60 @@ def test_io_runs_beside_the_model_unless_off():
     from geoprep.stages.segment import overlaps_io
 
     assert overlaps_io("auto") and overlaps_io("on") and not overlaps_io("off")
+
+
+def test_run_layout_splits_the_threads_over_concurrent_runs():
+    from geoprep.segment.concurrency import RunLayout, run_layout
+
+    cpu, cuda = "CPUExecutionProvider", "CUDAExecutionProvider"
+    assert run_layout(0, 0, cpu, 2) == RunLayout(2, 1)  # one run per core
+    assert run_layout(0, 0, cpu, 16) == RunLayout(4, 4)  # at most 4 runs, cores shared out
+    assert run_layout(0, 1, cpu, 16) == RunLayout(1, 1)  # --threads 1: one core in all
+    assert run_layout(3, 0, cpu, 8) == RunLayout(3, 2)
+    assert run_layout(4, 2, cpu, 8) == RunLayout(4, 1)  # never fewer than one thread
+    assert run_layout(0, 0, cuda, 16) == RunLayout(1, 0)  # GPU: one run, onnxruntime's threads
+    assert run_layout(2, 3, cuda, 16) == RunLayout(2, 3)
+
+
+def test_concurrent_runs_overlap_and_write_what_one_run_at_a_time_writes(tmp_path,
+                                                                          monkeypatch):
+    import geoprep.stages.segment as stage
+    from geoprep.segment.concurrency import RunLayout
+
+    raw, _ = synth_workdir(tmp_path, frames=9, size=(64, 32))
+    drive = next(raw.glob("*/*_sync"))
+    bad = drive / "image_02" / "data" / "0000000004.png"
+    bad.write_bytes(bad.read_bytes()[:-40])  # a frame of the third batch, skipped
+    model = colour_classes(tmp_path / "c.onnx", pool=2)
+    lock, going, most = threading.Lock(), [0], [0]
+    run_batch = stage._run_batch
+
+    def counted(*args):
+        with lock:
+            going[0] += 1
+            most[0] = max(most[0], going[0])
+        try:
+            time.sleep(0.1)  # the next batch is due before this one returns
+            return run_batch(*args)
+        finally:
+            with lock:
+                going[0] -= 1
+
+    monkeypatch.setattr(stage, "_run_batch", counted)
+    outcomes = {}
+    for name, runs, overlap in (("two", 2, "on"), ("one", 1, "on"), ("off", 0, "off")):
+        most[0] = 0
+        summary = run_segment(raw, tmp_path / name, SegmentOptions(
+            model=model, batch=2, threads=2, runs=runs, io_overlap=overlap, force=True,
+            on_error="skip"), progress=False)
+        outcomes[name] = (most[0], summary.layout, summary.skipped)
+    assert outcomes["two"][:2] == (2, RunLayout(2, 1))
+    assert outcomes["one"][:2] == (1, RunLayout(1, 2))
+    assert outcomes["off"][:2] == (1, RunLayout(1, 2))  # off: one run on every thread
+    assert outcomes["two"][2] == outcomes["one"][2] == outcomes["off"][2]
+    assert [s["path"] for s in outcomes["two"][2]] == [str(bad)]
+    for frame in range(9):
+        paths = [mask_path(tmp_path / name, drive.name, 2, frame) for name in outcomes]
+        assert all(p.exists() == (frame != 4) for p in paths)
+        if frame != 4:
+            assert len({p.read_bytes() for p in paths}) == 1

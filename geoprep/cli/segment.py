@@ -57,7 +57,15 @@ def segment(
         min=1, help="Frames of one size per session.run, where the model's batch dimension "
                     "is dynamic (a fixed-batch model runs its own batch size).")] = 4,
     threads: Annotated[int, typer.Option(
-        min=0, help="onnxruntime intra-op threads; 0 = all cores.")] = 0,
+        min=0, help="CPU: the cores the model uses in all, split over --concurrent-runs "
+                    "(each run gets threads / runs onnxruntime intra-op threads); 0 = all "
+                    "usable cores. GPU providers: each run's intra-op threads (0 = "
+                    "onnxruntime's default).")] = 0,
+    concurrent_runs: Annotated[int, typer.Option(
+        min=0, help="session.run calls at once, on one session, each on a batch of its "
+                    "own. 0 = on CPU one per thread up to 4 (a run on one thread is not "
+                    "held up at every op when the decode and write threads take a core: "
+                    "docs/benchmarks.md), on GPU 1.")] = 0,
     providers: Annotated[str | None, typer.Option(
         help="Comma-separated onnxruntime execution providers, e.g. "
              "`CUDAExecutionProvider,CPUExecutionProvider`. Default: TensorRT, CUDA, CPU, "
@@ -110,8 +118,9 @@ def segment(
     io_overlap: Annotated[IoOverlapChoice, typer.Option(
         help="on: decode images and write masks beside session.run (the next two "
              "batches decoded ahead), so that the model never waits; off: between runs, "
-             "on every core, for I/O heavier than the model's time hides (each batch "
-             "then waits for its decodes and the last batch's writes). auto: on (the "
+             "on every core, one run at a time on all --threads, for I/O heavier than "
+             "the model's time hides (each batch then waits for its decodes and the "
+             "last batch's writes). auto: on (the "
              "faster on 2 cores with the demo segmenter: docs/benchmarks.md). Masks are "
              "identical either way.")] = IoOverlapChoice.auto,
     workers: Annotated[int, typer.Option(
@@ -143,7 +152,7 @@ def segment(
                  "pad_multiple": pad_multiple}
     options = SegmentOptions(
         model=model_path(model), cameras=cameras_of(camera),
-        batch=batch, threads=threads,
+        batch=batch, threads=threads, runs=concurrent_runs,
         providers=tuple(p.strip() for p in providers.split(",")) if providers else None,
         io_binding=io_binding, overrides=overrides, fixed_mode=fixed_mode.value,
         save_classes=save_classes, preview=preview, force=force, on_error=on_error.value,

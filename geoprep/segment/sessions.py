@@ -5,11 +5,12 @@ worker, so each uses the CUDA/TensorRT it has)."""
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from geoprep.segment.model import SegModel, load_model
+from geoprep.segment.concurrency import RunLayout, run_layout
+from geoprep.segment.model import SegModel, default_providers, load_model
 
 _SESSIONS: dict[ModelSpec, SegModel] = {}
 _LOCK = threading.Lock()
@@ -49,3 +50,14 @@ def cached_model(spec: ModelSpec) -> SegModel:
                 spec.path, list(spec.providers) if spec.providers else None, spec.threads,
                 dict(spec.overrides), spec.io_binding)
     return model
+
+
+def worker_model(spec: ModelSpec, runs: int) -> tuple[SegModel, RunLayout]:
+    """This process's session for ``spec`` with its threads laid out for ``runs``
+    concurrent runs (0 = choose) on this machine's cores and first provider
+    (:func:`~geoprep.segment.concurrency.run_layout`), and that layout."""
+    from geoprep.runner import usable_cores
+
+    provider = (spec.providers or default_providers() or ("CPUExecutionProvider",))[0]
+    layout = run_layout(runs, spec.threads, provider, usable_cores())
+    return cached_model(replace(spec, threads=layout.threads)), layout

@@ -6,8 +6,9 @@ order, 255 = void), with ``--save-classes`` also ``image_0X_classes/`` (raw clas
 are chunks of frames of one drive and camera (inline, process pool or Dask); each
 process opens the model once (:mod:`geoprep.segment.sessions`). Within a task, images
 are decoded into the batches' input buffers and masks encoded and written in
-lower-priority threads: beside ``session.run``, or with ``--io-overlap off`` between
-runs (:func:`process`, :func:`overlaps_io`). Finished masks are kept
+lower-priority threads: beside ``session.run`` (concurrent runs of a batch each,
+:mod:`geoprep.segment.concurrency`), or with ``--io-overlap off`` between runs
+(:func:`process`, :func:`overlaps_io`). Finished masks are kept
 on re-run unless ``--force``; the report covers every frame of the plan, those of
 earlier, interrupted runs included.
 """
@@ -39,13 +40,14 @@ from geoprep.datasets import Dataset
 from geoprep.kitti.images import read_camera_image
 from geoprep.kitti.raw import KittiRaw
 from geoprep.segment.categories import VOID, CategoryMap
+from geoprep.segment.concurrency import RunLayout
 from geoprep.segment.inference import (FixedMode, classes_from_logits, predict_classes,
                                        predict_coarse)
 from geoprep.segment.model import SegModel
 from geoprep.runner import (Backend, Task, TaskRecords, TaskResult, remove_temp_files,
                             run_tasks)
 from geoprep.segment.preprocess import frame_to_input, padded_size
-from geoprep.segment.sessions import ModelSpec, cached_model
+from geoprep.segment.sessions import ModelSpec, worker_model
 from geoprep.workdir import (MASK_DIR, check_options_record, mask_path, masks_options_path,
                              preview_dir, report_path)
 
@@ -63,6 +65,7 @@ class SegmentOptions:
     cameras: tuple[int, ...] = (2,)
     batch: int = 4
     threads: int = 0
+    runs: int = 0
     providers: tuple[str, ...] | None = None
     io_binding: bool = True
     overrides: dict = field(default_factory=dict)
@@ -205,6 +208,7 @@ class SegmentChunk:
     io_workers: int
     force: bool
     io_overlap: IoOverlap = "auto"
+    runs: int = 0
 
 
 def _mask_counts(item: Item) -> np.ndarray | None:
@@ -222,7 +226,8 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
         ``{"written": n, "existing": m, "pixels": {drive: (256,) counts}, "seconds":
         {stage: s}}``.
     """
-    model = cached_model(chunk.model)
+    overlap = overlaps_io(chunk.io_overlap)
+    model, layout = worker_model(chunk.model, chunk.runs if overlap else 1)
     if model.sha256 != chunk.sha256:
         raise GeoprepError("the model file changed during the run", model.path)
     todo, pixels, existing = [], {}, 0
@@ -235,8 +240,7 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
         else:
             pixels[item.drive] = pixels.get(item.drive, 0) + counts
             existing += 1
-    tally = process(todo, model, chunk, policy,
-                    overlaps_io(chunk.io_overlap))
+    tally = process(todo, model, chunk, policy, overlap, layout.runs)
     for drive, counts in tally.pixels.items():
         pixels[drive] = pixels.get(drive, 0) + counts
     return {"written": tally.frames, "existing": existing, "seconds": tally.seconds,
@@ -254,12 +258,13 @@ threads the time its threads leave idle (they sleep between ops)."""
 def overlaps_io(mode: IoOverlap) -> bool:
     """Whether decoding and writing run beside ``session.run`` (``on``, and ``auto``),
     else between runs, on every core (``off``). Beside the model, an I/O thread takes
-    a core from one of onnxruntime's threads when they fill every core, and its parallel
-    sections wait for it: the model's time grows by about the I/O threads' CPU time.
-    Between runs that work is spread over the cores, but every batch waits for starting
-    and joining it. With ~5 ms of I/O CPU a frame the demo segmenter on 2 cores runs
-    faster beside the model (``benchmarks/bench_segment.py --io-overlap-arm``; figures
-    in docs/benchmarks.md); ``off`` is for I/O heavier than the model's time hides."""
+    a core from a run; with concurrent runs of one thread each
+    (:mod:`geoprep.segment.concurrency`) that run alone waits, where a run split over
+    every core would wait at each parallel section. Between runs that work is spread
+    over the cores, but every batch waits for starting and joining it. The demo
+    segmenter on 2 cores runs faster beside the model (``benchmarks/bench_segment.py
+    --io-overlap-arm``; figures in docs/benchmarks.md); ``off`` is for I/O heavier than
+    the model's time hides."""
     return mode != "off"
 
 
@@ -274,8 +279,8 @@ def _lower_priority() -> None:
 
 class _Inputs:
     """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
-    place, one per batch in flight (``in_flight``: those decoded ahead and the running
-    one).
+    place, one per batch in flight (``in_flight``: those decoded ahead, the one being
+    collected and the running ones).
     A buffer is refilled once its batch's run has returned: what the run returns never
     aliases its input (class ids are copied out of the binding, logits concatenated)."""
 
@@ -290,22 +295,38 @@ class _Inputs:
         return None if self.buffers is None else self.buffers[index % len(self.buffers)][:count]
 
 
+def _run_batch(model: SegModel, runs, fixed_mode: FixedMode) -> tuple[list, float]:
+    """``session.run`` over a batch's same-size runs (a model thread): [(run, output,
+    padded)] and the seconds it took."""
+    start, done = time.perf_counter(), []
+    for run, batch in runs:
+        if model.class_ids:
+            output = predict_classes(model, batch)
+            done.append((run, output, output.shape[1:]))
+        else:
+            done.append((run, *predict_coarse(model, batch, fixed_mode)))
+    return done, time.perf_counter() - start
+
+
 def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Policy,
-            overlap: bool) -> Tally:
+            overlap: bool, runs: int = 1) -> Tally:
     """Decode + preprocess into the batches' buffers (threads; one not started when its
-    batch is due runs on this thread) -> run (this thread) -> argmax + encode + write
-    (threads of their own, so that a slow write never holds up decoding). ``overlap``:
-    the decodes run :data:`PREFETCH` batches ahead, beside ``session.run``, so that it
-    is never kept waiting; else (:func:`overlaps_io`) each batch is decoded after the
-    last run, beside that batch's writes, and both are done before the next run. Masks,
-    their order and the errors are those of a serial loop."""
+    batch is due runs on this thread) -> ``session.run`` (``runs`` model threads, each
+    batch on one) -> argmax + encode + write (threads of their own, so that a slow write
+    never holds up decoding). ``overlap``: the decodes run :data:`PREFETCH` batches
+    ahead, beside the runs, so that a model thread is never kept waiting; else
+    (:func:`overlaps_io`) one batch runs at a time, decoded after the last run, beside
+    that batch's writes, and both are done before the next run. Masks, their order and
+    the errors are those of a serial loop."""
     tally = Tally()
-    ahead = PREFETCH if overlap else 0
+    ahead, runs = (PREFETCH, max(1, runs)) if overlap else (0, 1)
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
-    inputs = _Inputs(items, chunk.batch, input_multiple(model), ahead + 1)
+    # in use at a decode's submission: `runs` batches running, one decoded, `ahead` ahead
+    inputs = _Inputs(items, chunk.batch, input_multiple(model), runs + ahead + 1)
     workers = max(1, chunk.io_workers)
     with ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
-            ThreadPoolExecutor(workers, initializer=_lower_priority) as writer:
+            ThreadPoolExecutor(workers, initializer=_lower_priority) as writer, \
+            ThreadPoolExecutor(runs) as runner:
         def submit(index: int) -> list[tuple[Future, tuple]]:
             buffer = inputs.batch(index, len(chunks[index]))
             outs = [None] * len(chunks[index]) if buffer is None else list(buffer)
@@ -314,12 +335,23 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
 
         def collect(future: Future, args: tuple):
             # a decode not yet started (its threads starved by other jobs) runs here, at
-            # the model's priority, rather than keep session.run waiting for it
+            # the model's priority, rather than keep a model thread waiting for it
             return load_input(*args) if future.cancel() else future.result()
+
+        running: deque[Future] = deque()
+        finishing: list[tuple[str, Future]] = []
+
+        def retire() -> None:  # the oldest run's masks to the writers, in batch order
+            done, seconds = running.popleft().result()
+            tally.seconds["run"] += seconds
+            for run, outputs, padded in done:
+                finishing.extend((item.drive, writer.submit(finish, item, output, padded,
+                                                            model.categories))
+                                 for (item, _), output in zip(run, outputs))
+                tally.frames += len(run)
 
         pending: deque[list[tuple[Future, tuple]]] = deque(
             submit(i) for i in range(min(ahead, len(chunks))))
-        finishing: list[tuple[str, Future]] = []
         for index, batch_items in enumerate(chunks):
             if not pending:  # no overlap: decoded now, beside the last batch's writes
                 pending.append(submit(index))
@@ -335,22 +367,17 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
                 tally.seconds["decode"] += result[1]
                 tally.seconds["preprocess"] += result[2]
             buffer = inputs.batch(index, len(batch_items))
-            runs = ([(loaded, buffer)] if buffer is not None and len(loaded) == len(buffer)
-                    else _same_size_runs(loaded))
+            same = ([(loaded, buffer)] if buffer is not None and len(loaded) == len(buffer)
+                    else list(_same_size_runs(loaded)))
             if not overlap:
                 wait([future for _, future in finishing])
-            for run, batch in runs:
-                start = time.perf_counter()
-                if model.class_ids:
-                    logits = predict_classes(model, batch)
-                    padded = logits.shape[1:]
-                else:
-                    logits, padded = predict_coarse(model, batch, chunk.fixed_mode)
-                tally.add("run", start)
-                finishing += [(item.drive, writer.submit(finish, item, logit, padded,
-                                                         model.categories))
-                              for (item, _), logit in zip(run, logits)]
-                tally.frames += len(run)
+            while len(running) >= runs:
+                retire()
+            running.append(runner.submit(_run_batch, model, same, chunk.fixed_mode))
+            if not overlap:
+                retire()
+        while running:
+            retire()
         for drive, future in finishing:
             counts, post, encode = future.result()
             tally.pixels[drive] = tally.pixels.get(drive, 0) + counts
@@ -411,6 +438,7 @@ class SegmentSummary:
     skipped: list[dict]
     previews: list[str]
     providers: list[str]
+    layout: RunLayout
     report: Path
 
 
@@ -444,7 +472,7 @@ def segment_tasks(items: list[Item], model: SegModel, options: SegmentOptions) -
             key=f"{drive}-image_0{camera}-{block:06d}", units=len(group),
             payload=SegmentChunk(tuple(group), options.spec, model.sha256, options.batch,
                                  options.fixed_mode, options.io_workers, options.force,
-                                 options.io_overlap),
+                                 options.io_overlap, options.runs),
             fingerprint=hashlib.sha256(json.dumps(content).encode()).hexdigest()))
     return tasks
 
@@ -464,7 +492,8 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
             written before the error stay and a re-run resumes after them.
     """
     started = time.perf_counter()
-    model = cached_model(options.spec)
+    model, layout = worker_model(options.spec,
+                                 options.runs if overlaps_io(options.io_overlap) else 1)
     remove_temp_files(workdir / MASK_DIR)  # of a killed run
     check_options_record(masks_options_path(workdir), {
         "model_sha256": model.sha256, "category_map": model.categories.name,
@@ -492,11 +521,12 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
         root=workdir / MASK_DIR, written=written, existing=existing,
         seconds=time.perf_counter() - started, pipeline_seconds=pipeline_seconds,
         stage_seconds=seconds, fractions=fractions(results, model.categories),
-        skipped=skipped, previews=previews, providers=model.providers,
+        skipped=skipped, previews=previews, providers=model.providers, layout=layout,
         report=report_path(workdir, MASK_DIR))
     atomic_write_text(summary.report, json.dumps({
         "geoprep_version": __version__, "raw_root": str(raw_root), "model": str(model.path),
         "model_sha256": model.sha256, "providers": model.providers,
+        "concurrent_runs": layout.runs, "threads_per_run": layout.threads,
         "category_map": model.categories.name, "categories": list(model.categories.categories),
         "preprocess": asdict(model.preprocess), "written": summary.written,
         "existing": existing, "stage_seconds": seconds,
@@ -510,7 +540,9 @@ def format_summary(summary: SegmentSummary) -> str:
     stages = ", ".join(f"{k} {1000 * v / per:.1f}" for k, v in summary.stage_seconds.items())
     lines = [f"segment: wrote {summary.written} mask(s), {summary.existing} already done, in "
              f"{summary.seconds:.1f} s ({summary.written / max(summary.seconds, 1e-9):.1f} "
-             f"frames/s) on {', '.join(summary.providers)} -> {summary.root}",
+             f"frames/s) on {', '.join(summary.providers)} ({summary.layout.runs} "
+             f"concurrent run(s), {summary.layout.threads or 'default'} thread(s) each) -> "
+             f"{summary.root}",
              f"  ms/frame by stage: {stages}"]
     for drive, fr in summary.fractions.items():
         parts = ", ".join(f"{k} {100 * v:.1f}%" for k, v in fr.items() if v > 0)
