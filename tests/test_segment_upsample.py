@@ -196,3 +196,21 @@ def test_demo_masks_equal_the_argmax_of_the_whole_models_output(tmp_path):
         assert got is not None  # a real segmenter: decided at the coarse resolution
         assert not ((got != expected) & ~tie).any()
         assert len(np.unique(expected)) >= 5
+
+
+@pytest.mark.parametrize("coarse,padded,size,shared", [
+    ((24, 78), (96, 312), (94, 310), True),     # x4: a first, inner and last kind an axis
+    ((37, 41), (96, 160), (96, 160), False),    # no integer scale: a kind for most rows
+])
+def test_cells_of_one_kind_have_the_same_block_of_weights(coarse, padded, size, shared):
+    grid = upsample.geometry(coarse, padded, size)
+    assert grid.shared == shared
+    weights = [w.reshape(size) for w in grid.weights]
+    for axis, (kind, start, count) in enumerate(((grid.row_kind, grid.row_start, grid.row_count),
+                                                 (grid.col_kind, grid.col_start, grid.col_count))):
+        assert len(np.unique(kind)) == grid.kinds[axis]
+        for k in np.unique(kind):
+            blocks = {(int(count[i]), *(np.take(w, np.arange(start[i], start[i] + count[i]),
+                                                axis=axis).tobytes() for w in weights))
+                      for i in np.nonzero(kind == k)[0]}
+            assert len(blocks) == 1  # one count and one set of weights per kind

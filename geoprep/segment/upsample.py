@@ -25,6 +25,9 @@ import numpy as np
 BORDER_LIMIT = 0.3
 """Above this fraction of undecided pixels (noisy logits: random nets) the logits are
 upsampled whole (:func:`geoprep.segment.inference.resize_maps`) instead."""
+SHARED_KINDS = 8
+"""Most block kinds an axis may have for the cells of one kind to share their weights
+(:class:`Geometry`; an integer scale has 3: the first block, the inner ones, the last)."""
 BOUND_MARGIN = np.float32(1e-5)
 """Relative margin by which a taps' class must beat the bound on the others to be taken
 without blending every channel (covers the float rounding of the bound)."""
@@ -77,6 +80,8 @@ class Geometry:
             ``row_start[i] ..`` (``row_count[i]`` of them) have ``y0 == i``; columns alike.
         weights: 4 x (H * W) float32, flat: each output pixel's w11, w21, w12, w22
             (``wx0 * wy0``, ``wx1 * wy0``, ``wx0 * wy1``, ``wx1 * wy1``).
+        row_kind / col_kind: (h,) / (w,) int64: coarse rows (columns) whose blocks have
+            the same rows and weights share a kind; ``kinds``: how many of each.
     """
 
     y0: np.ndarray
@@ -86,6 +91,25 @@ class Geometry:
     col_start: np.ndarray
     col_count: np.ndarray
     weights: tuple[np.ndarray, ...]
+    row_kind: np.ndarray
+    col_kind: np.ndarray
+    kinds: tuple[int, int]
+
+    @property
+    def shared(self) -> bool:
+        """Whether cells of one (row kind, column kind) are few enough kinds to be decided
+        together with one block of weights (:data:`SHARED_KINDS`)."""
+        return max(self.kinds) <= SHARED_KINDS
+
+
+def block_kinds(start: np.ndarray, count: np.ndarray, w0: np.ndarray, w1: np.ndarray
+                ) -> np.ndarray:
+    """Shape: (n,) block starts and counts of one axis, (N,) weights -> (n,) int64 kind of
+    each block: equal for blocks of the same count and weights (once per geometry)."""
+    kinds: dict[tuple, int] = {}
+    return np.array([kinds.setdefault((c, w0[a:a + c].tobytes(), w1[a:a + c].tobytes()),
+                                      len(kinds))
+                     for a, c in zip(start.tolist(), count.tolist())], dtype=np.int64)
 
 
 @lru_cache(maxsize=4)
@@ -100,11 +124,15 @@ def geometry(coarse: tuple[int, int], padded: tuple[int, int], size: tuple[int, 
                                                                              (x0, coarse[1]))]
     weights = tuple((wx[None, :] * wy[:, None]).reshape(-1)
                     for wy in (wy0, wy1) for wx in (wx0, wx1))
-    arrays = (y0, x0, spans[0][0], spans[0][1] - spans[0][0], spans[1][0],
-              spans[1][1] - spans[1][0], *weights)
+    counts = [right - left for left, right in spans]
+    row_kind = block_kinds(spans[0][0], counts[0], wy0, wy1)
+    col_kind = block_kinds(spans[1][0], counts[1], wx0, wx1)
+    arrays = (y0, x0, spans[0][0], counts[0], spans[1][0], counts[1], *weights, row_kind,
+              col_kind)
     for array in arrays:
         array.setflags(write=False)
-    return Geometry(*arrays[:6], weights)
+    return Geometry(*arrays[:6], weights, row_kind, col_kind,
+                    (int(row_kind.max(initial=0)) + 1, int(col_kind.max(initial=0)) + 1))
 
 
 def _blend(values: tuple, weights: tuple) -> np.ndarray:
@@ -139,7 +167,8 @@ def _decide_cells(ids: np.ndarray, pixels: np.ndarray, weights: tuple, classes: 
     pixels each whose taps hold k distinct classes (the same P and k for all g).
 
     Shape: ``ids`` (H * W,) uint8, flat; ``pixels`` (g, P) flat output indices;
-    ``weights`` 4 x (g, P) float32 (w11, w21, w12, w22 of each pixel); ``classes``
+    ``weights`` 4 x (g, P) float32 (w11, w21, w12, w22 of each pixel), or 4 x (1, P)
+    where the cells share them; ``classes``
     (g, k) the taps' distinct classes, ascending; ``values`` (k, 4 taps, g) each one's
     logit at each tap; ``seconds`` (4, g) the taps' second-best logits; ``taps`` (g, 4)
     flat coarse indices.
@@ -160,7 +189,7 @@ def _decide_cells(ids: np.ndarray, pixels: np.ndarray, weights: tuple, classes: 
         planes = logits.reshape(logits.shape[0], -1).T
         near = taps[np.nonzero(rest)[0]]
         blended = _blend(tuple(planes[near[:, t]] for t in range(4)),
-                         tuple(w[rest][:, None] for w in weights))
+                         tuple(np.broadcast_to(w, rest.shape)[rest][:, None] for w in weights))
         ids[pixels[rest]] = blended.argmax(axis=1)
 
 
@@ -171,8 +200,10 @@ def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[in
 
     The output pixels of a border cell (those whose top-left tap it is) form a block,
     its row span by its column span (:class:`Geometry`; at a scale of 4: 4 x 4 inside,
-    more or fewer at the image's edges). Cells of one block size and number of distinct
-    tap classes are decided together, each cell's tap values broadcast over its block.
+    more or fewer at the image's edges). Cells of one block kind (size and weights: one
+    block of weights for them all, where an axis has few kinds) or else of one block size,
+    and of one number of distinct tap classes, are decided together, each cell's tap
+    values broadcast over its block.
 
     Shape: ``logits`` (C, h, w) float32; ``padded`` (H', W'); ``size`` (H, W) <= (H', W');
     returns (H, W) uint8.
@@ -199,14 +230,18 @@ def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[in
                                 + taps.T[None, :, :]]
     seconds = second.reshape(-1)[taps].T  # (4, m)
     corners = grid.row_start[ci] * size[1] + grid.col_start[cj]  # each block's first pixel
-    groups = (block_rows * (grid.col_count.max() + 1) + block_cols) * 5 + distinct
+    if grid.shared:
+        groups = (grid.row_kind[ci] * grid.kinds[1] + grid.col_kind[cj]) * 5 + distinct
+    else:
+        groups = (block_rows * (grid.col_count.max() + 1) + block_cols) * 5 + distinct
     flat = ids.reshape(-1)
     for group in np.unique(groups[(block_rows > 0) & (block_cols > 0)]):
         cells = np.nonzero(groups == group)[0]
         rows, cols, k = block_rows[cells[0]], block_cols[cells[0]], distinct[cells[0]]
         offsets = (np.arange(rows)[:, None] * size[1] + np.arange(cols)).reshape(-1)
         pixels = corners[cells][:, None] + offsets  # (g, rows * cols)
-        _decide_cells(flat, pixels, tuple(w.take(pixels) for w in grid.weights),
+        _decide_cells(flat, pixels, tuple(w.take(pixels[:1] if grid.shared else pixels)
+                                          for w in grid.weights),
                       classes[cells, :k], values[:k, :, cells], seconds[:, cells], logits,
                       taps[cells])
     return ids
