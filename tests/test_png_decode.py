@@ -173,3 +173,20 @@ def row_filters(png: bytes, row_bytes: int) -> bytes:
             parts.append(png[pos + 8:pos + 8 + length])
         pos += 12 + length
     return zlib.decompress(b"".join(parts))[::row_bytes + 1]
+
+
+def test_a_scratch_is_reused_and_each_decode_gives_its_own_pixels():
+    from geoprep.io.png_decode import Scratch
+
+    rng = np.random.default_rng(3)
+    first, second = (rng.integers(0, 256, (9, 13, 3), dtype=np.uint8) for _ in range(2))
+    smaller = rng.integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    scratch = Scratch()
+    one = decode_png(encode(first, [1] * 9), scratch)
+    assert np.array_equal(one, first) and np.shares_memory(one, scratch.pixels)
+    two = decode_png(encode(second, [1, 0] * 4 + [1]), scratch)
+    assert np.array_equal(two, second) and np.shares_memory(two, one)  # the same buffer
+    three = decode_png(encode(smaller, [1] * 5), scratch)  # another size: new buffers
+    assert np.array_equal(three, smaller) and not np.shares_memory(three, two)
+    up = decode_png(encode(first, [2] * 9), scratch)  # Up rows, libpng's: a new array
+    assert np.array_equal(up, first) and not np.shares_memory(up, scratch.pixels)

@@ -43,10 +43,28 @@ KNOWN_CHUNKS = frozenset({b"IHDR", b"IDAT", b"IEND"})
 one) and tRNS send the file to libpng, which maps or refuses it."""
 
 
-def decode_png(data: bytes) -> np.ndarray:
+class Scratch:
+    """Buffers that :func:`decode_png` reuses on one thread (the inflated rows and the
+    pixels): a result decoded into them is overwritten by the thread's next decode."""
+
+    def __init__(self) -> None:
+        self.rows: np.ndarray | None = None
+        self.pixels: np.ndarray | None = None
+
+    def take(self, rows: int, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """(rows,) and ``shape`` uint8 buffers, allocated where the last ones differ."""
+        if self.rows is None or self.rows.size != rows:
+            self.rows = np.empty(rows, np.uint8)
+        if self.pixels is None or self.pixels.shape != shape:
+            self.pixels = np.empty(shape, np.uint8)
+        return self.rows, self.pixels
+
+
+def decode_png(data: bytes, scratch: Scratch | None = None) -> np.ndarray:
     """The pixels of a PNG file as libpng (``imagecodecs.png_decode``) gives them, and
     its verdict on a file it refuses. Meant for files whose structure and CRCs
-    :func:`geoprep.io.png_check.check_png` has checked.
+    :func:`geoprep.io.png_check.check_png` has checked. The fast path decodes into
+    ``scratch`` where given (the result is then a view of it; libpng's are new arrays).
 
     Shape: returns (H, W, 3) uint8 RGB for an 8-bit RGB file, (H, W) for 8-bit grey;
     other files as ``png_decode`` returns them.
@@ -66,8 +84,11 @@ def decode_png(data: bytes) -> np.ndarray:
     idat = _image_data(data) if fast else None
     if idat is None or not _sub_or_none(idat, stride, min(height, PROBE_ROWS)):
         return _libpng(data)
+    shape = (height, width, channels) if channels > 1 else (height, width)
+    rows_out, pixels_out = (scratch.take(height * stride, (height, width, channels))
+                            if scratch is not None else (height * stride, None))
     try:
-        rows = deflate_decode(idat, out=height * stride)
+        rows = deflate_decode(idat, out=rows_out)
     except DeflateError:  # corrupt, or more data than rows (libpng warns and decodes)
         return _libpng(data)
     if len(rows) != height * stride:
@@ -76,9 +97,8 @@ def decode_png(data: bytes) -> np.ndarray:
     filters = rows[:, 0]
     if filters.max(initial=0) > SUB_OR_NONE:  # past the probed rows: inflated twice
         return _libpng(data)
-    shape = (height, width, channels) if channels > 1 else (height, width)
     filtered = rows[:, 1:].reshape(height, width, channels)
-    pixels = np.cumsum(filtered, axis=1, dtype=np.uint8)
+    pixels = np.cumsum(filtered, axis=1, dtype=np.uint8, out=pixels_out)
     unfiltered = filters == 0
     if unfiltered.any():
         pixels[unfiltered] = filtered[unfiltered]

@@ -9,7 +9,7 @@ import numpy as np
 
 from geoprep.errors import GeoprepError
 from geoprep.io.png_check import PngInfo, check_png
-from geoprep.io.png_decode import PngDataError, decode_png
+from geoprep.io.png_decode import PngDataError, Scratch, decode_png
 from geoprep.kitti.calib import CAM_TO_CAM, Calibration
 from geoprep.kitti.discovery import DriveRef
 
@@ -22,11 +22,13 @@ def _size_problem(info: PngInfo, size: tuple[int, int], camera: int) -> str | No
             f"{CAM_TO_CAM})")
 
 
-def read_camera_image(path: str | Path, size: tuple[int, int], camera: int) -> np.ndarray:
+def read_camera_image(path: str | Path, size: tuple[int, int], camera: int,
+                      scratch: Scratch | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB (the PNG's own order) of one camera image, checked before
     decoding, decoded by :func:`geoprep.io.png_decode.decode_png` (KITTI's Sub-filtered
     rows by libdeflate and a prefix sum, others by libpng; the GIL released): the same
-    pixels as OpenCV's decoder (``benchmarks/bench_png_decode.py``).
+    pixels as OpenCV's decoder (``benchmarks/bench_png_decode.py``); into ``scratch``
+    where given (the image is then overwritten by this thread's next decode).
 
     Raises:
         GeoprepError: naming the file: missing, corrupt PNG, or not 8-bit RGB of ``size``
@@ -42,7 +44,7 @@ def read_camera_image(path: str | Path, size: tuple[int, int], camera: int) -> n
     if problem:
         raise GeoprepError(problem, path)
     try:
-        return decode_png(data)
+        return decode_png(data, scratch)
     except PngDataError:
         raise GeoprepError("image does not decode (corrupt PNG data)", path) from None
 

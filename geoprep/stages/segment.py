@@ -35,6 +35,7 @@ from geoprep import __version__
 from geoprep.errors import GeoprepError, OnError, Policy
 from geoprep.stages.summary_lines import tail_lines
 from geoprep.io.atomic import atomic_write_bytes, atomic_write_text
+from geoprep.io.png_decode import Scratch
 from geoprep.io.preview import write_png
 from geoprep.datasets import Dataset
 from geoprep.kitti.images import read_camera_image
@@ -119,14 +120,20 @@ def input_multiple(model: SegModel) -> int:
     return model.preprocess.pad_multiple if model.fixed_size is None else 1
 
 
+_DECODE = threading.local()
+"""Each thread's :class:`~geoprep.io.png_decode.Scratch`: :func:`load_input` turns the
+decoded image into the model input before the thread decodes the next one."""
+
+
 def load_input(item: Item, model: SegModel, out: np.ndarray | None
                ) -> tuple[np.ndarray, float, float] | GeoprepError:
     """Decode and preprocess one image (worker thread): its (3, H', W') float32 model
     input, padded as :func:`input_multiple` says (written into ``out`` where given),
     decode and preprocess seconds; or the error naming the file."""
     start = time.perf_counter()
+    scratch = _DECODE.__dict__.setdefault("scratch", Scratch())
     try:
-        image = read_camera_image(item.image, item.size, item.camera)
+        image = read_camera_image(item.image, item.size, item.camera, scratch)
     except GeoprepError as error:
         return error
     decoded = time.perf_counter()
