@@ -73,9 +73,9 @@ def model_batches(model: SegModel, batch: np.ndarray) -> Iterator[tuple[np.ndarr
 def run_model(model: SegModel, batch: np.ndarray) -> np.ndarray:
     """``session.run``: (N, 3, H, W) input -> (N, C, h, w) logits, h <= H and w <= W
     (in chunks of the model's fixed batch size, if it has one)."""
-    output = np.concatenate([
-        model.session.run([model.run_output], {model.input_name: chunk})[0][:real]
-        for chunk, real in model_batches(model, batch)])
+    parts = [model.session.run([model.run_output], {model.input_name: chunk})[0][:real]
+             for chunk, real in model_batches(model, batch)]
+    output = parts[0] if len(parts) == 1 else np.concatenate(parts)  # one run: no copy
     logits = _as_logits(output, model)
     height, width = batch.shape[2:]
     if logits.shape[2] > height or logits.shape[3] > width:
