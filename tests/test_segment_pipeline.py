@@ -195,15 +195,21 @@ def _runs_and_io(monkeypatch, stage) -> list[tuple[str, bool]]:
     return seen
 
 
+def _nine_frames_one_truncated(tmp_path):
+    """A 9-frame synthetic drive whose image_02 frame 4 is truncated (skipped under
+    ``--on-error skip``), and a 2x-pooling colour model: (raw root, drive, bad, model)."""
+    raw, _ = synth_workdir(tmp_path, frames=9, size=(64, 32))
+    drive = next(raw.glob("*/*_sync"))
+    bad = drive / "image_02" / "data" / "0000000004.png"
+    bad.write_bytes(bad.read_bytes()[:-40])
+    return raw, drive, bad, colour_classes(tmp_path / "c.onnx", pool=2)
+
+
 def test_io_between_runs_never_overlaps_a_run_and_writes_the_same_bytes(tmp_path,
                                                                          monkeypatch):
     import geoprep.stages.segment as stage
 
-    raw, _ = synth_workdir(tmp_path, frames=9, size=(64, 32))
-    drive = next(raw.glob("*/*_sync"))
-    bad = drive / "image_02" / "data" / "0000000004.png"
-    bad.write_bytes(bad.read_bytes()[:-40])  # a frame of the second batch, skipped
-    model = colour_classes(tmp_path / "c.onnx", pool=2)
+    raw, drive, bad, model = _nine_frames_one_truncated(tmp_path)  # frame 4: 3rd batch of 2
     seen = _runs_and_io(monkeypatch, stage)
     outcomes = {}
     for mode in ("on", "off"):
@@ -248,11 +254,7 @@ def test_concurrent_runs_overlap_and_write_what_one_run_at_a_time_writes(tmp_pat
     import geoprep.stages.segment as stage
     from geoprep.segment.concurrency import RunLayout
 
-    raw, _ = synth_workdir(tmp_path, frames=9, size=(64, 32))
-    drive = next(raw.glob("*/*_sync"))
-    bad = drive / "image_02" / "data" / "0000000004.png"
-    bad.write_bytes(bad.read_bytes()[:-40])  # a frame of the third batch, skipped
-    model = colour_classes(tmp_path / "c.onnx", pool=2)
+    raw, drive, bad, model = _nine_frames_one_truncated(tmp_path)  # frame 4: 3rd batch of 2
     lock, going, most = threading.Lock(), [0], [0]
     run_batch = stage._run_batch
 
