@@ -67,8 +67,8 @@ def main() -> None:
             kitti_frames(synth.drive_dir, (1242, 375))
         options = segment.SegmentOptions(model=model_path("demo"), force=True,
                                          io_overlap=args.io_overlap)
-        model, layout = segment.worker_model(options.spec,
-                                             0 if args.io_overlap == "on" else 1)
+        model, _ = segment.worker_model(options.spec,
+                                        segment.requested_runs(0, args.io_overlap))
         if model.class_ids:
             raise SystemExit("the demo segmenter is not cut here: no coarse runs to trace")
         bare = bare_session(model.path, 0)  # one run at a time, every core

@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from geoprep.runner import usable_cores
 from geoprep.segment.concurrency import RunLayout, run_layout
 from geoprep.segment.model import SegModel, default_providers, load_model
 
@@ -56,8 +57,6 @@ def worker_model(spec: ModelSpec, runs: int) -> tuple[SegModel, RunLayout]:
     """This process's session for ``spec`` with its threads laid out for ``runs``
     concurrent runs (0 = choose) on this machine's cores and first provider
     (:func:`~geoprep.segment.concurrency.run_layout`), and that layout."""
-    from geoprep.runner import usable_cores
-
     provider = (spec.providers or default_providers() or ("CPUExecutionProvider",))[0]
     layout = run_layout(runs, spec.threads, provider, usable_cores())
     return cached_model(replace(spec, threads=layout.threads)), layout

@@ -81,7 +81,7 @@ class Geometry:
         weights: 4 x (H * W) float32, flat: each output pixel's w11, w21, w12, w22
             (``wx0 * wy0``, ``wx1 * wy0``, ``wx0 * wy1``, ``wx1 * wy1``).
         row_kind / col_kind: (h,) / (w,) int64: coarse rows (columns) whose blocks have
-            the same rows and weights share a kind; ``kinds``: how many of each.
+            the same rows and weights share a kind, numbered from 0.
     """
 
     y0: np.ndarray
@@ -93,7 +93,11 @@ class Geometry:
     weights: tuple[np.ndarray, ...]
     row_kind: np.ndarray
     col_kind: np.ndarray
-    kinds: tuple[int, int]
+
+    @property
+    def kinds(self) -> tuple[int, int]:
+        """How many row kinds and column kinds."""
+        return int(self.row_kind.max(initial=0)) + 1, int(self.col_kind.max(initial=0)) + 1
 
     @property
     def shared(self) -> bool:
@@ -105,11 +109,14 @@ class Geometry:
 def block_kinds(start: np.ndarray, count: np.ndarray, w0: np.ndarray, w1: np.ndarray
                 ) -> np.ndarray:
     """Shape: (n,) block starts and counts of one axis, (N,) weights -> (n,) int64 kind of
-    each block: equal for blocks of the same count and weights (once per geometry)."""
-    kinds: dict[tuple, int] = {}
-    return np.array([kinds.setdefault((c, w0[a:a + c].tobytes(), w1[a:a + c].tobytes()),
-                                      len(kinds))
-                     for a, c in zip(start.tolist(), count.tolist())], dtype=np.int64)
+    each block: equal for blocks of the same count and weights."""
+    width = int(count.max(initial=0))
+    offsets = np.arange(width)
+    inside = offsets < count[:, None]  # (n, width)
+    at = np.minimum(start[:, None] + offsets, len(w0) - 1)
+    keys = np.where(inside[..., None], np.stack([w0[at], w1[at]], axis=-1), -1)  # weights >= 0
+    keys = np.concatenate([count[:, None], keys.reshape(len(count), -1)], axis=1)
+    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
 @lru_cache(maxsize=4)
@@ -131,8 +138,7 @@ def geometry(coarse: tuple[int, int], padded: tuple[int, int], size: tuple[int, 
               col_kind)
     for array in arrays:
         array.setflags(write=False)
-    return Geometry(*arrays[:6], weights, row_kind, col_kind,
-                    (int(row_kind.max(initial=0)) + 1, int(col_kind.max(initial=0)) + 1))
+    return Geometry(*arrays[:6], weights, row_kind, col_kind)
 
 
 def _blend(values: tuple, weights: tuple) -> np.ndarray:

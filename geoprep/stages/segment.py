@@ -109,9 +109,6 @@ class Tally:
     pixels: dict[str, np.ndarray] = field(default_factory=dict)
     frames: int = 0
 
-    def add(self, stage: str, start: float) -> None:
-        self.seconds[stage] += time.perf_counter() - start
-
 
 def input_multiple(model: SegModel) -> int:
     """What frames are padded to before the model: a dynamic model's ``pad_multiple``
@@ -233,8 +230,7 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
         ``{"written": n, "existing": m, "pixels": {drive: (256,) counts}, "seconds":
         {stage: s}}``.
     """
-    overlap = overlaps_io(chunk.io_overlap)
-    model, layout = worker_model(chunk.model, chunk.runs if overlap else 1)
+    model, layout = worker_model(chunk.model, requested_runs(chunk.runs, chunk.io_overlap))
     if model.sha256 != chunk.sha256:
         raise GeoprepError("the model file changed during the run", model.path)
     todo, pixels, existing = [], {}, 0
@@ -247,7 +243,7 @@ def segment_task(chunk: SegmentChunk, policy: Policy) -> dict:
         else:
             pixels[item.drive] = pixels.get(item.drive, 0) + counts
             existing += 1
-    tally = process(todo, model, chunk, policy, overlap, layout.runs)
+    tally = process(todo, model, chunk, policy, overlaps_io(chunk.io_overlap), layout.runs)
     for drive, counts in tally.pixels.items():
         pixels[drive] = pixels.get(drive, 0) + counts
     return {"written": tally.frames, "existing": existing, "seconds": tally.seconds,
@@ -275,6 +271,13 @@ def overlaps_io(mode: IoOverlap) -> bool:
     return mode != "off"
 
 
+def requested_runs(runs: int, mode: IoOverlap) -> int:
+    """The concurrent runs to lay the session out for (0 = choose;
+    :func:`~geoprep.segment.sessions.worker_model`): ``runs`` where the I/O runs beside
+    them, one on every thread where it runs between them (``off``)."""
+    return runs if overlaps_io(mode) else 1
+
+
 def _lower_priority() -> None:
     """Thread initializer: this thread's niceness up by :data:`IO_NICENESS` (Linux
     only: elsewhere ``setpriority`` would renice the whole process)."""
@@ -289,7 +292,8 @@ class _Inputs:
     place, one per batch in flight (``in_flight``: those decoded ahead, the one being
     collected and the running ones).
     A buffer is refilled once its batch's run has returned: what the run returns never
-    aliases its input (class ids are copied out of the binding, logits concatenated)."""
+    aliases its input (class ids are copied out of the binding; onnxruntime returns the
+    logits in arrays of its own)."""
 
     def __init__(self, items: list[Item], batch: int, multiple: int, in_flight: int):
         sizes = {padded_size((i.size[1], i.size[0]), multiple) for i in items}
@@ -322,11 +326,12 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
     batch on one) -> argmax + encode + write (threads of their own, so that a slow write
     never holds up decoding). ``overlap``: the decodes run :data:`PREFETCH` batches
     ahead, beside the runs, so that a model thread is never kept waiting; else
-    (:func:`overlaps_io`) one batch runs at a time, decoded after the last run, beside
+    (:func:`overlaps_io`; ``runs`` is then 1: :func:`requested_runs`) one batch runs at
+    a time, decoded after the last run, beside
     that batch's writes, and both are done before the next run. Masks, their order and
     the errors are those of a serial loop."""
     tally = Tally()
-    ahead, runs = (PREFETCH, max(1, runs)) if overlap else (0, 1)
+    ahead, runs = (PREFETCH if overlap else 0), max(1, runs)
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
     # in use at a decode's submission: `runs` batches running, one decoded, `ahead` ahead
     inputs = _Inputs(items, chunk.batch, input_multiple(model), runs + ahead + 1)
@@ -500,7 +505,7 @@ def run_segment(raw_root: Path, workdir: Path, options: SegmentOptions, progress
     """
     started = time.perf_counter()
     model, layout = worker_model(options.spec,
-                                 options.runs if overlaps_io(options.io_overlap) else 1)
+                                 requested_runs(options.runs, options.io_overlap))
     remove_temp_files(workdir / MASK_DIR)  # of a killed run
     check_options_record(masks_options_path(workdir), {
         "model_sha256": model.sha256, "category_map": model.categories.name,
