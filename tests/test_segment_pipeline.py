@@ -25,6 +25,7 @@ from geoprep.segment.inference import predict_classes
 from geoprep.segment.model import load_model
 from geoprep.segment.preprocess import Preprocess, frame_to_input, pad_to_multiple
 from geoprep.stages.oracle import synth_workdir
+from geoprep.stages import segment as segment_stage
 from geoprep.stages.segment import SegmentOptions, run_segment
 from geoprep.workdir import mask_path
 from tests.onnx_models import DYNAMIC, colour_classes, save, tensor
@@ -111,6 +112,42 @@ def test_a_bad_frame_inside_a_batch_leaves_every_other_mask_byte_identical(tmp_p
             reference = mask_path(tmp_path / "clean", drive.name, camera, frame)
             assert ours.read_bytes() == reference.read_bytes()
             assert cv2.imread(str(ours), cv2.IMREAD_UNCHANGED).shape == (40, 96)
+
+
+def test_input_buffers_are_kept_across_tasks_and_never_held_twice():
+    pool = segment_stage._BufferPool()
+    shape = (2, 3, 8, 8)
+    held = pool.take(shape, 3)
+    assert len({id(a) for a in held}) == 3 and all(a.shape == shape for a in held)
+    other = pool.take(shape, 2)  # while the first three are held: new arrays
+    assert not {id(a) for a in other} & {id(a) for a in held}
+    pool.give(held)
+    again = pool.take(shape, 4)  # the kept three first, then one new
+    assert {id(a) for a in again[:3]} == {id(a) for a in held}
+    assert id(again[3]) not in {id(a) for a in held + other}
+    pool.give(again)
+    smaller = pool.take((1, 3, 8, 8), 1)  # another shape: the kept ones are dropped
+    pool.give(smaller + other)  # arrays of a shape no longer kept are not kept
+    assert pool.take((1, 3, 8, 8), 2)[0] is smaller[0]
+    assert not {id(a) for a in pool.take(shape, 4)} & {id(a) for a in held + other}
+
+
+def test_kept_input_buffers_never_leak_a_previous_task_into_a_mask(tmp_path, monkeypatch):
+    model = colour_classes(tmp_path / "c.onnx", pool=4)
+    first, _ = synth_workdir(tmp_path / "first", frames=6, size=(96, 40), seed=5)
+    second, _ = synth_workdir(tmp_path / "second", frames=6, size=(96, 40), seed=9)
+    drive = next(second.glob("*/*_sync"))
+    bad = drive / "image_02" / "data" / "0000000001.png"
+    bad.write_bytes(bad.read_bytes()[:-40])  # truncated: its buffer slot keeps old pixels
+    options = SegmentOptions(model=model, batch=3, threads=1, force=True, on_error="skip")
+    monkeypatch.setattr(segment_stage, "_BUFFERS", segment_stage._BufferPool())
+    run_segment(second, tmp_path / "fresh", options, progress=False)  # fresh buffers
+    run_segment(first, tmp_path / "other", options, progress=False)  # fills the kept ones
+    run_segment(second, tmp_path / "kept", options, progress=False)
+    for frame in (0, 2, 3, 4, 5):
+        kept, fresh = (mask_path(tmp_path / w, drive.name, 2, frame) for w in ("kept", "fresh"))
+        assert kept.read_bytes() == fresh.read_bytes()
+    assert not mask_path(tmp_path / "kept", drive.name, 2, 1).exists()
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="per-thread niceness is Linux's")

@@ -3,7 +3,8 @@ images are Sub-filtered throughout).
 
 There the pixels are the inflated rows' prefix sums along each row, per channel (PNG's
 Sub filter: ``x[i] = f[i] + x[i - channels]`` mod 256), so libdeflate's inflate
-(``imagecodecs.deflate_decode``: about half zlib's time) and one NumPy ``cumsum`` give
+(``imagecodecs.deflate_decode``: about half zlib's time) and one uint8 prefix sum
+(``imagecodecs.delta_decode``: 3/4 of a NumPy ``cumsum``'s time) give
 libpng's pixels in ~0.65 of its CPU (``benchmarks/bench_png_decode.py``); ``geoprep
 synth`` writes such files (:mod:`geoprep.io.png_encode`). Any other PNG (Up, Average or
 Paeth rows, as OpenCV writes; 16-bit, palette, alpha, transparency, interlace) goes to
@@ -17,7 +18,7 @@ import struct
 import zlib
 
 import numpy as np
-from imagecodecs import DeflateError, deflate_decode, png_decode
+from imagecodecs import DeflateError, deflate_decode, delta_decode, png_decode
 
 from geoprep.io.png_check import CHUNK_HEAD, COLOR_CHANNELS, SIGNATURE
 
@@ -98,7 +99,7 @@ def decode_png(data: bytes, scratch: Scratch | None = None) -> np.ndarray:
     if filters.max(initial=0) > SUB_OR_NONE:  # past the probed rows: inflated twice
         return _libpng(data)
     filtered = rows[:, 1:].reshape(height, width, channels)
-    pixels = np.cumsum(filtered, axis=1, dtype=np.uint8, out=pixels_out)
+    pixels = delta_decode(filtered, axis=1, out=pixels_out)
     unfiltered = filters == 0
     if unfiltered.any():
         pixels[unfiltered] = filtered[unfiltered]

@@ -287,10 +287,38 @@ def _lower_priority() -> None:
                            os.getpriority(os.PRIO_PROCESS, 0) + IO_NICENESS)
 
 
+class _BufferPool:
+    """Float32 arrays kept across a process's tasks, of one shape (the last asked for).
+    Fresh memory is faulted in by whoever first writes it, and NumPy asks for huge pages
+    for large arrays, which the kernel zeroes: for the demo segmenter's 32-frame tasks
+    that was ~0.7 ms of CPU a frame (``perf``: ``clear_page_erms`` under ``cv2.LUT``)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._shape: tuple[int, ...] | None = None
+        self._free: list[np.ndarray] = []
+
+    def take(self, shape: tuple[int, ...], count: int) -> list[np.ndarray]:
+        """``count`` (``shape``) float32 arrays, no other holder's (kept ones first)."""
+        with self._lock:
+            if shape != self._shape:
+                self._shape, self._free = shape, []
+            taken, self._free = self._free[:count], self._free[count:]
+        return taken + [np.empty(shape, np.float32) for _ in range(count - len(taken))]
+
+    def give(self, arrays: list[np.ndarray]) -> None:
+        """Arrays no longer used, to keep (those of the kept shape)."""
+        with self._lock:
+            self._free.extend(a for a in arrays if a.shape == self._shape)
+
+
+_BUFFERS = _BufferPool()
+
+
 class _Inputs:
     """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
     place, one per batch in flight (``in_flight``: those decoded ahead, the one being
-    collected and the running ones).
+    collected and the running ones), taken from and given back to :data:`_BUFFERS`.
     A buffer is refilled once its batch's run has returned: what the run returns never
     aliases its input (class ids are copied out of the binding; onnxruntime returns the
     logits in arrays of its own)."""
@@ -298,12 +326,17 @@ class _Inputs:
     def __init__(self, items: list[Item], batch: int, multiple: int, in_flight: int):
         sizes = {padded_size((i.size[1], i.size[0]), multiple) for i in items}
         shape = (min(batch, len(items)), 3, *next(iter(sizes))) if len(sizes) == 1 else None
-        self.buffers = None if shape is None else [np.empty(shape, np.float32)
-                                                   for _ in range(in_flight)]
+        self.buffers = None if shape is None else _BUFFERS.take(shape, in_flight)
 
     def batch(self, index: int, count: int) -> np.ndarray | None:
         """Batch ``index``'s buffer for its ``count`` frames (None: frames of several sizes)."""
         return None if self.buffers is None else self.buffers[index % len(self.buffers)][:count]
+
+    def release(self) -> None:
+        """Give the buffers back (every run that used them has returned)."""
+        if self.buffers is not None:
+            _BUFFERS.give(self.buffers)
+            self.buffers = None
 
 
 def _run_batch(model: SegModel, runs, fixed_mode: FixedMode) -> tuple[list, float]:
@@ -335,6 +368,18 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
     # in use at a decode's submission: `runs` batches running, one decoded, `ahead` ahead
     inputs = _Inputs(items, chunk.batch, input_multiple(model), runs + ahead + 1)
+    try:
+        _process_batches(chunks, inputs, model, chunk, policy, tally, ahead, runs)
+    finally:  # the thread pools have joined: no run holds a buffer
+        inputs.release()
+    return tally
+
+
+def _process_batches(chunks: list[list[Item]], inputs: _Inputs, model: SegModel,
+                     chunk: SegmentChunk, policy: Policy, tally: Tally, ahead: int,
+                     runs: int) -> None:
+    """:func:`process`'s loop over its ``chunks`` of frames (batches) into ``tally``."""
+    overlap = ahead > 0
     workers = max(1, chunk.io_workers)
     with ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
             ThreadPoolExecutor(workers, initializer=_lower_priority) as writer, \
@@ -395,7 +440,6 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
             tally.pixels[drive] = tally.pixels.get(drive, 0) + counts
             tally.seconds["postprocess"] += post
             tally.seconds["encode"] += encode
-    return tally
 
 
 PALETTE = np.array([[128, 64, 128], [60, 20, 220], [142, 0, 0], [70, 70, 70],
