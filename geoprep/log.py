@@ -26,8 +26,8 @@ class _StderrHandler(logging.StreamHandler):
 
 def setup_logging(verbose: int = 0) -> None:
     """Level WARNING, INFO at ``verbose`` 1, DEBUG at 2+; Python warnings logged too, and
-    imagecodecs' (libpng's) warnings at ``verbose`` 1+. Idempotent: one handler however
-    often it is called."""
+    imagecodecs' (libpng's warnings on a file it decodes anyway, named by
+    :mod:`geoprep.io.png_decode`). Idempotent: one handler however often it is called."""
     level = logging.WARNING - 10 * min(verbose, 2)
     for name in ("geoprep", "py.warnings", "imagecodecs"):
         log = logging.getLogger(name)
@@ -38,8 +38,6 @@ def setup_logging(verbose: int = 0) -> None:
             handler.addFilter(_lower_level)
             log.addHandler(handler)
     logging.captureWarnings(True)
-    # libpng's warnings on files it decodes anyway (e.g. surplus image data) name no file
-    logging.getLogger("imagecodecs").setLevel(logging.WARNING if verbose else logging.ERROR)
 
 
 def _lower_level(record: logging.LogRecord) -> bool:

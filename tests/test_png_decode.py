@@ -190,3 +190,29 @@ def test_a_scratch_is_reused_and_each_decode_gives_its_own_pixels():
     assert np.array_equal(three, smaller) and not np.shares_memory(three, two)
     up = decode_png(encode(first, [2] * 9), scratch)  # Up rows, libpng's: a new array
     assert np.array_equal(up, first) and not np.shares_memory(up, scratch.pixels)
+
+
+def test_libpngs_warnings_name_the_file_from_every_decode_thread(tmp_path, capsys):
+    """libpng decodes a file with surplus rows but warns; the warning line names the file
+    at the default verbosity, also where two threads decode at once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from geoprep.log import setup_logging
+
+    setup_logging(0)
+    paths = []
+    for n in range(4):
+        image, longer = make((6, 5, 3, n)), make((7, 5, 3, n + 10))
+        longer[:6] = image
+        header = encode(image, [1] * 6)[:33]
+        paths.append(tmp_path / f"frame{n}.png")
+        paths[-1].write_bytes(header + encode(longer, [1] * 7)[33:])  # a seventh row
+    with ThreadPoolExecutor(2) as pool:
+        decoded = list(pool.map(lambda p: read_camera_image(p, (5, 6), 2).copy(), paths * 3))
+    assert all(np.array_equal(d, make((6, 5, 3, i % 4))) for i, d in enumerate(decoded))
+    lines = [line for line in capsys.readouterr().err.splitlines() if "Too much image data" in line]
+    assert len(lines) == 12
+    assert sorted(lines) == sorted(f"warning: {p}: PNG warning: IDAT: Too much image data"
+                                   for p in paths * 3)
+    decode_png(paths[0].read_bytes())  # no path given: the warning names none
+    assert capsys.readouterr().err.strip() == "warning: PNG warning: IDAT: Too much image data"

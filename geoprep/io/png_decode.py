@@ -14,8 +14,11 @@ parallel.
 
 from __future__ import annotations
 
+import logging
 import struct
+import threading
 import zlib
+from pathlib import Path
 
 import numpy as np
 from imagecodecs import DeflateError, deflate_decode, delta_decode, png_decode
@@ -30,6 +33,23 @@ SUB_OR_NONE = 1
 PROBE_ROWS = 8
 """Rows inflated first (zlib, ~0.1 ms) to send a file with other filters straight to
 libpng, so that it is inflated once."""
+
+
+class _NameTheFile(logging.Filter):
+    """Puts the file this thread decodes (:func:`decode_png`'s ``path``) before
+    imagecodecs' log records: libpng's warnings on a file it decodes anyway (surplus
+    image data, a bad ancillary chunk) name no file."""
+
+    local = threading.local()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        path = getattr(self.local, "path", None)
+        if path is not None:
+            record.msg, record.args = f"{path}: {record.getMessage()}", ()
+        return True
+
+
+logging.getLogger("imagecodecs").addFilter(_NameTheFile())
 
 
 class PngDataError(ValueError):
@@ -61,11 +81,13 @@ class Scratch:
         return self.rows, self.pixels
 
 
-def decode_png(data: bytes, scratch: Scratch | None = None) -> np.ndarray:
+def decode_png(data: bytes, scratch: Scratch | None = None,
+               path: str | Path | None = None) -> np.ndarray:
     """The pixels of a PNG file as libpng (``imagecodecs.png_decode``) gives them, and
     its verdict on a file it refuses. Meant for files whose structure and CRCs
     :func:`geoprep.io.png_check.check_png` has checked. The fast path decodes into
     ``scratch`` where given (the result is then a view of it; libpng's are new arrays).
+    ``path``: the file's name, put before libpng's warnings on it.
 
     Shape: returns (H, W, 3) uint8 RGB for an 8-bit RGB file, (H, W) for 8-bit grey;
     other files as ``png_decode`` returns them.
@@ -84,20 +106,20 @@ def decode_png(data: bytes, scratch: Scratch | None = None) -> np.ndarray:
             and width and height)
     idat = _image_data(data) if fast else None
     if idat is None or not _sub_or_none(idat, stride, min(height, PROBE_ROWS)):
-        return _libpng(data)
+        return _libpng(data, path)
     shape = (height, width, channels) if channels > 1 else (height, width)
     rows_out, pixels_out = (scratch.take(height * stride, (height, width, channels))
                             if scratch is not None else (height * stride, None))
     try:
         rows = deflate_decode(idat, out=rows_out)
     except DeflateError:  # corrupt, or more data than rows (libpng warns and decodes)
-        return _libpng(data)
+        return _libpng(data, path)
     if len(rows) != height * stride:
-        return _libpng(data)
+        return _libpng(data, path)
     rows = np.frombuffer(rows, np.uint8).reshape(height, stride)
     filters = rows[:, 0]
     if filters.max(initial=0) > SUB_OR_NONE:  # past the probed rows: inflated twice
-        return _libpng(data)
+        return _libpng(data, path)
     filtered = rows[:, 1:].reshape(height, width, channels)
     pixels = delta_decode(filtered, axis=1, out=pixels_out)
     unfiltered = filters == 0
@@ -139,12 +161,15 @@ def _sub_or_none(idat: bytes, stride: int, rows: int) -> bool:
     return len(head) == rows * stride and max(head[::stride], default=0) <= SUB_OR_NONE
 
 
-def _libpng(data: bytes) -> np.ndarray:
+def _libpng(data: bytes, path: str | Path | None) -> np.ndarray:
     """``png_decode``, any failure of which (its errors, and the odd exception its error
-    text raises) is :class:`PngDataError`."""
+    text raises) is :class:`PngDataError`; its warnings named by ``path``."""
+    _NameTheFile.local.path = path
     try:
         return png_decode(data)
     except MemoryError:
         raise
     except Exception as exc:  # noqa: BLE001 - the decoder's verdict, whatever its type
         raise PngDataError(f"{type(exc).__name__} from libpng") from None
+    finally:
+        _NameTheFile.local.path = None

@@ -44,7 +44,7 @@ def read_camera_image(path: str | Path, size: tuple[int, int], camera: int,
     if problem:
         raise GeoprepError(problem, path)
     try:
-        return decode_png(data, scratch)
+        return decode_png(data, scratch, path)
     except PngDataError:
         raise GeoprepError("image does not decode (corrupt PNG data)", path) from None
 

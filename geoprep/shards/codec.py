@@ -26,7 +26,7 @@ JPEG_QUALITY = 95
 def _decode_png(data: bytes, path: str | Path) -> np.ndarray:
     """(H, W, 3) RGB or (H, W) pixels of checked PNG bytes (:func:`decode_png`)."""
     try:
-        return decode_png(data)
+        return decode_png(data, path=path)
     except PngDataError:
         raise GeoprepError("PNG not decodable (corrupt image data)", path) from None
 
