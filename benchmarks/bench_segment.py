@@ -26,7 +26,10 @@ writes Sub-filtered rows too, ~380 kB; both decoded by geoprep's fast path).
 Prints frames/s of each arm (best and median over the rounds) and its CPU seconds a
 frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine,
 <= 5% for PSPNet-50), the median of the per-round overheads (the figure to quote), the
-CPU overhead, and ms/frame per stage. Usage:
+CPU overhead, the median per-round overhead over the one bare arm fastest by its median
+(a fastest arm picked per round is the luckiest of three noisy samples: on a machine whose
+speed swings within seconds that baseline sits below every arm's typical rate), and
+ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
       [--io-overlap-arm] [--images synthetic|kitti]
@@ -204,6 +207,11 @@ def main() -> None:
               f"{100 * (statistics.median(ours) / statistics.median(baseline) - 1):+.1f}%, "
               f"median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
               "PSPNet-50 <= +5%)")
+        steady = min(bare, key=lambda name: statistics.median(wall[name]))
+        fixed = statistics.median(o / b - 1 for o, b in zip(ours, wall[steady]))
+        print(f"  over one bare arm, the fastest by its median ({steady}): median per round "
+              f"{100 * fixed:+.1f}%   (no arm picked per round, so the noise of three arms "
+              "does not lower the baseline)")
         same = f"{layout.runs} concurrent runs" if layout.runs > 1 else "geoprep's options"
         bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in (same, "geoprep"))
         print(f"  CPU overhead over the bare loop with the same options (this process, all "
