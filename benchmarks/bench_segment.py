@@ -34,9 +34,10 @@ ms/frame per stage. Usage:
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
       [--io-overlap-arm] [--images synthetic|kitti]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
-PSPNet-50 (random weights: the overhead does not depend on them):
+PSPNet-50 (random weights: the overhead does not depend on them; 8 frames a round, as
+4 frames cannot resolve its <= 5% on a machine whose speed swings within seconds):
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
-  python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 4 --batch 2
+  python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 8 --batch 1
 """
 
 from __future__ import annotations
