@@ -236,7 +236,8 @@ def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[in
                                 + taps.T[None, :, :]]
     seconds = second.reshape(-1)[taps].T  # (4, m)
     corners = grid.row_start[ci] * size[1] + grid.col_start[cj]  # each block's first pixel
-    if grid.shared:
+    shared = grid.shared
+    if shared:
         groups = (grid.row_kind[ci] * grid.kinds[1] + grid.col_kind[cj]) * 5 + distinct
     else:
         groups = (block_rows * (grid.col_count.max() + 1) + block_cols) * 5 + distinct
@@ -246,7 +247,7 @@ def upsampled_argmax(logits: np.ndarray, padded: tuple[int, int], size: tuple[in
         rows, cols, k = block_rows[cells[0]], block_cols[cells[0]], distinct[cells[0]]
         offsets = (np.arange(rows)[:, None] * size[1] + np.arange(cols)).reshape(-1)
         pixels = corners[cells][:, None] + offsets  # (g, rows * cols)
-        _decide_cells(flat, pixels, tuple(w.take(pixels[:1] if grid.shared else pixels)
+        _decide_cells(flat, pixels, tuple(w.take(pixels[:1] if shared else pixels)
                                           for w in grid.weights),
                       classes[cells, :k], values[:k, :, cells], seconds[:, cells], logits,
                       taps[cells])

@@ -318,7 +318,8 @@ _BUFFERS = _BufferPool()
 class _Inputs:
     """Preallocated (n, 3, H', W') float32 input batches that the decode threads fill in
     place, one per batch in flight (``in_flight``: those decoded ahead, the one being
-    collected and the running ones), taken from and given back to :data:`_BUFFERS`.
+    collected and the running ones), taken from :data:`_BUFFERS` and given back on
+    leaving the ``with`` block.
     A buffer is refilled once its batch's run has returned: what the run returns never
     aliases its input (class ids are copied out of the binding; onnxruntime returns the
     logits in arrays of its own)."""
@@ -332,8 +333,12 @@ class _Inputs:
         """Batch ``index``'s buffer for its ``count`` frames (None: frames of several sizes)."""
         return None if self.buffers is None else self.buffers[index % len(self.buffers)][:count]
 
-    def release(self) -> None:
-        """Give the buffers back (every run that used them has returned)."""
+    def __enter__(self) -> _Inputs:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Give the buffers back (entered before the thread pools: they have joined, so
+        no run holds one)."""
         if self.buffers is not None:
             _BUFFERS.give(self.buffers)
             self.buffers = None
@@ -366,22 +371,10 @@ def process(items: list[Item], model: SegModel, chunk: SegmentChunk, policy: Pol
     tally = Tally()
     ahead, runs = (PREFETCH if overlap else 0), max(1, runs)
     chunks = [items[i:i + chunk.batch] for i in range(0, len(items), chunk.batch)]
-    # in use at a decode's submission: `runs` batches running, one decoded, `ahead` ahead
-    inputs = _Inputs(items, chunk.batch, input_multiple(model), runs + ahead + 1)
-    try:
-        _process_batches(chunks, inputs, model, chunk, policy, tally, ahead, runs)
-    finally:  # the thread pools have joined: no run holds a buffer
-        inputs.release()
-    return tally
-
-
-def _process_batches(chunks: list[list[Item]], inputs: _Inputs, model: SegModel,
-                     chunk: SegmentChunk, policy: Policy, tally: Tally, ahead: int,
-                     runs: int) -> None:
-    """:func:`process`'s loop over its ``chunks`` of frames (batches) into ``tally``."""
-    overlap = ahead > 0
     workers = max(1, chunk.io_workers)
-    with ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
+    # in use at a decode's submission: `runs` batches running, one decoded, `ahead` ahead
+    with _Inputs(items, chunk.batch, input_multiple(model), runs + ahead + 1) as inputs, \
+            ThreadPoolExecutor(workers, initializer=_lower_priority) as loader, \
             ThreadPoolExecutor(workers, initializer=_lower_priority) as writer, \
             ThreadPoolExecutor(runs) as runner:
         def submit(index: int) -> list[tuple[Future, tuple]]:
@@ -440,6 +433,7 @@ def _process_batches(chunks: list[list[Item]], inputs: _Inputs, model: SegModel,
             tally.pixels[drive] = tally.pixels.get(drive, 0) + counts
             tally.seconds["postprocess"] += post
             tally.seconds["encode"] += encode
+    return tally
 
 
 PALETTE = np.array([[128, 64, 128], [60, 20, 220], [142, 0, 0], [70, 70, 70],
