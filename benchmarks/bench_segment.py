@@ -3,9 +3,10 @@
 The bare loop runs the model file as it stands (its own onnxruntime session, same
 threads) on already-decoded, already-normalised, already-padded inputs and only calls
 ``session.run`` batch after batch: the floor for this model on this machine. It runs
-twice, with geoprep's session options (intra-op threads that sleep between ops) and
-with onnxruntime's defaults (they spin); each round's overhead is over the faster of
-the two, so that geoprep's options never weaken the baseline. geoprep also decodes
+with geoprep's session options (intra-op threads that sleep between ops), with
+onnxruntime's defaults (they spin) and, where geoprep's layout has several concurrent
+runs of few threads each, as those concurrent runs; each round's overhead is over the
+fastest of them, so that geoprep's options never weaken the baseline. geoprep also decodes
 PNGs, preprocesses, maps categories and encodes/writes masks (in threads, beside the
 model or between runs as ``--io-overlap auto`` picks); on CPU a model ending in its own
 upsampling runs cut before it, class ids decided from the coarse logits, else the
@@ -25,24 +26,29 @@ only) in KITTI's own encoding (Sub-filtered rows, ~890 kB a frame; ``geoprep syn
 writes Sub-filtered rows too, ~380 kB; both decoded by geoprep's fast path).
 Prints frames/s of each arm (best and median over the rounds) and its CPU seconds a
 frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core machine,
-<= 5% for PSPNet-50), the median of the per-round overheads (the figure to quote), the
-CPU overhead, the median per-round overhead over the one bare arm fastest by its median
-(a fastest arm picked per round is the luckiest of three noisy samples: on a machine whose
-speed swings within seconds that baseline sits below every arm's typical rate), and
-ms/frame per stage. Usage:
+<= 5% for PSPNet-50): the median of the per-round overheads over the fastest bare arm of
+each round, and over the one bare arm fastest by its median over the run, each with a
+distribution-free 95% interval for the median (order statistics; a goal is met with
+confidence where the interval's top is within it); the per-round pick's bias (the same
+figure for the bare loop with geoprep's layout over the faster of the other bare loops:
+the luckiest of several noisy samples sits below every arm's typical rate, so an
+identical loop scores above zero); the CPU overhead; and ms/frame per stage. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
       [--io-overlap-arm] [--images synthetic|kitti]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
-PSPNet-50 (random weights: the overhead does not depend on them; 8 frames a round, as
-4 frames cannot resolve its <= 5% on a machine whose speed swings within seconds):
+PSPNet-50 (random weights: the overhead does not depend on them; rounds of 2 frames, one
+for each concurrent run, keep the arms compared within seconds of each other on a machine whose
+speed swings within seconds, and many rounds narrow the interval):
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
-  python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 8 --batch 1
+  python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 2 --batch 1 \
+      --rounds 40
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import statistics
@@ -68,6 +74,26 @@ def small_model(path: Path) -> Path:
         torch.nn.Conv2d(16, 32, 3, stride=2, padding=1), torch.nn.ReLU(),
         torch.nn.Conv2d(32, 32, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(32, 19, 1))
     return export_onnx(net, torch.randn(1, 3, 64, 64), path, {"pad_multiple": 4})
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """A distribution-free interval for the median of ``values`` (order statistics: the
+    k-th smallest and k-th largest, k the largest with P(Binomial(n, 1/2) < k) <=
+    (1 - level) / 2), covering at least ``level``; None where n is too small (< 6)."""
+    n, ordered = len(values), sorted(values)
+    tail, k = 0.0, 0
+    while tail + math.comb(n, k) / 2 ** n <= (1 - level) / 2:
+        tail += math.comb(n, k) / 2 ** n
+        k += 1
+    return (ordered[k - 1], ordered[n - k]) if k else None
+
+
+def overhead_line(ratios: list[float]) -> str:
+    """The median of per-round ``ratios - 1`` in percent, with its 95% interval."""
+    interval = median_interval(ratios)
+    span = (f" (95% interval {100 * (interval[0] - 1):+.1f}% .. {100 * (interval[1] - 1):+.1f}%)"
+            if interval else " (too few rounds for a 95% interval)")
+    return f"{100 * (statistics.median(ratios) - 1):+.1f}%{span}"
 
 
 def bare_session(path: Path, threads: int, geoprep_options: bool = True):
@@ -192,8 +218,8 @@ def main() -> None:
             baseline.append(min(wall[name][-1] for name in bare))
             rates = ", ".join(f"{name} {n / wall[name][-1]:7.3f}" for name in wall)
             print(f"  round {round_}: frames/s {rates}; overhead "
-                  f"{100 * (wall['geoprep'][-1] / baseline[-1] - 1):+.1f}%  "
-                  f"(load {os.getloadavg()[0]:.2f})")
+                  f"{100 * (wall['geoprep'][-1] / baseline[-1] - 1):+.1f}%, geoprep's runs "
+                  f"{stages[-1]['run'] / n:.3f} s a frame  (load {os.getloadavg()[0]:.2f})")
         titles = {**{name: f"bare, {name}" for name in bare}, "geoprep": "geoprep segment",
                   "graph": "bare, geoprep's session",
                   "other": f"geoprep, I/O {'between' if auto_overlaps else 'beside'} runs"}
@@ -202,18 +228,20 @@ def main() -> None:
                   f"{n / statistics.median(values):7.3f} frames/s, CPU "
                   f"{statistics.median(cpu[name]) / n:.3f} s a frame (median)")
         ours = wall["geoprep"]
-        paired = statistics.median(o / b - 1 for o, b in zip(ours, baseline))
         print(f"  overhead over the faster bare loop: best vs best "
               f"{100 * (min(ours) / min(baseline) - 1):+.1f}%, median vs median "
               f"{100 * (statistics.median(ours) / statistics.median(baseline) - 1):+.1f}%, "
-              f"median per round {100 * paired:+.1f}%   (goals: demo segmenter <= +25%, "
-              "PSPNet-50 <= +5%)")
+              f"median per round {overhead_line([o / b for o, b in zip(ours, baseline)])}   "
+              "(goals: demo segmenter <= +25%, PSPNet-50 <= +5%)")
         steady = min(bare, key=lambda name: statistics.median(wall[name]))
-        fixed = statistics.median(o / b - 1 for o, b in zip(ours, wall[steady]))
         print(f"  over one bare arm, the fastest by its median ({steady}): median per round "
-              f"{100 * fixed:+.1f}%   (no arm picked per round, so the noise of three arms "
-              "does not lower the baseline)")
+              f"{overhead_line([o / b for o, b in zip(ours, wall[steady])])}   (no arm "
+              "picked per round, so the noise of three arms does not lower the baseline)")
         same = f"{layout.runs} concurrent runs" if layout.runs > 1 else "geoprep's options"
+        others = [min(wall[o][r] for o in bare if o != same) for r in range(args.rounds)]
+        print(f"  the per-round pick's bias: the bare loop with geoprep's layout ({same}) over "
+              f"the faster of the others, median per round "
+              f"{overhead_line([w / b for w, b in zip(wall[same], others)])}")
         bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in (same, "geoprep"))
         print(f"  CPU overhead over the bare loop with the same options (this process, all "
               f"threads; less sensitive to other jobs than wall time): "
