@@ -29,10 +29,13 @@ frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core mach
 <= 5% for PSPNet-50): the median of the per-round overheads over the fastest bare arm of
 each round, and over the one bare arm fastest by its median over the run, each with a
 distribution-free 95% interval for the median (order statistics; a goal is met with
-confidence where the interval's top is within it); the per-round pick's bias (the same
-figure for the bare loop with geoprep's layout over the faster of the other bare loops:
-the luckiest of several noisy samples sits below every arm's typical rate, so an
-identical loop scores above zero); the CPU overhead; and ms/frame per stage. Usage:
+confidence where the interval's top is within it); the same figure for the bare loop
+with geoprep's layout over the faster of the other bare loops each round (where the
+loops run about equally fast, the per-round pick's bias: the luckiest of several noisy
+samples sits below every arm's typical rate, so a loop with no overhead scores above
+zero); the CPU overhead; and ms/frame per stage. Rounds of few frames charge concurrent
+runs (geoprep's and the bare loop's alike) the wait for the last run of the round,
+which a real run pays once a 32-frame task. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
       [--io-overlap-arm] [--images synthetic|kitti]
@@ -239,9 +242,11 @@ def main() -> None:
               "picked per round, so the noise of three arms does not lower the baseline)")
         same = f"{layout.runs} concurrent runs" if layout.runs > 1 else "geoprep's options"
         others = [min(wall[o][r] for o in bare if o != same) for r in range(args.rounds)]
-        print(f"  the per-round pick's bias: the bare loop with geoprep's layout ({same}) over "
-              f"the faster of the others, median per round "
-              f"{overhead_line([w / b for w, b in zip(wall[same], others)])}")
+        print(f"  the bare loop with geoprep's layout ({same}) over the faster of the other bare "
+              f"loops each round: median per round "
+              f"{overhead_line([w / b for w, b in zip(wall[same], others)])}   (where the "
+              "loops run about equally fast, as PSPNet-50's do, what a per-round pick adds "
+              "to a loop with no overhead)")
         bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in (same, "geoprep"))
         print(f"  CPU overhead over the bare loop with the same options (this process, all "
               f"threads; less sensitive to other jobs than wall time): "
