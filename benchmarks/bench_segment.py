@@ -29,8 +29,9 @@ frame, geoprep's overhead (goals: <= 25% for the demo segmenter on a 2-core mach
 <= 5% for PSPNet-50): the median of the per-round overheads over the fastest bare arm of
 each round, and over the one bare arm fastest by its median over the run, each with a
 distribution-free 95% interval for the median (order statistics; a goal is met with
-confidence where the interval's top is within it); the same figure for the bare loop
-with geoprep's layout over the faster of the other bare loops each round (where the
+confidence where the interval's top is within it); the same over the bare loop with
+geoprep's layout (what the pipeline adds around the same ``session.run`` calls); the
+same figure for the bare loop with geoprep's layout over the faster of the other bare loops each round (where the
 loops run about equally fast, the per-round pick's bias: the luckiest of several noisy
 samples sits below every arm's typical rate, so a loop with no overhead scores above
 zero); the CPU overhead; and ms/frame per stage. Rounds of few frames charge concurrent
@@ -241,6 +242,9 @@ def main() -> None:
               f"{overhead_line([o / b for o, b in zip(ours, wall[steady])])}   (no arm "
               "picked per round, so the noise of three arms does not lower the baseline)")
         same = f"{layout.runs} concurrent runs" if layout.runs > 1 else "geoprep's options"
+        print(f"  over the bare loop with geoprep's layout ({same}): "
+              f"median per round {overhead_line([o / b for o, b in zip(ours, wall[same])])}   "
+              "(what the pipeline adds around the same session.run calls)")
         others = [min(wall[o][r] for o in bare if o != same) for r in range(args.rounds)]
         print(f"  the bare loop with geoprep's layout ({same}) over the faster of the other bare "
               f"loops each round: median per round "
