@@ -41,12 +41,16 @@ which a real run pays once a 32-frame task. Usage:
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
       [--io-overlap-arm] [--images synthetic|kitti]
 Without --model, a small 19-class conv net (random weights, stride 4) is exported first.
-PSPNet-50 (random weights: the overhead does not depend on them; rounds of 2 frames, one
-for each concurrent run, keep the arms compared within seconds of each other on a machine whose
-speed swings within seconds, and many rounds narrow the interval):
+PSPNet-50 (random weights: the overhead does not depend on them). Rounds of 2 frames, one
+for each concurrent run, keep the arms compared within seconds of each other on a machine
+whose speed swings within seconds (the figure over geoprep's layout is the tight one);
+rounds of 6 frames charge the concurrent runs a third of the round-end wait, for the
+comparison with one run over every core:
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
   python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 2 --batch 1 \
-      --rounds 40
+      --rounds 80
+  python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 6 --batch 1 \
+      --rounds 24
 """
 
 from __future__ import annotations
