@@ -31,10 +31,10 @@ each round, and over the one bare arm fastest by its median over the run, each w
 distribution-free 95% interval for the median (order statistics; a goal is met with
 confidence where the interval's top is within it); the same over the bare loop with
 geoprep's layout (what the pipeline adds around the same ``session.run`` calls); the
-same figure for the bare loop with geoprep's layout over the faster of the other bare loops each round (where the
-loops run about equally fast, the per-round pick's bias: the luckiest of several noisy
-samples sits below every arm's typical rate, so a loop with no overhead scores above
-zero); the CPU overhead; and ms/frame per stage. Rounds of few frames charge concurrent
+same figure for that bare loop over the faster of the other bare loops each round
+(where the loops run about equally fast, the per-round pick's bias: the luckiest of
+several noisy samples sits below every arm's typical rate, so a loop with no overhead
+scores above zero); the CPU overhead; and ms/frame per stage. Rounds of few frames charge concurrent
 runs (geoprep's and the bare loop's alike) the wait for the last run of the round,
 which a real run pays once a 32-frame task. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
