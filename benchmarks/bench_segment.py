@@ -96,8 +96,10 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
     return (ordered[k - 1], ordered[n - k]) if k else None
 
 
-def overhead_line(ratios: list[float]) -> str:
-    """The median of per-round ``ratios - 1`` in percent, with its 95% interval."""
+def overhead_line(walls: list[float], baselines: list[float]) -> str:
+    """The median per-round overhead of ``walls`` over ``baselines`` (seconds, one of
+    each a round) in percent, with its 95% interval."""
+    ratios = [wall / base for wall, base in zip(walls, baselines)]
     interval = median_interval(ratios)
     span = (f" (95% interval {100 * (interval[0] - 1):+.1f}% .. {100 * (interval[1] - 1):+.1f}%)"
             if interval else " (too few rounds for a 95% interval)")
@@ -239,20 +241,20 @@ def main() -> None:
         print(f"  overhead over the faster bare loop: best vs best "
               f"{100 * (min(ours) / min(baseline) - 1):+.1f}%, median vs median "
               f"{100 * (statistics.median(ours) / statistics.median(baseline) - 1):+.1f}%, "
-              f"median per round {overhead_line([o / b for o, b in zip(ours, baseline)])}   "
+              f"median per round {overhead_line(ours, baseline)}   "
               "(goals: demo segmenter <= +25%, PSPNet-50 <= +5%)")
         steady = min(bare, key=lambda name: statistics.median(wall[name]))
         print(f"  over one bare arm, the fastest by its median ({steady}): median per round "
-              f"{overhead_line([o / b for o, b in zip(ours, wall[steady])])}   (no arm "
+              f"{overhead_line(ours, wall[steady])}   (no arm "
               "picked per round, so the noise of three arms does not lower the baseline)")
         same = f"{layout.runs} concurrent runs" if layout.runs > 1 else "geoprep's options"
         print(f"  over the bare loop with geoprep's layout ({same}): "
-              f"median per round {overhead_line([o / b for o, b in zip(ours, wall[same])])}   "
+              f"median per round {overhead_line(ours, wall[same])}   "
               "(what the pipeline adds around the same session.run calls)")
         others = [min(wall[o][r] for o in bare if o != same) for r in range(args.rounds)]
         print(f"  the bare loop with geoprep's layout ({same}) over the faster of the other bare "
               f"loops each round: median per round "
-              f"{overhead_line([w / b for w, b in zip(wall[same], others)])}   (where the "
+              f"{overhead_line(wall[same], others)}   (where the "
               "loops run about equally fast, as PSPNet-50's do, what a per-round pick adds "
               "to a loop with no overhead)")
         bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in (same, "geoprep"))
