@@ -34,9 +34,10 @@ geoprep's layout (what the pipeline adds around the same ``session.run`` calls);
 same figure for that bare loop over the faster of the other bare loops each round
 (where the loops run about equally fast, the per-round pick's bias: the luckiest of
 several noisy samples sits below every arm's typical rate, so a loop with no overhead
-scores above zero); the CPU overhead; and ms/frame per stage. Rounds of few frames charge concurrent
-runs (geoprep's and the bare loop's alike) the wait for the last run of the round,
-which a real run pays once a 32-frame task. Usage:
+scores above zero); the CPU overhead over that same-layout loop, per round with its
+interval; and ms/frame per stage. Rounds of few frames charge concurrent runs
+(geoprep's and the bare loop's alike) the wait for the last run of the round, which a
+real run pays once a 32-frame task. Usage:
   python benchmarks/bench_segment.py [--model M.onnx|demo] [--frames 24] [--batch 4]
       [--rounds 3] [--size 1242x375] [--threads 0] [--no-io-binding] [--graph-arm]
       [--io-overlap-arm] [--images synthetic|kitti]
@@ -257,10 +258,10 @@ def main() -> None:
               f"{overhead_line(wall[same], others)}   (where the "
               "loops run about equally fast, as PSPNet-50's do, what a per-round pick adds "
               "to a loop with no overhead)")
-        bare_cpu, ours_cpu = (statistics.median(cpu[arm]) for arm in (same, "geoprep"))
-        print(f"  CPU overhead over the bare loop with the same options (this process, all "
-              f"threads; less sensitive to other jobs than wall time): "
-              f"{100 * (ours_cpu / bare_cpu - 1):+.1f}%")
+        bare_cpu = statistics.median(cpu[same])
+        print(f"  CPU overhead over the bare loop with geoprep's layout (this process, all "
+              f"threads; a slow core burns more CPU seconds too): median per round "
+              f"{overhead_line(cpu['geoprep'], cpu[same])}")
         if "graph" in wall:
             graph = statistics.median(o / g - 1 for o, g in zip(ours, wall["graph"]))
             print(f"  overhead over the bare loop on geoprep's session: median per round "
