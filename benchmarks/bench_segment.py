@@ -46,12 +46,13 @@ PSPNet-50 (random weights: the overhead does not depend on them). Rounds of 2 fr
 for each concurrent run, keep the arms compared within seconds of each other on a machine
 whose speed swings within seconds (the figure over geoprep's layout is the tight one);
 rounds of 6 frames charge the concurrent runs a third of the round-end wait, for the
-comparison with one run over every core:
+comparison with one run over every core (96 rounds, about 80 minutes, resolve it to
+about +-1.6% here; 24 rounds did not):
   python pipelines/export_pspnet.py scratch/pspnet50.onnx --height 64 --width 64
   python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 2 --batch 1 \
       --rounds 80
   python benchmarks/bench_segment.py --model scratch/pspnet50.onnx --frames 6 --batch 1 \
-      --rounds 24
+      --rounds 96
 """
 
 from __future__ import annotations
@@ -258,18 +259,16 @@ def main() -> None:
               f"{overhead_line(wall[same], others)}   (where the "
               "loops run about equally fast, as PSPNet-50's do, what a per-round pick adds "
               "to a loop with no overhead)")
-        bare_cpu = statistics.median(cpu[same])
         print(f"  CPU overhead over the bare loop with geoprep's layout (this process, all "
               f"threads; a slow core burns more CPU seconds too): median per round "
               f"{overhead_line(cpu['geoprep'], cpu[same])}")
         if "graph" in wall:
-            graph = statistics.median(o / g - 1 for o, g in zip(ours, wall["graph"]))
             print(f"  overhead over the bare loop on geoprep's session: median per round "
-                  f"{100 * graph:+.1f}%")
+                  f"{overhead_line(ours, wall['graph'])}")
         if "other" in wall:
-            other = statistics.median(o / b - 1 for o, b in zip(wall["other"], baseline))
-            print(f"  {titles['other']}: overhead median per round {100 * other:+.1f}%, CPU "
-                  f"{100 * (statistics.median(cpu['other']) / bare_cpu - 1):+.1f}%")
+            print(f"  {titles['other']}: overhead median per round "
+                  f"{overhead_line(wall['other'], baseline)}, CPU over geoprep's layout "
+                  f"{overhead_line(cpu['other'], cpu[same])}")
         print("  geoprep ms/frame by stage, median over rounds (wall time; decode, preprocess, "
               "postprocess and encode run in threads):")
         for stage in stages[0]:
